@@ -1,0 +1,51 @@
+//! The library's error type. Every error that comes from a file names it.
+
+use std::path::{Path, PathBuf};
+
+/// Errors from selfcal's library code.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A file could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The OS error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A file's content breaks its format.
+    #[error("{}: {msg}", path.display())]
+    Format {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        msg: String,
+    },
+    /// A configuration value is invalid; names the key.
+    #[error("config: {key}: {msg}")]
+    Config {
+        /// Dotted key path.
+        key: String,
+        /// What is wrong.
+        msg: String,
+    },
+    /// The input data cannot give an answer (e.g. an empty sensor).
+    #[error("{0}")]
+    Input(String),
+}
+
+/// Shorthand result.
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    /// An I/O error on `path`.
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
+        Error::Io { path: path.to_path_buf(), source }
+    }
+
+    /// A format error on `path`.
+    pub fn format(path: &Path, msg: impl Into<String>) -> Self {
+        Error::Format { path: path.to_path_buf(), msg: msg.into() }
+    }
+}

@@ -1,0 +1,6 @@
+//! selfcal: always-on extrinsic calibration of non-overlapping LiDARs.
+pub mod error;
+pub mod geometry;
+pub mod recording;
+pub mod scan;
+pub mod sim;

@@ -1,0 +1,295 @@
+//! The simulator behind `selfcal simulate`: a procedural scene, a smooth
+//! drive and two (or more) ray-cast LiDARs, written as a v1 recording with
+//! its ground truth. Deterministic for a seed.
+
+pub mod rng;
+pub mod scene;
+pub mod trajectory;
+
+use crate::error::Result;
+use crate::geometry::{iso_from_xyzrpy, PoseDeg};
+use crate::recording::format::{encode_points, ExtrinsicChange, Field, GroundTruth, RecordingMeta, RecordingWriter, SensorMeta};
+use crate::recording::tum;
+use crate::scan::{Point, FLAG_HAS_T};
+use nalgebra::{Isometry3, Vector3};
+use rng::Rng;
+use scene::{Scene, SceneParams};
+use std::path::Path as FsPath;
+use trajectory::{Path, PathKind};
+
+/// A simulated LiDAR.
+#[derive(Debug, Clone)]
+pub struct SimSensor {
+    /// Name (folder name in the recording).
+    pub name: String,
+    /// True pose in the vehicle frame.
+    pub truth: PoseDeg,
+    /// Deployed pose written as `nominal`.
+    pub nominal: PoseDeg,
+    /// Stamp offset from the common scan clock (s): sensors need not share stamps.
+    pub stamp_offset_s: f64,
+}
+
+/// Everything that defines a simulated drive.
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    /// Seed for scene, noise and dropouts.
+    pub seed: u64,
+    /// Drive length (s).
+    pub duration_s: f64,
+    /// Path shape.
+    pub path: PathKind,
+    /// Vehicle speed (m/s).
+    pub speed: f64,
+    /// Scan rate (Hz).
+    pub rate_hz: f64,
+    /// Scene parameters.
+    pub scene: SceneParams,
+    /// Beams (rings).
+    pub beams: usize,
+    /// Highest beam elevation (deg).
+    pub elev_max_deg: f64,
+    /// Lowest beam elevation (deg).
+    pub elev_min_deg: f64,
+    /// Azimuth step (deg).
+    pub az_step_deg: f64,
+    /// Horizontal field of view of each sensor (deg).
+    pub fov_deg: f64,
+    /// Minimum range (m).
+    pub min_range: f64,
+    /// Maximum range (m).
+    pub max_range: f64,
+    /// Gaussian range noise σ (m).
+    pub range_noise: f64,
+    /// Probability that a return is lost (written as a NaN, an origin point or omitted).
+    pub dropout: f64,
+    /// Per-point time with motion during the sweep.
+    pub per_point_time: bool,
+    /// The sensors; the first is the reference.
+    pub sensors: Vec<SimSensor>,
+    /// Optional change of the last sensor's true extrinsic: (at second, delta applied as truth·delta).
+    pub change: Option<(f64, PoseDeg)>,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        let front = PoseDeg { x: 1.6, y: 0.0, z: 1.9, roll_deg: 0.0, pitch_deg: 0.0, yaw_deg: 0.0 };
+        let rear = PoseDeg { x: -1.2, y: 0.05, z: 1.88, roll_deg: 0.3, pitch_deg: -0.2, yaw_deg: 179.2 };
+        // Deployed rear off by 0.32 m and 2° (the issue's ≥ 0.3 m / 2° case).
+        let err = PoseDeg { x: 0.25, y: -0.2, z: 0.03, roll_deg: 0.2, pitch_deg: -0.2, yaw_deg: 2.0 };
+        SimOptions {
+            seed: 1,
+            duration_s: 60.0,
+            path: PathKind::Loop,
+            speed: 8.0,
+            rate_hz: 10.0,
+            scene: SceneParams::default(),
+            beams: 32,
+            elev_max_deg: 6.0,
+            elev_min_deg: -4.0,
+            az_step_deg: 0.2,
+            fov_deg: 120.0,
+            min_range: 0.5,
+            max_range: 120.0,
+            range_noise: 0.0,
+            dropout: 0.0,
+            per_point_time: false,
+            sensors: vec![
+                SimSensor { name: "front".into(), truth: front, nominal: front, stamp_offset_s: 0.0 },
+                SimSensor { name: "rear".into(), truth: rear, nominal: compose_deg(&rear, &err), stamp_offset_s: 0.05 },
+            ],
+            change: None,
+        }
+    }
+}
+
+/// `a · b` in degree form.
+pub fn compose_deg(a: &PoseDeg, b: &PoseDeg) -> PoseDeg {
+    PoseDeg::from_iso(&(a.to_iso() * b.to_iso()))
+}
+
+/// What `simulate` produced.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SimReport {
+    /// Scans per sensor.
+    pub scans: usize,
+    /// Points written over all sensors.
+    pub points: u64,
+    /// Path length (m).
+    pub path_length: f64,
+}
+
+/// The vehicle, its scene and its true poses over time.
+pub struct World {
+    /// The road.
+    pub path: Path,
+    /// The scene.
+    pub scene: Scene,
+    speed: f64,
+}
+
+impl World {
+    /// Builds the world for `o`.
+    pub fn new(o: &SimOptions) -> World {
+        let len = match o.path {
+            PathKind::Straight => o.speed * o.duration_s + 10.0,
+            _ => o.speed * o.duration_s,
+        };
+        let path = Path::new(o.path, len.max(20.0));
+        let scene = Scene::generate(&path, &SceneParams { seed: o.seed, ..o.scene });
+        World { path, scene, speed: o.speed }
+    }
+
+    /// The vehicle's pose at time `t` (s): on the ground, attitude from its slope.
+    pub fn vehicle(&self, t: f64) -> Isometry3<f64> {
+        let (q, _) = self.path.at(self.speed * t);
+        let g = &self.scene.ground;
+        let (gx, gy) = g.grad(q.x, q.y);
+        let (s, c) = q.theta.sin_cos();
+        let along = gx * c + gy * s;
+        let left = -gx * s + gy * c;
+        // Nose up (rising ahead) is a negative pitch in R = Rz·Ry·Rx.
+        iso_from_xyzrpy(q.x, q.y, g.z(q.x, q.y), left.atan(), -along.atan(), q.theta)
+    }
+}
+
+/// One sensor's true extrinsic at time `t`.
+fn truth_at(o: &SimOptions, si: usize, t: f64) -> PoseDeg {
+    let s = &o.sensors[si];
+    match o.change {
+        Some((at, delta)) if si == o.sensors.len() - 1 && t >= at => compose_deg(&s.truth, &delta),
+        _ => s.truth,
+    }
+}
+
+/// Epoch of the first scan (ns): a realistic absolute stamp.
+pub const START_NS: u64 = 1_700_000_000_000_000_000;
+
+/// Ray-casts one scan of sensor `si` at time `t` into `out`.
+pub fn render_scan(o: &SimOptions, world: &World, si: usize, t: f64, rng: &mut Rng, out: &mut Vec<Point>) {
+    out.clear();
+    let ncol = (o.fov_deg / o.az_step_deg).round() as usize + 1;
+    let period = 1.0 / o.rate_hz;
+    let dirs: Vec<Vector3<f64>> = (0..o.beams)
+        .map(|b| {
+            let e = if o.beams == 1 {
+                o.elev_max_deg
+            } else {
+                o.elev_max_deg + (o.elev_min_deg - o.elev_max_deg) * b as f64 / (o.beams - 1) as f64
+            }
+            .to_radians();
+            Vector3::new(e.cos(), 0.0, e.sin())
+        })
+        .collect();
+    let pose_at = |tt: f64| -> Isometry3<f64> { world.vehicle(tt) * truth_at(o, si, tt).to_iso() };
+    let mut pose = pose_at(t);
+    let mut movers = world.scene.movers_at(&world.path, t);
+    for c in 0..ncol {
+        let frac = c as f64 / ncol as f64;
+        if o.per_point_time && c % 8 == 0 {
+            pose = pose_at(t + frac * period);
+            movers = world.scene.movers_at(&world.path, t + frac * period);
+        }
+        // Clockwise sweep, from the left edge of the field of view.
+        let az = (o.fov_deg / 2.0 - c as f64 * o.az_step_deg).to_radians();
+        let (sa, ca) = az.sin_cos();
+        let origin = pose.translation.vector;
+        for (b, d0) in dirs.iter().enumerate() {
+            let ds = Vector3::new(d0.x * ca, d0.x * sa, d0.z);
+            let dw = pose.rotation * ds;
+            let Some(r) = world.scene.cast(&origin, &dw, o.max_range, &movers) else { continue };
+            if r < o.min_range {
+                continue;
+            }
+            let rn = r + o.range_noise * rng.normal();
+            let mut p = Point {
+                x: (ds.x * rn) as f32,
+                y: (ds.y * rn) as f32,
+                z: (ds.z * rn) as f32,
+                intensity: 10.0 + 40.0 * ((b * 7 + c) % 5) as f32,
+                t: if o.per_point_time { (frac * period) as f32 } else { 0.0 },
+                ring: b as u16,
+                flags: if o.per_point_time { FLAG_HAS_T } else { 0 },
+            };
+            if o.dropout > 0.0 && rng.uniform() < o.dropout {
+                // Drivers report lost returns in different ways; emit all of them.
+                match rng.next_u64() % 4 {
+                    0 => (p.x, p.y, p.z) = (f32::NAN, f32::NAN, f32::NAN),
+                    1 => (p.x, p.y, p.z) = (0.0, 0.0, 0.0),
+                    _ => continue,
+                }
+            }
+            out.push(p);
+        }
+    }
+}
+
+/// Simulates a drive and writes it as a recording in `dir`.
+pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
+    let world = World::new(o);
+    let mut fields = vec![Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring];
+    if o.per_point_time {
+        fields.push(Field::T);
+    }
+    let meta = RecordingMeta {
+        format: 1,
+        reference: o.sensors[0].name.clone(),
+        sensors: o.sensors.iter().map(|s| SensorMeta { name: s.name.clone(), fields: fields.clone(), nominal: s.nominal }).collect(),
+    };
+    let writer = RecordingWriter::create(dir, meta)?;
+    let mut gt = GroundTruth::default();
+    for s in &o.sensors {
+        gt.extrinsic.insert(s.name.clone(), s.truth);
+    }
+    if let Some((at, _)) = o.change {
+        let last = o.sensors.len() - 1;
+        let ch = ExtrinsicChange { at_ns: START_NS + (at * 1e9) as u64, extrinsic: truth_at(o, last, at) };
+        gt.change.insert(o.sensors[last].name.clone(), vec![ch]);
+    }
+    writer.write_ground_truth(&gt)?;
+
+    let nscan = (o.duration_s * o.rate_hz).floor() as usize;
+    let jobs: Vec<(usize, usize)> = (0..nscan).flat_map(|i| (0..o.sensors.len()).map(move |s| (i, s))).collect();
+    let workers = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(8);
+    let results: Vec<Result<u64>> = std::thread::scope(|sc| {
+        let handles: Vec<_> = (0..workers)
+            .map(|w| {
+                let (jobs, world, writer) = (&jobs, &world, &writer);
+                let fields = &fields;
+                sc.spawn(move || -> Result<u64> {
+                    let (mut pts, mut buf, mut n) = (Vec::new(), Vec::new(), 0u64);
+                    for (k, &(i, si)) in jobs.iter().enumerate().skip(w).step_by(workers) {
+                        let t = i as f64 / o.rate_hz + o.sensors[si].stamp_offset_s;
+                        let mut rng = Rng::fork(o.seed, k as u64);
+                        render_scan(o, world, si, t, &mut rng, &mut pts);
+                        encode_points(&pts, fields, &mut buf);
+                        let p = writer.dir().join(&o.sensors[si].name).join(format!("{}.bin", stamp_ns(t)));
+                        std::fs::write(&p, &buf).map_err(|e| crate::error::Error::io(&p, e))?;
+                        n += pts.len() as u64;
+                    }
+                    Ok(n)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().expect("simulation worker panicked")).collect()
+    });
+    let mut points = 0;
+    for r in results {
+        points += r?;
+    }
+    for (si, s) in o.sensors.iter().enumerate() {
+        let poses: Vec<tum::TimedPose> = (0..nscan)
+            .map(|i| {
+                let t = i as f64 / o.rate_hz + s.stamp_offset_s;
+                (stamp_ns(t) as f64 * 1e-9, world.vehicle(t) * truth_at(o, si, t).to_iso())
+            })
+            .collect();
+        tum::write(&dir.join(format!("{}.tum", s.name)), &poses)?;
+    }
+    Ok(SimReport { scans: nscan, points, path_length: world.path.length() })
+}
+
+/// Absolute stamp (ns) of simulation time `t` (s).
+pub fn stamp_ns(t: f64) -> u64 {
+    START_NS + (t * 1e9).round() as u64
+}
