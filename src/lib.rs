@@ -4,3 +4,5 @@ pub mod geometry;
 pub mod recording;
 pub mod scan;
 pub mod sim;
+pub mod gpis;
+pub mod preprocess;

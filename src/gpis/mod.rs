@@ -1,0 +1,5 @@
+//! The incremental GPIS map: TPS kernel, local GPs per cell, the bounded
+//! hashed cell pool, and zero-level surface extraction.
+
+pub mod cell;
+pub mod kernel;

@@ -1,0 +1,201 @@
+//! Ground plane per scan: RANSAC on candidates near the predicted plane, then
+//! a least-squares refit on the inliers, giving the sensor's height, roll and
+//! pitch over the ground with their uncertainty.
+
+use crate::geometry::{tilt_from_up, tilt_rotation};
+use crate::sim::rng::Rng;
+use nalgebra::{Matrix3, Vector3};
+
+/// Ground seen from a sensor: its height over the plane and its tilt.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroundEstimate {
+    /// Sensor height over the ground plane (m).
+    pub height: f64,
+    /// Sensor roll relative to the ground (rad).
+    pub roll: f64,
+    /// Sensor pitch relative to the ground (rad).
+    pub pitch: f64,
+    /// 1-σ of height (m).
+    pub std_height: f64,
+    /// 1-σ of roll (rad).
+    pub std_roll: f64,
+    /// 1-σ of pitch (rad).
+    pub std_pitch: f64,
+    /// Inlier count of the final fit.
+    pub inliers: u32,
+}
+
+impl GroundEstimate {
+    /// A prior with the given pose and a loose uncertainty.
+    pub fn prior(height: f64, roll: f64, pitch: f64) -> Self {
+        GroundEstimate { height, roll, pitch, std_height: 0.5, std_roll: 0.05, std_pitch: 0.05, inliers: 0 }
+    }
+
+    /// Unit ground normal ("up") in the sensor frame.
+    pub fn up(&self) -> Vector3<f64> {
+        tilt_rotation(self.roll, self.pitch).transpose() * Vector3::z()
+    }
+
+    /// Signed height of a sensor-frame point above the plane.
+    #[inline]
+    pub fn height_of(&self, up: &Vector3<f64>, p: &Vector3<f64>) -> f64 {
+        up.dot(p) + self.height
+    }
+}
+
+/// Ground-fit settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GroundConfig {
+    /// Candidate gate around the predicted plane at zero range (m).
+    pub gate_m: f64,
+    /// Extra gate per metre of range (covers a tilt error of the prior).
+    pub gate_per_m: f64,
+    /// Ground points farther than this are not used (m): far ground bends.
+    pub max_range_m: f64,
+    /// RANSAC inlier threshold (m).
+    pub ransac_threshold_m: f64,
+    /// RANSAC iterations.
+    pub ransac_iterations: u32,
+    /// Fewer inliers than this: no estimate.
+    pub min_inliers: u32,
+    /// At most this many candidates enter RANSAC (deterministic subsample).
+    pub max_candidates: u32,
+}
+
+impl Default for GroundConfig {
+    fn default() -> Self {
+        GroundConfig {
+            gate_m: 0.4,
+            gate_per_m: 0.04,
+            max_range_m: 70.0,
+            ransac_threshold_m: 0.08,
+            ransac_iterations: 60,
+            min_inliers: 40,
+            max_candidates: 3000,
+        }
+    }
+}
+
+/// Fits the ground to `cands` (sensor-frame points already gated near the
+/// prior). `level` is the prior's tilt rotation, used to parametrise the
+/// plane as z = a·x + b·y + c in a nearly level frame.
+pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, seed: u64) -> Option<GroundEstimate> {
+    if cands.len() < cfg.min_inliers as usize {
+        return None;
+    }
+    let level = tilt_rotation(prior.roll, prior.pitch);
+    let pts: Vec<Vector3<f64>> = cands.iter().map(|p| level * p).collect();
+    // RANSAC for a plane; minimal samples of 3.
+    let mut rng = Rng::new(seed ^ 0x6A09_E667);
+    let mut best: Option<(Vector3<f64>, f64, usize)> = None; // normal, offset, inliers
+    let n = pts.len();
+    for _ in 0..cfg.ransac_iterations {
+        let i = (rng.next_u64() % n as u64) as usize;
+        let j = (rng.next_u64() % n as u64) as usize;
+        let k = (rng.next_u64() % n as u64) as usize;
+        let (a, b, c) = (pts[i], pts[j], pts[k]);
+        let nrm = (b - a).cross(&(c - a));
+        let len = nrm.norm();
+        // Degenerate or nearly collinear samples, and planes far from level.
+        if len < 1e-3 {
+            continue;
+        }
+        let mut nrm = nrm / len;
+        if nrm.z < 0.0 {
+            nrm = -nrm;
+        }
+        if nrm.z < 0.94 {
+            continue;
+        }
+        let d = -nrm.dot(&a);
+        let cnt = pts.iter().filter(|p| (nrm.dot(p) + d).abs() < cfg.ransac_threshold_m).count();
+        if best.is_none_or(|(_, _, bc)| cnt > bc) {
+            best = Some((nrm, d, cnt));
+        }
+    }
+    let (mut nrm, mut d, cnt) = best?;
+    if cnt < cfg.min_inliers as usize {
+        return None;
+    }
+    // Least-squares refit z = a x + b y + c, twice, tightening the gate.
+    let mut sol = (0.0, 0.0, 0.0, Matrix3::zeros(), 0usize, 0.0);
+    for gate in [cfg.ransac_threshold_m, cfg.ransac_threshold_m * 0.6] {
+        let mut ata = Matrix3::zeros();
+        let mut atb = Vector3::zeros();
+        let mut used = 0usize;
+        for p in &pts {
+            if (nrm.dot(p) + d).abs() < gate {
+                let row = Vector3::new(p.x, p.y, 1.0);
+                ata += row * row.transpose();
+                atb += row * p.z;
+                used += 1;
+            }
+        }
+        if used < cfg.min_inliers as usize {
+            return None;
+        }
+        let inv = ata.try_inverse()?;
+        let x = inv * atb;
+        let mut ss = 0.0;
+        for p in &pts {
+            if (nrm.dot(p) + d).abs() < gate {
+                let r = p.z - (x.x * p.x + x.y * p.y + x.z);
+                ss += r * r;
+            }
+        }
+        let sigma2 = ss / (used as f64 - 3.0).max(1.0);
+        let v = Vector3::new(-x.x, -x.y, 1.0);
+        let nl = v.norm();
+        nrm = v / nl;
+        d = -x.z / nl;
+        sol = (x.x, x.y, x.z, inv * sigma2, used, nl);
+    }
+    let (_, _, c, cov, used, nl) = sol;
+    let up_level = nrm;
+    let up_sensor = level.transpose() * up_level;
+    let (roll, pitch) = tilt_from_up(&up_sensor);
+    let height = -c / nl;
+    if !(height.is_finite() && roll.is_finite() && pitch.is_finite()) {
+        return None;
+    }
+    Some(GroundEstimate {
+        height,
+        roll,
+        pitch,
+        std_height: cov[(2, 2)].sqrt(),
+        std_roll: cov[(1, 1)].sqrt(),
+        std_pitch: cov[(0, 0)].sqrt(),
+        inliers: used as u32,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recovers_tilted_plane_with_clutter() {
+        let truth = GroundEstimate::prior(1.9, 0.01, -0.02);
+        let up = truth.up();
+        let mut rng = Rng::new(9);
+        let mut pts = Vec::new();
+        // Points on the plane (with noise) beyond 25 m, plus wall clutter.
+        let e1 = up.cross(&Vector3::x()).normalize();
+        let e2 = up.cross(&e1);
+        for _ in 0..2000 {
+            let (u, v) = (rng.range(-60.0, 60.0), rng.range(-60.0, 60.0));
+            if u * u + v * v < 625.0 {
+                continue;
+            }
+            pts.push(e1 * u + e2 * v - up * 1.9 + up * 0.02 * rng.normal());
+        }
+        for _ in 0..300 {
+            pts.push(Vector3::new(rng.range(5.0, 30.0), 8.0, rng.range(-1.5, 1.0)));
+        }
+        let g = fit(&pts, &GroundEstimate::prior(1.8, 0.0, 0.0), &GroundConfig::default(), 1).unwrap();
+        assert!((g.height - 1.9).abs() < 0.01, "{g:?}");
+        assert!((g.roll - 0.01).abs() < 5e-4 && (g.pitch + 0.02).abs() < 5e-4, "{g:?}");
+        assert!(g.std_height < 0.01 && g.std_roll < 1e-3);
+    }
+}

@@ -1,0 +1,158 @@
+//! Per-scan preprocessing, reading the scan slice in place: drop invalid
+//! points → ground plane → levelled non-ground band → 2-D BEV points →
+//! voxel grid.
+
+pub mod bev;
+pub mod ground;
+
+use crate::scan::{DropCounts, Point, RangeGate, FLAG_HAS_T};
+use bev::BevPoint;
+use ground::{GroundConfig, GroundEstimate};
+use nalgebra::{Vector2, Vector3};
+
+/// Preprocessing settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PreprocessConfig {
+    /// Minimum valid range (m).
+    pub min_range_m: f32,
+    /// Maximum valid range (m).
+    pub max_range_m: f32,
+    /// Lower edge of the BEV band, above the ground (m).
+    pub band_min_m: f64,
+    /// Upper edge of the BEV band, above the ground (m).
+    pub band_max_m: f64,
+    /// BEV voxel size (m).
+    pub voxel_m: f64,
+    /// BEV points beyond this range are not used (m).
+    pub bev_max_range_m: f64,
+    /// Ground fit.
+    pub ground: GroundConfig,
+    /// Scans with more points than this are rejected (protects the core
+    /// from a corrupt header claiming billions of points).
+    pub max_points: usize,
+}
+
+impl Default for PreprocessConfig {
+    fn default() -> Self {
+        PreprocessConfig {
+            min_range_m: 1.0,
+            max_range_m: 120.0,
+            band_min_m: 0.5,
+            band_max_m: 4.0,
+            voxel_m: 0.15,
+            bev_max_range_m: 80.0,
+            ground: GroundConfig::default(),
+            max_points: 1_000_000,
+        }
+    }
+}
+
+/// What preprocessing hands to odometry and the map.
+#[derive(Debug, Clone, Default)]
+pub struct Preprocessed {
+    /// Voxelised BEV points in the levelled sensor frame.
+    pub bev: Vec<BevPoint>,
+    /// This scan's ground estimate, if the ground was seen well enough.
+    pub ground: Option<GroundEstimate>,
+    /// Dropped points by reason.
+    pub drops: DropCounts,
+    /// Valid points.
+    pub valid: u32,
+}
+
+/// Rejection of a whole scan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum ScanRejected {
+    /// No valid point at all.
+    #[error("scan has no valid points")]
+    Empty,
+    /// More points than `max_points`.
+    #[error("scan has {0} points, more than the configured maximum")]
+    Oversized(usize),
+}
+
+/// Reusable preprocessing state (buffers only: no per-scan allocation).
+#[derive(Debug, Default)]
+pub struct Preprocessor {
+    /// Settings.
+    pub cfg: PreprocessConfig,
+    cands: Vec<Vector3<f64>>,
+    flat: Vec<Vector2<f64>>,
+    keys: Vec<(u64, u32)>,
+    seq: u64,
+}
+
+impl Preprocessor {
+    /// A preprocessor with `cfg`.
+    pub fn new(cfg: PreprocessConfig) -> Self {
+        Preprocessor { cfg, ..Default::default() }
+    }
+
+    /// Processes one scan. `prior` is the expected ground (the last
+    /// estimate, or the nominal mounting); `level` is the tilt used for the
+    /// BEV (a smoothed ground estimate). `motion` is the sensor's planar
+    /// velocity (vx, vy, ω) in its levelled frame, used to de-skew points
+    /// that carry a time.
+    pub fn run(
+        &mut self,
+        scan: &[Point],
+        prior: &GroundEstimate,
+        level: &GroundEstimate,
+        motion: Option<Vector3<f64>>,
+        out: &mut Preprocessed,
+    ) -> Result<(), ScanRejected> {
+        out.bev.clear();
+        out.ground = None;
+        out.drops = DropCounts::default();
+        out.valid = 0;
+        if scan.len() > self.cfg.max_points {
+            return Err(ScanRejected::Oversized(scan.len()));
+        }
+        let gate = RangeGate { min: self.cfg.min_range_m, max: self.cfg.max_range_m };
+        let gc = self.cfg.ground;
+        let up_prior = prior.up();
+        let up_level = level.up();
+        let tilt = crate::geometry::tilt_rotation(level.roll, level.pitch);
+        self.cands.clear();
+        self.flat.clear();
+        let bev_r2 = self.cfg.bev_max_range_m * self.cfg.bev_max_range_m;
+        let ground_r2 = gc.max_range_m * gc.max_range_m;
+        // Deterministic thinning of ground candidates keeps RANSAC bounded.
+        let stride = (scan.len() / gc.max_candidates.max(1) as usize).max(1);
+        for (i, pt) in scan.iter().enumerate() {
+            let r2 = match gate.check(pt) {
+                Ok(r2) => r2 as f64,
+                Err(why) => {
+                    out.drops.add(why);
+                    continue;
+                }
+            };
+            out.valid += 1;
+            let p = Vector3::new(pt.x as f64, pt.y as f64, pt.z as f64);
+            let r = r2.sqrt();
+            if r2 < ground_r2 && i % stride == 0 && prior.height_of(&up_prior, &p).abs() < gc.gate_m + gc.gate_per_m * r {
+                self.cands.push(p);
+            }
+            let h = level.height_of(&up_level, &p);
+            if h >= self.cfg.band_min_m && h <= self.cfg.band_max_m && r2 < bev_r2 {
+                let q = tilt * p;
+                let mut f = Vector2::new(q.x, q.y);
+                if let (Some(m), true) = (motion, pt.flags & FLAG_HAS_T != 0) {
+                    // First-order de-skew to the scan stamp: p(0) = Exp(v·t)·p(t).
+                    let t = pt.t as f64;
+                    let (s, c) = (m.z * t).sin_cos();
+                    f = Vector2::new(c * f.x - s * f.y + m.x * t, s * f.x + c * f.y + m.y * t);
+                }
+                self.flat.push(f);
+            }
+        }
+        if out.valid == 0 {
+            return Err(ScanRejected::Empty);
+        }
+        self.seq += 1;
+        out.ground = ground::fit(&self.cands, prior, &gc, self.seq);
+        bev::voxel_downsample(&self.flat, self.cfg.voxel_m, &mut self.keys, &mut out.bev);
+        Ok(())
+    }
+}
