@@ -1,0 +1,577 @@
+//! The bounded, incremental GPIS map of one sensor.
+//!
+//! Surface points live in 0.5 m cells keyed by (⌊x/c⌋, ⌊y/c⌋) in a hash
+//! index over a fixed-capacity pool (gpis-digest §6). Each cell keeps at
+//! most `CELL_POINTS` fused surface points (one per `min_spacing`, the
+//! digest's one-point-per-leaf rule) and one local GP trained on the points
+//! of its 3×3 neighbourhood, so neighbouring fields overlap and agree at
+//! cell borders. Cells farther than `keep_radius` from the vehicle are
+//! evicted at every update and a full pool evicts its farthest cell: memory
+//! never grows with the length of the drive.
+
+use super::cell::{FieldSample, LocalGp, SurfacePoint};
+use super::kernel::Tps;
+use crate::geometry::Se2;
+use crate::preprocess::bev::BevPoint;
+use nalgebra::{Matrix2, Vector2};
+use std::collections::HashMap;
+use std::hash::{BuildHasherDefault, Hasher};
+
+/// Fused points per cell (a 0.5 m cell crossed by a wall holds ~4 at 0.125 m).
+pub const CELL_POINTS: usize = 8;
+
+/// GPIS map settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MapConfig {
+    /// Cell size (m): the map's resolution.
+    pub cell_m: f64,
+    /// Minimum spacing of surface points (m).
+    pub min_spacing_m: f64,
+    /// Pool capacity (cells).
+    pub max_cells: usize,
+    /// Cells farther than this from the vehicle are evicted (m).
+    pub keep_radius_m: f64,
+    /// TPS region radius R (m); must exceed the largest distance inside a GP's support.
+    pub kernel_radius_m: f64,
+    /// ε of the r → 0 treatment, relative to R.
+    pub kernel_eps_rel: f64,
+    /// At most this many points train one cell's GP (nearest to its centre).
+    pub max_gp_points: usize,
+    /// Neighbourhood radius for scan normals (m).
+    pub normal_radius_m: f64,
+    /// Floor of a fused point's position σ (m).
+    pub min_sigma_m: f64,
+    /// Points with a position σ above this do not train GPs (m).
+    pub max_sigma_m: f64,
+    /// Queries with a normalised variance above this are "unknown".
+    pub query_var_max: f64,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        MapConfig {
+            cell_m: 0.5,
+            min_spacing_m: 0.125,
+            max_cells: 24_000,
+            keep_radius_m: 140.0,
+            kernel_radius_m: 8.0,
+            kernel_eps_rel: super::kernel::DEFAULT_EPS_REL,
+            max_gp_points: 16,
+            normal_radius_m: 0.5,
+            min_sigma_m: 0.004,
+            max_sigma_m: 0.3,
+            query_var_max: 0.05,
+        }
+    }
+}
+
+/// FxHash-style hasher for integer cell keys: the std SipHash costs more
+/// than the lookup itself on the odometry's hot path.
+#[derive(Default, Clone, Copy)]
+pub struct KeyHasher(u64);
+
+impl Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for b in bytes {
+            self.write_u64(*b as u64);
+        }
+    }
+    fn write_i32(&mut self, i: i32) {
+        self.write_u64(i as u32 as u64);
+    }
+    fn write_u64(&mut self, i: u64) {
+        self.0 = (self.0.rotate_left(5) ^ i).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+}
+
+type Key = (i32, i32);
+type Index = HashMap<Key, u32, BuildHasherDefault<KeyHasher>>;
+
+#[derive(Debug, Clone)]
+struct Cell {
+    key: Key,
+    pts: heapless::Vec<SurfacePoint, CELL_POINTS>,
+    gp: Option<LocalGp>,
+    dirty: bool,
+}
+
+/// Counters describing the map.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MapStats {
+    /// Cells in use.
+    pub cells: usize,
+    /// Cells with a trained GP.
+    pub gps: usize,
+    /// Surface points stored.
+    pub points: usize,
+    /// Cells evicted so far.
+    pub evicted: u64,
+    /// GP trainings so far.
+    pub trainings: u64,
+    /// Observations rejected (pool full, cell full).
+    pub rejected: u64,
+    /// Approximate heap bytes.
+    pub heap_bytes: usize,
+}
+
+/// One sensor's GPIS map.
+#[derive(Debug, Clone)]
+pub struct GpisMap {
+    /// Settings.
+    pub cfg: MapConfig,
+    kern: Tps,
+    cells: Vec<Cell>,
+    free: Vec<u32>,
+    index: Index,
+    updates: u32,
+    stats: MapStats,
+    // Scratch for normals.
+    grid: HashMap<Key, heapless::Vec<u32, 16>, BuildHasherDefault<KeyHasher>>,
+}
+
+/// A surface observation from one scan, in the sensor frame.
+#[derive(Debug, Clone, Copy)]
+struct Obs {
+    p: Vector2<f64>,
+    n: Vector2<f64>,
+    var_pos: f64,
+    var_grad: f64,
+}
+
+impl GpisMap {
+    /// An empty map.
+    pub fn new(cfg: MapConfig) -> Self {
+        GpisMap {
+            kern: Tps::with_eps(cfg.kernel_radius_m, cfg.kernel_eps_rel),
+            cells: Vec::with_capacity(cfg.max_cells),
+            free: Vec::new(),
+            index: Index::default(),
+            updates: 0,
+            stats: MapStats::default(),
+            grid: HashMap::default(),
+            cfg,
+        }
+    }
+
+    fn key(&self, p: &Vector2<f64>) -> Key {
+        ((p.x / self.cfg.cell_m).floor() as i32, (p.y / self.cfg.cell_m).floor() as i32)
+    }
+
+    fn centre(&self, k: Key) -> Vector2<f64> {
+        Vector2::new((k.0 as f64 + 0.5) * self.cfg.cell_m, (k.1 as f64 + 0.5) * self.cfg.cell_m)
+    }
+
+    /// True before the first update.
+    pub fn is_empty(&self) -> bool {
+        self.index.is_empty()
+    }
+
+    /// Number of updates so far.
+    pub fn updates(&self) -> u32 {
+        self.updates
+    }
+
+    /// Integrates one scan's BEV points (levelled sensor frame) taken at
+    /// `pose` (map frame): surface points and normals from the scan, fusion
+    /// with the stored points, eviction, retraining of the touched GPs.
+    pub fn integrate(&mut self, scan: &[BevPoint], pose: &Se2) {
+        self.updates = self.updates.wrapping_add(1);
+        let obs = self.observe(scan);
+        let (r, t) = (pose.r(), pose.t());
+        for o in &obs {
+            let p = r * o.p + t;
+            let n = r * o.n;
+            self.fuse(Obs { p, n, ..*o });
+        }
+        self.evict_far(&t);
+        self.retrain();
+    }
+
+    /// The observation model: a normal per scan point from the PCA of its
+    /// neighbours (a BEV scan of a multi-beam LiDAR is not a single ray fan,
+    /// so the local geometry is the reliable source), oriented toward the
+    /// sensor, with noise from the fit residual and the incidence angle.
+    fn observe(&mut self, scan: &[BevPoint]) -> Vec<Obs> {
+        let rad = self.cfg.normal_radius_m;
+        self.grid.clear();
+        let gk = |p: &Vector2<f64>| ((p.x / rad).floor() as i32, (p.y / rad).floor() as i32);
+        for (i, b) in scan.iter().enumerate() {
+            let e = self.grid.entry(gk(&b.p)).or_default();
+            let _ = e.push(i as u32); // a full bucket only thins a dense spot
+        }
+        let mut out = Vec::with_capacity(scan.len());
+        for b in scan {
+            let (kx, ky) = gk(&b.p);
+            let mut mean = Vector2::zeros();
+            let mut cnt = 0.0;
+            let mut nb: heapless::Vec<Vector2<f64>, 144> = heapless::Vec::new();
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    if let Some(bucket) = self.grid.get(&(kx + dx, ky + dy)) {
+                        for &j in bucket {
+                            let q = scan[j as usize].p;
+                            if (q - b.p).norm_squared() <= rad * rad {
+                                mean += q;
+                                cnt += 1.0;
+                                let _ = nb.push(q);
+                            }
+                        }
+                    }
+                }
+            }
+            if cnt < 3.0 {
+                continue;
+            }
+            mean /= cnt;
+            let mut c = Matrix2::zeros();
+            for q in &nb {
+                let d = q - mean;
+                c += d * d.transpose();
+            }
+            c /= cnt;
+            let eig = c.symmetric_eigen();
+            let (imin, imax) = if eig.eigenvalues[0] < eig.eigenvalues[1] { (0, 1) } else { (1, 0) };
+            let (lmin, lmax) = (eig.eigenvalues[imin].max(0.0), eig.eigenvalues[imax]);
+            if lmax < 1e-6 {
+                continue;
+            }
+            let mut n: Vector2<f64> = eig.eigenvectors.column(imin).into_owned();
+            if n.dot(&b.p) > 0.0 {
+                n = -n; // toward the sensor: free space
+            }
+            let range = b.p.norm();
+            let cos_inc = (n.dot(&(-b.p)) / range).clamp(0.0, 1.0);
+            // Planarity: 0 on a clean line, 0.5 for an isotropic blob.
+            let curv = lmin / (lmin + lmax);
+            let var_grad = (4.0 * curv).powi(2) + 0.01 / cos_inc.max(0.2);
+            let var_pos = (lmin + 1e-4 + (1e-3 * range).powi(2)) / cos_inc.max(0.3).powi(2);
+            // Along the normal the point is the neighbourhood's line, not the
+            // raw centroid: project it to reduce noise.
+            let p = b.p - n * n.dot(&(b.p - mean));
+            out.push(Obs { p, n, var_pos, var_grad });
+        }
+        out
+    }
+
+    fn fuse(&mut self, o: Obs) {
+        let key = self.key(&o.p);
+        let s2 = self.cfg.min_spacing_m * self.cfg.min_spacing_m;
+        let min_var = self.cfg.min_sigma_m * self.cfg.min_sigma_m;
+        // Nearest stored point with a compatible normal, in this cell or a neighbour.
+        let mut best: Option<(u32, usize, f64)> = None;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                if let Some(&ci) = self.index.get(&(key.0 + dx, key.1 + dy)) {
+                    for (k, sp) in self.cells[ci as usize].pts.iter().enumerate() {
+                        let d2 = (sp.p - o.p).norm_squared();
+                        if d2 < s2 && sp.n.dot(&o.n) > 0.5 && best.is_none_or(|b| d2 < b.2) {
+                            best = Some((ci, k, d2));
+                        }
+                    }
+                }
+            }
+        }
+        let upd = self.updates;
+        if let Some((ci, k, _)) = best {
+            let cell = &mut self.cells[ci as usize];
+            let sp = &mut cell.pts[k];
+            let e = (o.p - sp.p).dot(&sp.n);
+            let gate = 3.0 * (sp.var_pos + o.var_pos).sqrt() + 0.05;
+            let moved;
+            if e.abs() > gate {
+                // Contradicting evidence (a moved object, a bad pose):
+                // a young point is replaced, an established one loses confidence.
+                if sp.hits < 3 {
+                    *sp = SurfacePoint { p: o.p, n: o.n, var_pos: o.var_pos, var_grad: o.var_grad, hits: 1, last_seen: upd };
+                } else {
+                    sp.var_pos *= 2.0;
+                }
+                moved = true;
+            } else {
+                // 1-D Kalman update along the stored normal (the position
+                // along the surface is arbitrary); inverse-variance normals.
+                let kg = sp.var_pos / (sp.var_pos + o.var_pos);
+                sp.p += sp.n * (kg * e);
+                sp.var_pos = (sp.var_pos * o.var_pos / (sp.var_pos + o.var_pos)).max(min_var);
+                let n = (sp.n / sp.var_grad + o.n / o.var_grad).normalize();
+                let dn = (n - sp.n).norm();
+                sp.n = n;
+                sp.var_grad = (sp.var_grad * o.var_grad / (sp.var_grad + o.var_grad)).max(1e-4);
+                sp.hits = sp.hits.saturating_add(1);
+                sp.last_seen = upd;
+                moved = (kg * e).abs() > 0.002 || dn > 0.01 || sp.hits <= 3;
+            }
+            if moved {
+                self.mark_dirty(cell_key(&self.cells[ci as usize]));
+            }
+            return;
+        }
+        let sp = SurfacePoint { p: o.p, n: o.n, var_pos: o.var_pos.max(min_var), var_grad: o.var_grad, hits: 1, last_seen: upd };
+        let ci = match self.index.get(&key) {
+            Some(&ci) => ci,
+            None => match self.alloc(key, &o.p) {
+                Some(ci) => ci,
+                None => {
+                    self.stats.rejected += 1;
+                    return;
+                }
+            },
+        };
+        let cell = &mut self.cells[ci as usize];
+        if cell.pts.push(sp).is_err() {
+            // Full cell: the new point replaces the least certain one if it is better.
+            let (wk, wv) = cell.pts.iter().enumerate().map(|(k, p)| (k, p.var_pos / p.hits as f64)).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+            if sp.var_pos < wv {
+                cell.pts[wk] = sp;
+            } else {
+                self.stats.rejected += 1;
+                return;
+            }
+        }
+        self.mark_dirty(key);
+    }
+
+    fn mark_dirty(&mut self, key: Key) {
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                if let Some(&ci) = self.index.get(&(key.0 + dx, key.1 + dy)) {
+                    self.cells[ci as usize].dirty = true;
+                }
+            }
+        }
+    }
+
+    fn alloc(&mut self, key: Key, near: &Vector2<f64>) -> Option<u32> {
+        let ci = if let Some(ci) = self.free.pop() {
+            self.cells[ci as usize] = Cell { key, pts: heapless::Vec::new(), gp: None, dirty: true };
+            ci
+        } else if self.cells.len() < self.cfg.max_cells {
+            self.cells.push(Cell { key, pts: heapless::Vec::new(), gp: None, dirty: true });
+            (self.cells.len() - 1) as u32
+        } else {
+            // Pool full: evict the cell farthest from this observation
+            // (which is near the vehicle), unless the new one is farther.
+            let (far, d2) = self
+                .index
+                .iter()
+                .map(|(k, &ci)| (ci, (self.centre(*k) - near).norm_squared()))
+                .fold((u32::MAX, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+            if far == u32::MAX || d2 < (self.cfg.keep_radius_m * 0.5).powi(2) {
+                return None;
+            }
+            self.remove(far);
+            let ci = self.free.pop()?;
+            self.cells[ci as usize] = Cell { key, pts: heapless::Vec::new(), gp: None, dirty: true };
+            ci
+        };
+        self.index.insert(key, ci);
+        Some(ci)
+    }
+
+    fn remove(&mut self, ci: u32) {
+        let key = self.cells[ci as usize].key;
+        self.index.remove(&key);
+        self.cells[ci as usize].gp = None;
+        self.cells[ci as usize].pts.clear();
+        self.free.push(ci);
+        self.stats.evicted += 1;
+        self.mark_dirty(key);
+    }
+
+    fn evict_far(&mut self, vehicle: &Vector2<f64>) {
+        let r2 = self.cfg.keep_radius_m * self.cfg.keep_radius_m;
+        let far: Vec<u32> = self.index.iter().filter(|(k, _)| (self.centre(**k) - vehicle).norm_squared() > r2).map(|(_, &ci)| ci).collect();
+        for ci in far {
+            self.remove(ci);
+        }
+    }
+
+    fn retrain(&mut self) {
+        let max_var = self.cfg.max_sigma_m * self.cfg.max_sigma_m;
+        let dirty: Vec<u32> = self.index.values().copied().filter(|&ci| self.cells[ci as usize].dirty).collect();
+        let mut support: Vec<(f64, SurfacePoint)> = Vec::with_capacity(9 * CELL_POINTS);
+        for ci in dirty {
+            let key = self.cells[ci as usize].key;
+            let c = self.centre(key);
+            support.clear();
+            for dx in -1..=1 {
+                for dy in -1..=1 {
+                    if let Some(&cj) = self.index.get(&(key.0 + dx, key.1 + dy)) {
+                        for sp in &self.cells[cj as usize].pts {
+                            if sp.var_pos <= max_var {
+                                // A point seen once may be a moving object: trust it less.
+                                let mut sp = *sp;
+                                if sp.hits == 1 {
+                                    sp.var_pos *= 4.0;
+                                }
+                                support.push(((sp.p - c).norm_squared(), sp));
+                            }
+                        }
+                    }
+                }
+            }
+            support.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            support.truncate(self.cfg.max_gp_points);
+            let pts: Vec<SurfacePoint> = support.iter().map(|s| s.1).collect();
+            let cell = &mut self.cells[ci as usize];
+            cell.gp = if cell.pts.is_empty() { None } else { LocalGp::train(&pts, self.kern) };
+            cell.dirty = false;
+            self.stats.trainings += 1;
+        }
+    }
+
+    /// The GP that answers for `x`: its own cell's, else the nearest
+    /// neighbouring cell's.
+    #[inline]
+    fn gp_for(&self, x: &Vector2<f64>) -> Option<&LocalGp> {
+        let key = self.key(x);
+        if let Some(&ci) = self.index.get(&key) {
+            if let Some(gp) = &self.cells[ci as usize].gp {
+                return Some(gp);
+            }
+        }
+        let mut best: Option<(&LocalGp, f64)> = None;
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                if dx == 0 && dy == 0 {
+                    continue;
+                }
+                let k = (key.0 + dx, key.1 + dy);
+                if let Some(&ci) = self.index.get(&k) {
+                    if let Some(gp) = &self.cells[ci as usize].gp {
+                        let d2 = (self.centre(k) - x).norm_squared();
+                        if best.is_none_or(|b| d2 < b.1) {
+                            best = Some((gp, d2));
+                        }
+                    }
+                }
+            }
+        }
+        best.map(|b| b.0)
+    }
+
+    /// SDF value, gradient and normalised variance at `x` (map frame);
+    /// `None` where the map knows nothing or is too uncertain.
+    pub fn query(&self, x: &Vector2<f64>, scratch: &mut Vec<f64>) -> Option<FieldSample> {
+        let s = self.gp_for(x)?.query(x, scratch);
+        (s.var <= self.cfg.query_var_max).then_some(s)
+    }
+
+    /// SDF value and gradient only (no variance): the cheap query.
+    #[inline]
+    pub fn mean_grad(&self, x: &Vector2<f64>) -> Option<(f64, Vector2<f64>)> {
+        self.gp_for(x).map(|gp| gp.mean_grad(x))
+    }
+
+    /// Zero-level surface points with normals (map frame) of confident
+    /// regions: the stored points, projected onto their GP's zero level.
+    pub fn surface_points(&self, max_sigma_m: f64, min_hits: u32) -> Vec<SurfacePoint> {
+        let mut out = Vec::new();
+        let v2 = max_sigma_m * max_sigma_m;
+        for &ci in self.index.values() {
+            let cell = &self.cells[ci as usize];
+            let Some(gp) = &cell.gp else { continue };
+            for sp in &cell.pts {
+                if sp.var_pos > v2 || sp.hits < min_hits {
+                    continue;
+                }
+                let (f, g) = gp.mean_grad(&sp.p);
+                let g2 = g.norm_squared();
+                if g2 < 0.25 || f.abs() > 0.1 {
+                    continue;
+                }
+                let p = sp.p - g * (f / g2);
+                out.push(SurfacePoint { p, n: g / g2.sqrt(), ..*sp });
+            }
+        }
+        out
+    }
+
+    /// Counters and memory.
+    pub fn stats(&self) -> MapStats {
+        let mut s = self.stats;
+        s.cells = self.index.len();
+        s.gps = 0;
+        s.points = 0;
+        let mut heap = self.cells.capacity() * std::mem::size_of::<Cell>() + self.index.capacity() * 24 + self.free.capacity() * 4;
+        for &ci in self.index.values() {
+            let c = &self.cells[ci as usize];
+            s.points += c.pts.len();
+            if let Some(gp) = &c.gp {
+                s.gps += 1;
+                heap += gp.heap_bytes();
+            }
+        }
+        s.heap_bytes = heap;
+        s
+    }
+}
+
+fn cell_key(c: &Cell) -> Key {
+    c.key
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// BEV points of a square room seen from `at` (map frame = sensor frame at identity).
+    fn room(at: Vector2<f64>, half: f64, step: f64) -> Vec<BevPoint> {
+        let mut v = Vec::new();
+        let n = (2.0 * half / step) as i32;
+        for i in 0..=n {
+            let s = -half + i as f64 * step;
+            for p in [Vector2::new(s, half), Vector2::new(s, -half), Vector2::new(half, s), Vector2::new(-half, s)] {
+                v.push(BevPoint { p: p - at, count: 1 });
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn field_of_a_room_is_zero_on_walls() {
+        let mut m = GpisMap::new(MapConfig::default());
+        m.integrate(&room(Vector2::zeros(), 5.0, 0.05), &Se2::IDENTITY);
+        let mut s = Vec::new();
+        for x in [-3.0, -1.1, 0.0, 2.2, 4.0] {
+            let q = m.query(&Vector2::new(x, 5.0), &mut s).expect("wall is known");
+            assert!(q.f.abs() < 0.01, "f on wall at x={x}: {}", q.f);
+            assert!(q.grad.normalize().dot(&Vector2::new(0.0, -1.0)) > 0.999);
+            let inside = m.query(&Vector2::new(x, 4.8), &mut s).unwrap();
+            assert!((inside.f - 0.2).abs() < 0.03, "f 0.2 m inside: {}", inside.f);
+        }
+        assert!(m.query(&Vector2::new(0.0, 0.0), &mut s).is_none(), "room centre is unknown");
+    }
+
+    #[test]
+    fn pool_is_bounded_and_evicts_by_distance() {
+        let cfg = MapConfig { max_cells: 300, keep_radius_m: 30.0, ..MapConfig::default() };
+        let mut m = GpisMap::new(cfg);
+        // Drive along a corridor of two walls for 200 m.
+        for k in 0..100 {
+            let x0 = k as f64 * 2.0;
+            let mut v = Vec::new();
+            for i in 0..200 {
+                let x = -20.0 + i as f64 * 0.1;
+                v.push(BevPoint { p: Vector2::new(x, 3.0), count: 1 });
+                v.push(BevPoint { p: Vector2::new(x, -3.0), count: 1 });
+            }
+            m.integrate(&v, &Se2::new(x0, 0.0, 0.0));
+            let st = m.stats();
+            assert!(st.cells <= 300, "pool exceeded: {}", st.cells);
+            for &ci in m.index.values() {
+                let c = m.centre(m.cells[ci as usize].key);
+                assert!((c - Vector2::new(x0, 0.0)).norm() <= 30.0 + 1.0);
+            }
+        }
+        assert!(m.stats().evicted > 0);
+        let mut s = Vec::new();
+        // Near the vehicle the field still exists, far behind it is gone.
+        assert!(m.query(&Vector2::new(198.0, 3.0), &mut s).is_some());
+        assert!(m.query(&Vector2::new(20.0, 3.0), &mut s).is_none());
+    }
+}
