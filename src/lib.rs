@@ -1,6 +1,7 @@
 //! selfcal: always-on extrinsic calibration of non-overlapping LiDARs.
 pub mod error;
 pub mod geometry;
+pub mod odometry;
 pub mod recording;
 pub mod scan;
 pub mod sim;

@@ -9,7 +9,7 @@
 //! evicted at every update and a full pool evicts its farthest cell: memory
 //! never grows with the length of the drive.
 
-use super::cell::{FieldSample, LocalGp, SurfacePoint};
+use super::cell::{FieldSample, LocalGp, SurfacePoint, GRAD_TRUST_VAR};
 use super::kernel::Tps;
 use crate::geometry::Se2;
 use crate::preprocess::bev::BevPoint;
@@ -61,7 +61,7 @@ impl Default for MapConfig {
             normal_radius_m: 0.5,
             min_sigma_m: 0.004,
             max_sigma_m: 0.3,
-            query_var_max: 0.05,
+            query_var_max: 0.02,
         }
     }
 }
@@ -248,11 +248,11 @@ impl GpisMap {
             // Planarity: 0 on a clean line, 0.5 for an isotropic blob.
             let curv = lmin / (lmin + lmax);
             let var_grad = (4.0 * curv).powi(2) + 0.01 / cos_inc.max(0.2);
-            let var_pos = (lmin + 1e-4 + (1e-3 * range).powi(2)) / cos_inc.max(0.3).powi(2);
-            // Along the normal the point is the neighbourhood's line, not the
-            // raw centroid: project it to reduce noise.
-            let p = b.p - n * n.dot(&(b.p - mean));
-            out.push(Obs { p, n, var_pos, var_grad });
+            let var_pos = (lmin + 2.5e-5 + (2e-4 * range).powi(2)) / cos_inc.max(0.3).powi(2);
+            // The point itself, not its projection on the fitted line: on a
+            // curved surface (a pole, a tree) the projection is biased
+            // inward; noise is averaged by fusion over scans instead.
+            out.push(Obs { p: b.p, n, var_pos, var_grad });
         }
         out
     }
@@ -402,7 +402,11 @@ impl GpisMap {
                 for dy in -1..=1 {
                     if let Some(&cj) = self.index.get(&(key.0 + dx, key.1 + dy)) {
                         for sp in &self.cells[cj as usize].pts {
-                            if sp.var_pos <= max_var {
+                            // A point without a trusted normal carries no sign
+                            // of the field: GPisMap demotes it to a value-only
+                            // observation of huge noise, which is the same as
+                            // leaving it out.
+                            if sp.var_pos <= max_var && sp.var_grad <= GRAD_TRUST_VAR {
                                 // A point seen once may be a moving object: trust it less.
                                 let mut sp = *sp;
                                 if sp.hits == 1 {
@@ -418,7 +422,8 @@ impl GpisMap {
             support.truncate(self.cfg.max_gp_points);
             let pts: Vec<SurfacePoint> = support.iter().map(|s| s.1).collect();
             let cell = &mut self.cells[ci as usize];
-            cell.gp = if cell.pts.is_empty() { None } else { LocalGp::train(&pts, self.kern) };
+            let own = cell.pts.iter().any(|p| p.var_pos <= max_var && p.var_grad <= GRAD_TRUST_VAR);
+            cell.gp = if own { LocalGp::train(&pts, self.kern) } else { None };
             cell.dirty = false;
             self.stats.trainings += 1;
         }

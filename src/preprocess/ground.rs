@@ -53,6 +53,8 @@ pub struct GroundConfig {
     pub gate_per_m: f64,
     /// Ground points farther than this are not used (m): far ground bends.
     pub max_range_m: f64,
+    /// Largest tilt of the ground away from the prior (deg).
+    pub max_tilt_deg: f64,
     /// RANSAC inlier threshold (m).
     pub ransac_threshold_m: f64,
     /// RANSAC iterations.
@@ -68,9 +70,10 @@ impl Default for GroundConfig {
         GroundConfig {
             gate_m: 0.4,
             gate_per_m: 0.04,
-            max_range_m: 70.0,
-            ransac_threshold_m: 0.08,
-            ransac_iterations: 60,
+            max_tilt_deg: 3.0,
+            max_range_m: 60.0,
+            ransac_threshold_m: 0.1,
+            ransac_iterations: 100,
             min_inliers: 40,
             max_candidates: 3000,
         }
@@ -88,7 +91,7 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
     let pts: Vec<Vector3<f64>> = cands.iter().map(|p| level * p).collect();
     // RANSAC for a plane; minimal samples of 3.
     let mut rng = Rng::new(seed ^ 0x6A09_E667);
-    let mut best: Option<(Vector3<f64>, f64, usize)> = None; // normal, offset, inliers
+    let mut best: Option<(Vector3<f64>, f64, i64)> = None; // normal, offset, score
     let n = pts.len();
     for _ in 0..cfg.ransac_iterations {
         let i = (rng.next_u64() % n as u64) as usize;
@@ -105,17 +108,37 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         if nrm.z < 0.0 {
             nrm = -nrm;
         }
-        if nrm.z < 0.94 {
+        // The plane must stay near the prior: within `max_tilt` of level in
+        // the prior's frame and `gate_m` of its height. Without this a single
+        // ring of a narrow-FoV sensor (a cone, nearly a plane through the
+        // sensor) outvotes a ground seen only far away.
+        if nrm.z < cfg.max_tilt_deg.to_radians().cos() {
             continue;
         }
         let d = -nrm.dot(&a);
-        let cnt = pts.iter().filter(|p| (nrm.dot(p) + d).abs() < cfg.ransac_threshold_m).count();
-        if best.is_none_or(|(_, _, bc)| cnt > bc) {
-            best = Some((nrm, d, cnt));
+        if (d - prior.height).abs() > cfg.gate_m {
+            continue;
+        }
+        // Ground is the lowest surface: candidates well below a plane are
+        // evidence against it (car roofs, kerbs and bonnets are planes too).
+        let (mut inl, mut below) = (0i64, 0i64);
+        for p in &pts {
+            let e = nrm.dot(p) + d;
+            if e.abs() < cfg.ransac_threshold_m {
+                inl += 1;
+            } else if e < -cfg.gate_m {
+                // Below by more than the curvature of a real road bends
+                // away over the fit range (vertical curve radius ≥ ~1 km).
+                below += 1;
+            }
+        }
+        let score = inl - below;
+        if best.is_none_or(|(_, _, bs)| score > bs) {
+            best = Some((nrm, d, score));
         }
     }
-    let (mut nrm, mut d, cnt) = best?;
-    if cnt < cfg.min_inliers as usize {
+    let (mut nrm, mut d, score) = best?;
+    if score < cfg.min_inliers as i64 {
         return None;
     }
     // Least-squares refit z = a x + b y + c, twice, tightening the gate.

@@ -118,9 +118,7 @@ impl Preprocessor {
         self.flat.clear();
         let bev_r2 = self.cfg.bev_max_range_m * self.cfg.bev_max_range_m;
         let ground_r2 = gc.max_range_m * gc.max_range_m;
-        // Deterministic thinning of ground candidates keeps RANSAC bounded.
-        let stride = (scan.len() / gc.max_candidates.max(1) as usize).max(1);
-        for (i, pt) in scan.iter().enumerate() {
+        for pt in scan {
             let r2 = match gate.check(pt) {
                 Ok(r2) => r2 as f64,
                 Err(why) => {
@@ -131,7 +129,7 @@ impl Preprocessor {
             out.valid += 1;
             let p = Vector3::new(pt.x as f64, pt.y as f64, pt.z as f64);
             let r = r2.sqrt();
-            if r2 < ground_r2 && i % stride == 0 && prior.height_of(&up_prior, &p).abs() < gc.gate_m + gc.gate_per_m * r {
+            if r2 < ground_r2 && prior.height_of(&up_prior, &p).abs() < gc.gate_m + gc.gate_per_m * r {
                 self.cands.push(p);
             }
             let h = level.height_of(&up_level, &p);
@@ -151,6 +149,16 @@ impl Preprocessor {
             return Err(ScanRejected::Empty);
         }
         self.seq += 1;
+        // Deterministic thinning keeps RANSAC bounded on dense sensors.
+        let cap = gc.max_candidates.max(1) as usize;
+        if self.cands.len() > cap {
+            let stride = self.cands.len().div_ceil(cap);
+            let mut k = 0;
+            self.cands.retain(|_| {
+                k += 1;
+                (k - 1) % stride == 0
+            });
+        }
         out.ground = ground::fit(&self.cands, prior, &gc, self.seq);
         bev::voxel_downsample(&self.flat, self.cfg.voxel_m, &mut self.keys, &mut out.bev);
         Ok(())

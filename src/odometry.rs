@@ -1,0 +1,177 @@
+//! GPIS odometry: scan-to-map Gauss–Newton on SE(2) over the map's signed
+//! distance field (gpis-digest §5).
+//!
+//! For a BEV point p and pose (R, t): q = R p + t, residual r = f(q)/‖∇f(q)‖
+//! (an approximately metric distance: the TPS field's slope is ≈ 1 only
+//! near the surface), Jacobian J = n̂ᵀ [I₂ | J₂ R p] with n̂ = ∇f/‖∇f‖ and
+//! J₂ = [[0, −1], [1, 0]]. Weights combine a Geman–McClure kernel on r,
+//! w = 1/(1 + (r/c)²)², whose scale c shrinks over the iterations, with the
+//! GP's confidence at q; the step solves (Σ w JᵀJ + λI) δ = −Σ w Jᵀ r.
+//! A redescending kernel matters: with Cauchy weights the few points on
+//! vegetation and moving cars pulled a static scan 2 mm off.
+
+use crate::geometry::Se2;
+use crate::gpis::map::GpisMap;
+use crate::preprocess::bev::BevPoint;
+use nalgebra::{Matrix3, Vector2, Vector3};
+
+/// Odometry settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OdometryConfig {
+    /// Gauss–Newton iterations at most.
+    pub max_iterations: u32,
+    /// Converged when the step is below this (m, with yaw scaled by 10 m).
+    pub converge_m: f64,
+    /// Final Geman–McClure kernel scale (m).
+    pub robust_m: f64,
+    /// Initial kernel scale (m); halved every iteration down to `robust_m`
+    /// (graduated non-convexity: a wide basin first, outliers silenced last).
+    pub robust_start_m: f64,
+    /// Residuals beyond this are not used at all (m): outside the basin.
+    pub max_residual_m: f64,
+    /// Normalised GP variance at which a point's weight halves.
+    pub var_half_weight: f64,
+    /// Fewer usable points than this: the registration fails.
+    pub min_points: usize,
+}
+
+impl Default for OdometryConfig {
+    fn default() -> Self {
+        OdometryConfig {
+            max_iterations: 20,
+            converge_m: 1e-5,
+            robust_m: 0.03,
+            robust_start_m: 0.4,
+            max_residual_m: 0.6,
+            var_half_weight: 0.002,
+            min_points: 30,
+        }
+    }
+}
+
+/// Outcome of one registration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Registration {
+    /// The estimated pose.
+    pub pose: Se2,
+    /// Covariance of (x, y, yaw) (m², rad²).
+    pub cov: Matrix3<f64>,
+    /// Iterations run.
+    pub iterations: u32,
+    /// Points that contributed in the last iteration.
+    pub points: usize,
+    /// Weighted RMS residual (m).
+    pub rmse: f64,
+    /// True when the step fell below the threshold.
+    pub converged: bool,
+}
+
+/// Registers `scan` (levelled sensor frame) against `map` starting from `init`.
+/// `None` when too few points see the field.
+pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, cfg: &OdometryConfig, scratch: &mut Vec<f64>) -> Option<Registration> {
+    // Confidence weights from the GP variance, once at the initial pose:
+    // the variance changes slowly and is the costly part of a query.
+    let conf: Vec<f32> = scan
+        .iter()
+        .map(|b| match map.query(&init.apply(&b.p), scratch) {
+            Some(s) => (1.0 / (1.0 + s.var / cfg.var_half_weight)) as f32,
+            None => 0.0,
+        })
+        .collect();
+    let mut pose = init;
+    let mut last = None;
+    let mut scale = cfg.robust_start_m.max(cfg.robust_m);
+    for it in 1..=cfg.max_iterations {
+        let (r, t) = (pose.r(), pose.t());
+        let mut h = Matrix3::zeros();
+        let mut g = Vector3::zeros();
+        let (mut cost, mut wsum, mut n) = (0.0, 0.0, 0usize);
+        for (b, &c) in scan.iter().zip(&conf) {
+            if c <= 0.0 {
+                continue;
+            }
+            let rp = r * b.p;
+            let q = rp + t;
+            let Some((f, grad)) = map.mean_grad(&q) else { continue };
+            let gn = grad.norm();
+            if gn < 0.2 {
+                continue;
+            }
+            let res = f / gn;
+            if res.abs() > cfg.max_residual_m {
+                continue;
+            }
+            let nh = grad / gn;
+            let j = Vector3::new(nh.x, nh.y, nh.x * -rp.y + nh.y * rp.x);
+            let u = res / scale;
+            let w = c as f64 / (1.0 + u * u).powi(2);
+            h += j * j.transpose() * w;
+            g += j * (w * res);
+            cost += w * res * res;
+            wsum += w;
+            n += 1;
+        }
+        if n < cfg.min_points {
+            return None;
+        }
+        // A whisper of damping keeps degenerate directions (a corridor) at
+        // the prediction instead of letting them wander.
+        let lambda = 1e-9 * h.trace();
+        let hd = h + Matrix3::identity() * lambda;
+        let delta = -(hd.try_inverse()? * g);
+        pose = Se2::new(pose.x + delta.x, pose.y + delta.y, pose.theta + delta.z);
+        let step = Vector3::new(delta.x, delta.y, 10.0 * delta.z).norm();
+        let dof = (n as f64 - 3.0).max(1.0);
+        let s2 = cost / wsum * (n as f64 / dof);
+        let cov = hd.try_inverse()? * (s2 * wsum / n as f64).max(1e-12) * (wsum / n as f64).recip().min(1e6);
+        let reg = Registration { pose, cov, iterations: it, points: n, rmse: (cost / wsum).sqrt(), converged: step < cfg.converge_m && scale <= cfg.robust_m };
+        last = Some(reg);
+        let annealed = scale <= cfg.robust_m;
+        scale = (scale * 0.5).max(cfg.robust_m);
+        if reg.converged && annealed {
+            break;
+        }
+    }
+    last
+}
+
+/// Planar motion of points: `q = pose · p` for a slice (test helper and
+/// shared by the refinement).
+pub fn transform_points(pose: &Se2, pts: &[Vector2<f64>]) -> Vec<Vector2<f64>> {
+    pts.iter().map(|p| pose.apply(p)).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gpis::map::MapConfig;
+    use crate::preprocess::{PreprocessConfig, Preprocessed, Preprocessor};
+    use crate::preprocess::ground::GroundEstimate;
+    use crate::sim::{render_scan, rng::Rng, SimOptions, World};
+
+    #[test]
+    fn recovers_a_known_motion_of_a_simulated_scan() {
+        let o = SimOptions::default();
+        let world = World::new(&o);
+        let mut pts = Vec::new();
+        render_scan(&o, &world, 0, 3.0, &mut Rng::new(1), &mut pts);
+        let mut pre = Preprocessor::new(PreprocessConfig::default());
+        let g = GroundEstimate::prior(1.9, 0.0, 0.0);
+        let mut out = Preprocessed::default();
+        pre.run(&pts, &g, &g, None, &mut out).unwrap();
+        assert!(out.bev.len() > 300, "bev points {}", out.bev.len());
+        let mut map = GpisMap::new(MapConfig::default());
+        map.integrate(&out.bev, &Se2::IDENTITY);
+        // The same scan moved by a known motion must register back to it.
+        let truth = Se2::new(0.12, -0.08, 0.6f64.to_radians());
+        let moved: Vec<BevPoint> = out.bev.iter().map(|b| BevPoint { p: truth.inverse().apply(&b.p), ..*b }).collect();
+        let mut s = Vec::new();
+        let reg = register(&map, &moved, Se2::IDENTITY, &OdometryConfig::default(), &mut s).unwrap();
+        let e = reg.pose.compose(&truth.inverse());
+        eprintln!("known-motion error: {:.4} mm, {:.5} deg, {reg:?}", 1e3 * (e.x.powi(2) + e.y.powi(2)).sqrt(), e.theta.to_degrees());
+        assert!(reg.converged, "{reg:?}");
+        assert!((e.x.powi(2) + e.y.powi(2)).sqrt() < 1e-3, "translation error {e:?}");
+        assert!(e.theta.to_degrees().abs() < 0.01, "yaw error {}", e.theta.to_degrees());
+    }
+}
