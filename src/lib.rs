@@ -1,9 +1,12 @@
 //! selfcal: always-on extrinsic calibration of non-overlapping LiDARs.
 pub mod error;
+pub mod eval;
 pub mod geometry;
+pub mod icp;
 pub mod odometry;
 pub mod recording;
 pub mod scan;
 pub mod sim;
+pub mod track;
 pub mod gpis;
 pub mod preprocess;

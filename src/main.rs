@@ -1,3 +1,268 @@
-fn main() {
-    println!("Hello, world!");
+//! The `selfcal` command line. One entry function per command; every error
+//! comes back here and is reported once, with a distinct exit code.
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use selfcal::geometry::PoseDeg;
+use selfcal::recording::import::{self, SourceKind, SplitOptions};
+use selfcal::recording::{tum, Recording};
+use selfcal::sim::{self, trajectory::PathKind, SimOptions};
+use selfcal::track::{SensorTrack, TrackConfig};
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+/// Exit codes: scripts and systemd tell failures apart by them.
+mod exit {
+    /// A runtime failure (I/O, a thread died).
+    pub const FAILURE: u8 = 1;
+    /// Bad input: a malformed recording, config or argument value.
+    pub const BAD_INPUT: u8 = 3;
+}
+
+#[derive(Parser)]
+#[command(name = "selfcal", version, about = "Always-on extrinsic calibration of non-overlapping LiDARs")]
+struct Cli {
+    /// Log filter (tracing env-filter syntax), e.g. "info" or "selfcal=debug".
+    #[arg(long, global = true, default_value = "warn", env = "SELFCAL_LOG")]
+    log: String,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Simulate a drive with two LiDARs and write it as a recording.
+    Simulate(SimulateArgs),
+    /// Convert KITTI, nuScenes or PCD scans into a recording.
+    Import(ImportArgs),
+    /// Run one sensor's GPIS odometry over a recording and write TUM.
+    Odometry(OdometryArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_new(&cli.log).unwrap_or_else(|_| "warn".into()))
+        .with_writer(std::io::stderr)
+        .try_init();
+    let res = match cli.cmd {
+        Cmd::Simulate(a) => cmd_simulate(a),
+        Cmd::Import(a) => cmd_import(a),
+        Cmd::Odometry(a) => cmd_odometry(a),
+    };
+    match res {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("selfcal: error: {e:#}");
+            // Bad input is the user's to fix; anything else is ours.
+            let bad_input = e.chain().any(|c| {
+                matches!(
+                    c.downcast_ref::<selfcal::error::Error>(),
+                    Some(selfcal::error::Error::Format { .. } | selfcal::error::Error::Config { .. } | selfcal::error::Error::Input(_))
+                )
+            });
+            ExitCode::from(if bad_input { exit::BAD_INPUT } else { exit::FAILURE })
+        }
+    }
+}
+
+/// Parses "x,y,z,roll_deg,pitch_deg,yaw_deg".
+fn parse_pose(s: &str) -> std::result::Result<PoseDeg, String> {
+    let v: Vec<f64> = s.split(',').map(|t| t.trim().parse::<f64>()).collect::<std::result::Result<_, _>>().map_err(|e| format!("{e}"))?;
+    if v.len() != 6 || v.iter().any(|x| !x.is_finite()) {
+        return Err("expected six finite numbers: x,y,z,roll_deg,pitch_deg,yaw_deg".into());
+    }
+    Ok(PoseDeg { x: v[0], y: v[1], z: v[2], roll_deg: v[3], pitch_deg: v[4], yaw_deg: v[5] })
+}
+
+#[derive(Args)]
+struct SimulateArgs {
+    /// Output recording directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Seed (scene, noise, dropouts).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Drive duration (s).
+    #[arg(long, default_value_t = 60.0)]
+    duration: f64,
+    /// Path shape.
+    #[arg(long, value_enum, default_value_t = PathKind::Loop)]
+    path: PathKind,
+    /// Vehicle speed (m/s).
+    #[arg(long, default_value_t = 8.0)]
+    speed: f64,
+    /// Gaussian range noise σ (m).
+    #[arg(long, default_value_t = 0.0)]
+    noise: f64,
+    /// Probability that a return is lost.
+    #[arg(long, default_value_t = 0.0)]
+    dropout: f64,
+    /// Scene density (1 = dense urban, 0.3 = sparse).
+    #[arg(long, default_value_t = 1.0)]
+    density: f64,
+    /// Moving cars.
+    #[arg(long, default_value_t = 4)]
+    movers: usize,
+    /// Beams per sensor.
+    #[arg(long, default_value_t = 32)]
+    beams: usize,
+    /// Horizontal FoV per sensor (deg).
+    #[arg(long, default_value_t = 120.0)]
+    fov: f64,
+    /// Per-point time with motion during the sweep.
+    #[arg(long)]
+    per_point_time: bool,
+    /// Deployed-extrinsic error of the rear sensor, applied as truth·error.
+    #[arg(long, value_parser = parse_pose)]
+    nominal_error: Option<PoseDeg>,
+    /// Change of the rear's true extrinsic at this time (s)...
+    #[arg(long, requires = "change")]
+    change_at: Option<f64>,
+    /// ...by this delta, "x,y,z,roll,pitch,yaw" (m, deg), applied as truth·delta.
+    #[arg(long, value_parser = parse_pose)]
+    change: Option<PoseDeg>,
+}
+
+/// `selfcal simulate`: a procedural drive written as a v1 recording.
+fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
+    let mut o = SimOptions { seed: a.seed, duration_s: a.duration, path: a.path, speed: a.speed, range_noise: a.noise, dropout: a.dropout, beams: a.beams, fov_deg: a.fov, per_point_time: a.per_point_time, ..SimOptions::default() };
+    o.scene.density = a.density;
+    o.scene.movers = a.movers;
+    if let Some(err) = a.nominal_error {
+        let s = &mut o.sensors[1];
+        s.nominal = sim::compose_deg(&s.truth, &err);
+    }
+    if let (Some(at), Some(d)) = (a.change_at, a.change) {
+        o.change = Some((at, d));
+    }
+    if !(a.duration > 0.0 && a.speed >= 0.0 && a.noise >= 0.0 && (0.0..1.0).contains(&a.dropout) && a.beams > 0 && a.fov > 0.0 && a.fov <= 360.0) {
+        bail!(selfcal::error::Error::Input("simulate: duration > 0, speed ≥ 0, noise ≥ 0, 0 ≤ dropout < 1, beams > 0, 0 < fov ≤ 360".into()));
+    }
+    let t0 = std::time::Instant::now();
+    let rep = sim::simulate(&o, &a.out)?;
+    println!(
+        "wrote {} ({} scans per sensor, {} points, {:.0} m path) in {:.1} s",
+        a.out.display(),
+        rep.scans,
+        rep.points,
+        rep.path_length,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Args)]
+struct ImportArgs {
+    /// Source layout.
+    #[arg(value_enum)]
+    kind: ImportKind,
+    /// Folder of source scans.
+    src: PathBuf,
+    /// Output recording directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Split each scan into a front and a rear half (a dual recording).
+    #[arg(long)]
+    split: bool,
+    /// FoV of each half (deg).
+    #[arg(long, default_value_t = 120.0)]
+    fov: f64,
+    /// Pose of the source sensor in the vehicle frame.
+    #[arg(long, value_parser = parse_pose, default_value = "0,0,1.73,0,0,0")]
+    sensor_pose: PoseDeg,
+    /// True pose of the virtual rear sensor in the front sensor's frame.
+    #[arg(long, value_parser = parse_pose, default_value = "-0.5,0.05,-0.02,0.3,-0.2,179.2")]
+    rear_transform: PoseDeg,
+    /// Error of the rear's deployed extrinsic, applied as truth·error.
+    #[arg(long, value_parser = parse_pose, default_value = "0.25,-0.2,0.03,0.2,-0.2,2")]
+    nominal_error: PoseDeg,
+    /// Scan period (ms) when files carry no stamps.
+    #[arg(long, default_value_t = 100)]
+    period_ms: u64,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ImportKind {
+    Kitti,
+    Nuscenes,
+    Pcd,
+}
+
+/// `selfcal import`: public dataset layouts into recording format v1.
+fn cmd_import(a: ImportArgs) -> Result<ExitCode> {
+    let kind = match a.kind {
+        ImportKind::Kitti => SourceKind::Kitti,
+        ImportKind::Nuscenes => SourceKind::Nuscenes,
+        ImportKind::Pcd => SourceKind::Pcd,
+    };
+    let period_ns = a.period_ms * 1_000_000;
+    let split = a.split.then_some(SplitOptions {
+        fov_deg: a.fov,
+        sensor_pose: a.sensor_pose,
+        front_rear: a.rear_transform,
+        nominal_perturbation: a.nominal_error,
+        period_ns,
+        start_ns: sim::START_NS,
+    });
+    let rep = import::import(kind, &a.src, &a.out, split, period_ns)?;
+    println!("wrote {}: {} scans per sensor, {} points", a.out.display(), rep.scans, rep.points);
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Args)]
+struct OdometryArgs {
+    /// Recording directory.
+    recording: PathBuf,
+    /// Sensor name (default: the reference).
+    #[arg(long)]
+    sensor: Option<String>,
+    /// Output TUM trajectory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also print relative errors against `<recording>/<sensor>.tum`.
+    #[arg(long)]
+    eval: bool,
+}
+
+/// `selfcal odometry`: one sensor's GPIS odometry, as the daemon runs it.
+fn cmd_odometry(a: OdometryArgs) -> Result<ExitCode> {
+    let rec = Recording::open(&a.recording)?;
+    let name = a.sensor.unwrap_or_else(|| rec.meta.reference.clone());
+    let si = rec.meta.sensor_index(&name).ok_or_else(|| selfcal::error::Error::Input(format!("no sensor {name:?} in {}", a.recording.display())))?;
+    let mut track = SensorTrack::new(&name, &rec.meta.sensors[si].nominal, TrackConfig::default());
+    let mut poses = Vec::new();
+    let mut pts = Vec::new();
+    let t0 = std::time::Instant::now();
+    for s in &rec.scans[si] {
+        rec.read_scan_into(si, s, &mut pts)?;
+        match track.process(s.stamp_ns, &pts) {
+            Ok(u) => poses.push((s.stamp_ns as f64 * 1e-9, track.pose3d(&u))),
+            Err(e) => tracing::warn!(scan = %s.path.display(), "dropped: {e}"),
+        }
+    }
+    let el = t0.elapsed().as_secs_f64();
+    tum::write(&a.out, &poses)?;
+    let c = track.counters();
+    println!(
+        "{}: {} scans ({} dropped, {} predicted, {} recovered), {} invalid points, {:.2} ms/scan, map {} cells",
+        name,
+        c.scans,
+        c.dropped_scans,
+        c.predicted,
+        c.recoveries,
+        c.invalid_points.total(),
+        1e3 * el / c.scans.max(1) as f64,
+        track.map_stats().cells
+    );
+    if a.eval {
+        let gt_path = a.recording.join(format!("{name}.tum"));
+        let gt = tum::read(&gt_path).with_context(|| "--eval needs the true trajectory")?;
+        let e = selfcal::eval::odometry_errors(&poses, &gt);
+        println!(
+            "relative error: {:.3} % translation, {:.3} deg/100 m rotation (10-100 m, {} segments); over 1 s: yaw {:.4} deg RMS, translation {:.4} m RMS",
+            e.trans_pct, e.rot_deg_per_100m, e.segments, e.yaw_rms_1s_deg, e.trans_rms_1s_m
+        );
+    }
+    Ok(ExitCode::SUCCESS)
 }

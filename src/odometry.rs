@@ -63,6 +63,8 @@ pub struct Registration {
     pub points: usize,
     /// Weighted RMS residual (m).
     pub rmse: f64,
+    /// Points whose residual is within 3 final kernel scales.
+    pub inliers: usize,
     /// True when the step fell below the threshold.
     pub converged: bool,
 }
@@ -86,7 +88,7 @@ pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, cfg: &OdometryConfi
         let (r, t) = (pose.r(), pose.t());
         let mut h = Matrix3::zeros();
         let mut g = Vector3::zeros();
-        let (mut cost, mut wsum, mut n) = (0.0, 0.0, 0usize);
+        let (mut cost, mut wsum, mut n, mut inl) = (0.0, 0.0, 0usize, 0usize);
         for (b, &c) in scan.iter().zip(&conf) {
             if c <= 0.0 {
                 continue;
@@ -111,6 +113,9 @@ pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, cfg: &OdometryConfi
             cost += w * res * res;
             wsum += w;
             n += 1;
+            if res.abs() < 3.0 * cfg.robust_m {
+                inl += 1;
+            }
         }
         if n < cfg.min_points {
             return None;
@@ -125,7 +130,7 @@ pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, cfg: &OdometryConfi
         let dof = (n as f64 - 3.0).max(1.0);
         let s2 = cost / wsum * (n as f64 / dof);
         let cov = hd.try_inverse()? * (s2 * wsum / n as f64).max(1e-12) * (wsum / n as f64).recip().min(1e6);
-        let reg = Registration { pose, cov, iterations: it, points: n, rmse: (cost / wsum).sqrt(), converged: step < cfg.converge_m && scale <= cfg.robust_m };
+        let reg = Registration { pose, cov, iterations: it, points: n, rmse: (cost / wsum).sqrt(), inliers: inl, converged: step < cfg.converge_m && scale <= cfg.robust_m };
         last = Some(reg);
         let annealed = scale <= cfg.robust_m;
         scale = (scale * 0.5).max(cfg.robust_m);

@@ -70,7 +70,7 @@ impl Default for GroundConfig {
         GroundConfig {
             gate_m: 0.4,
             gate_per_m: 0.04,
-            max_tilt_deg: 3.0,
+            max_tilt_deg: 2.5,
             max_range_m: 60.0,
             ransac_threshold_m: 0.1,
             ransac_iterations: 100,
@@ -91,7 +91,7 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
     let pts: Vec<Vector3<f64>> = cands.iter().map(|p| level * p).collect();
     // RANSAC for a plane; minimal samples of 3.
     let mut rng = Rng::new(seed ^ 0x6A09_E667);
-    let mut best: Option<(Vector3<f64>, f64, i64)> = None; // normal, offset, score
+    let mut best: Option<(Vector3<f64>, f64, i64, i64)> = None; // normal, offset, score, inliers
     let n = pts.len();
     for _ in 0..cfg.ransac_iterations {
         let i = (rng.next_u64() % n as u64) as usize;
@@ -121,24 +121,23 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         }
         // Ground is the lowest surface: candidates well below a plane are
         // evidence against it (car roofs, kerbs and bonnets are planes too).
+        // The score ranks hypotheses; the inlier count decides acceptance.
         let (mut inl, mut below) = (0i64, 0i64);
         for p in &pts {
             let e = nrm.dot(p) + d;
             if e.abs() < cfg.ransac_threshold_m {
                 inl += 1;
-            } else if e < -cfg.gate_m {
-                // Below by more than the curvature of a real road bends
-                // away over the fit range (vertical curve radius ≥ ~1 km).
+            } else if e < -2.5 * cfg.ransac_threshold_m {
                 below += 1;
             }
         }
-        let score = inl - below;
-        if best.is_none_or(|(_, _, bs)| score > bs) {
-            best = Some((nrm, d, score));
+        let score = inl - 2 * below;
+        if best.is_none_or(|(_, _, bs, _)| score > bs) {
+            best = Some((nrm, d, score, inl));
         }
     }
-    let (mut nrm, mut d, score) = best?;
-    if score < cfg.min_inliers as i64 {
+    let (mut nrm, mut d, _, inliers) = best?;
+    if inliers < cfg.min_inliers as i64 {
         return None;
     }
     // Least-squares refit z = a x + b y + c, twice, tightening the gate.

@@ -26,6 +26,14 @@ pub struct PreprocessConfig {
     pub voxel_m: f64,
     /// BEV points beyond this range are not used (m).
     pub bev_max_range_m: f64,
+    /// Cell size of the local-ground grid (m).
+    pub local_ground_cell_m: f64,
+    /// A point this close above its cell's lowest point is ground when
+    /// that lowest point is itself near the plane (m).
+    pub local_ground_m: f64,
+    /// How far the real ground may bend away from the fitted plane, per
+    /// metre of range (vertical curves, crowned roads).
+    pub ground_bend_per_m: f64,
     /// Ground fit.
     pub ground: GroundConfig,
     /// Scans with more points than this are rejected (protects the core
@@ -42,6 +50,9 @@ impl Default for PreprocessConfig {
             band_max_m: 4.0,
             voxel_m: 0.15,
             bev_max_range_m: 80.0,
+            local_ground_cell_m: 1.0,
+            local_ground_m: 0.3,
+            ground_bend_per_m: 0.012,
             ground: GroundConfig::default(),
             max_points: 1_000_000,
         }
@@ -81,6 +92,8 @@ pub struct Preprocessor {
     flat: Vec<Vector2<f64>>,
     keys: Vec<(u64, u32)>,
     seq: u64,
+    /// Lowest height above the plane per cell of a square grid around the sensor.
+    local_min: Vec<f32>,
 }
 
 impl Preprocessor {
@@ -118,6 +131,20 @@ impl Preprocessor {
         self.flat.clear();
         let bev_r2 = self.cfg.bev_max_range_m * self.cfg.bev_max_range_m;
         let ground_r2 = gc.max_range_m * gc.max_range_m;
+        // Pass 1: validity, ground candidates, and the lowest point of each
+        // local-ground cell. A single plane cannot follow a road that bends
+        // over 80 m; ground points above it would enter the BEV band as arcs
+        // that move with the sensor and drag the odometry.
+        let cell = self.cfg.local_ground_cell_m;
+        let half = (self.cfg.bev_max_range_m / cell).ceil() as usize + 1;
+        let side = 2 * half;
+        self.local_min.clear();
+        self.local_min.resize(side * side, f32::INFINITY);
+        let cell_of = |q: &Vector3<f64>| -> Option<usize> {
+            let i = (q.x / cell).floor() as i64 + half as i64;
+            let j = (q.y / cell).floor() as i64 + half as i64;
+            (i >= 0 && j >= 0 && (i as usize) < side && (j as usize) < side).then(|| j as usize * side + i as usize)
+        };
         for pt in scan {
             let r2 = match gate.check(pt) {
                 Ok(r2) => r2 as f64,
@@ -132,18 +159,42 @@ impl Preprocessor {
             if r2 < ground_r2 && prior.height_of(&up_prior, &p).abs() < gc.gate_m + gc.gate_per_m * r {
                 self.cands.push(p);
             }
-            let h = level.height_of(&up_level, &p);
-            if h >= self.cfg.band_min_m && h <= self.cfg.band_max_m && r2 < bev_r2 {
-                let q = tilt * p;
-                let mut f = Vector2::new(q.x, q.y);
-                if let (Some(m), true) = (motion, pt.flags & FLAG_HAS_T != 0) {
-                    // First-order de-skew to the scan stamp: p(0) = Exp(v·t)·p(t).
-                    let t = pt.t as f64;
-                    let (s, c) = (m.z * t).sin_cos();
-                    f = Vector2::new(c * f.x - s * f.y + m.x * t, s * f.x + c * f.y + m.y * t);
+            if r2 < bev_r2 {
+                if let Some(c) = cell_of(&(tilt * p)) {
+                    let h = level.height_of(&up_level, &p) as f32;
+                    if h < self.local_min[c] {
+                        self.local_min[c] = h;
+                    }
                 }
-                self.flat.push(f);
             }
+        }
+        // Pass 2: the non-ground points of the band, flattened.
+        for pt in scan {
+            let Ok(r2) = gate.check(pt) else { continue };
+            let r2 = r2 as f64;
+            if r2 >= bev_r2 {
+                continue;
+            }
+            let p = Vector3::new(pt.x as f64, pt.y as f64, pt.z as f64);
+            let h = level.height_of(&up_level, &p);
+            if h < self.cfg.band_min_m || h > self.cfg.band_max_m {
+                continue;
+            }
+            let q = tilt * p;
+            if let Some(c) = cell_of(&q) {
+                let m = self.local_min[c] as f64;
+                if h - m < self.cfg.local_ground_m && m < self.cfg.band_min_m + self.cfg.ground_bend_per_m * r2.sqrt() {
+                    continue; // ground that bends above the plane
+                }
+            }
+            let mut f = Vector2::new(q.x, q.y);
+            if let (Some(m), true) = (motion, pt.flags & FLAG_HAS_T != 0) {
+                // First-order de-skew to the scan stamp: p(0) = Exp(v·t)·p(t).
+                let t = pt.t as f64;
+                let (s, c) = (m.z * t).sin_cos();
+                f = Vector2::new(c * f.x - s * f.y + m.x * t, s * f.x + c * f.y + m.y * t);
+            }
+            self.flat.push(f);
         }
         if out.valid == 0 {
             return Err(ScanRejected::Empty);

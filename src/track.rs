@@ -1,0 +1,293 @@
+//! `SensorTrack`: everything one LiDAR needs, owned by one thread in the
+//! daemon and driven scan by scan offline. Reads as the method:
+//! preprocess → predict → register on the GPIS field → update the motion
+//! model and the ground → (every `map_update_interval_s`) update the map.
+
+use crate::geometry::{iso_from_xyzrpy, iso_of_se2, tilt_rotation, PoseDeg, Se2};
+use crate::gpis::map::{GpisMap, MapConfig, MapStats};
+use crate::icp::Target;
+use crate::odometry::{register, OdometryConfig};
+use crate::preprocess::ground::GroundEstimate;
+use crate::preprocess::{PreprocessConfig, Preprocessed, Preprocessor, ScanRejected};
+use crate::scan::{DropCounts, Point};
+use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
+
+/// Per-sensor settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrackConfig {
+    /// Preprocessing.
+    pub preprocess: PreprocessConfig,
+    /// GPIS map.
+    pub map: MapConfig,
+    /// Odometry.
+    pub odometry: OdometryConfig,
+    /// Time between map updates (s); the paper updates at 1 Hz.
+    pub map_update_interval_s: f64,
+}
+
+impl Default for TrackConfig {
+    fn default() -> Self {
+        TrackConfig {
+            preprocess: PreprocessConfig::default(),
+            map: MapConfig::default(),
+            odometry: OdometryConfig::default(),
+            map_update_interval_s: 1.0,
+        }
+    }
+}
+
+/// Why a scan produced no update.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum ScanDropped {
+    /// The stamp is not after the previous scan's.
+    #[error("stamp {stamp_ns} is not after the previous scan's {last_ns}")]
+    OutOfOrder {
+        /// This scan's stamp.
+        stamp_ns: u64,
+        /// The previous accepted stamp.
+        last_ns: u64,
+    },
+    /// Preprocessing rejected the whole scan.
+    #[error(transparent)]
+    Rejected(#[from] ScanRejected),
+}
+
+/// How the pose of a scan was obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PoseSource {
+    /// The first scan: the origin of the odometry frame.
+    Origin,
+    /// Registered on the GPIS field.
+    Registered,
+    /// Registration failed; the constant-velocity prediction was used.
+    Predicted,
+}
+
+/// One scan's result, the message a `SensorTrack` hands to the monitor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackUpdate {
+    /// Scan stamp (ns).
+    pub stamp_ns: u64,
+    /// Planar pose of the levelled sensor frame in the odometry frame.
+    pub pose: Se2,
+    /// Its covariance (x, y, yaw).
+    pub cov: Matrix3<f64>,
+    /// This scan's ground estimate, when the ground was seen.
+    pub ground: Option<GroundEstimate>,
+    /// The smoothed attitude used to level the scan.
+    pub level: GroundEstimate,
+    /// How the pose was obtained.
+    pub source: PoseSource,
+    /// BEV points used.
+    pub bev_points: u32,
+}
+
+/// Counters of one track.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TrackCounters {
+    /// Scans accepted.
+    pub scans: u64,
+    /// Scans dropped (out of order, empty, oversized).
+    pub dropped_scans: u64,
+    /// Invalid points dropped, by reason.
+    pub invalid_points: DropCounts,
+    /// Scans whose registration failed (pose predicted).
+    pub predicted: u64,
+    /// Map updates.
+    pub map_updates: u64,
+    /// Registrations that needed the wide-basin ICP.
+    pub recoveries: u64,
+    /// Ground estimates rejected as inconsistent with the smoothed attitude.
+    pub ground_outliers: u64,
+}
+
+/// Odometry, ground and map of one sensor.
+#[derive(Debug)]
+pub struct SensorTrack {
+    /// Sensor name.
+    pub name: String,
+    cfg: TrackConfig,
+    pre: Preprocessor,
+    map: GpisMap,
+    scratch: Preprocessed,
+    qbuf: Vec<f64>,
+    pose: Se2,
+    /// Body-frame velocity (vx, vy, ω) per second.
+    vel: Vector3<f64>,
+    last_stamp: Option<u64>,
+    last_map_stamp: Option<u64>,
+    prior: GroundEstimate,
+    level: GroundEstimate,
+    level0: Option<GroundEstimate>,
+    counters: TrackCounters,
+    /// The map's surface points as an ICP target, rebuilt at map updates.
+    surface: Target,
+    /// Running inlier fraction of good registrations.
+    quality: f64,
+    /// Recent accepted ground estimates.
+    ground_window: heapless::HistoryBuf<GroundEstimate, GROUND_WINDOW>,
+}
+
+/// Ground estimates in the levelling median.
+const GROUND_WINDOW: usize = 15;
+
+impl SensorTrack {
+    /// A track for a sensor mounted at `nominal` (its pose in the vehicle
+    /// frame), which gives the first ground prior: the vehicle frame's
+    /// origin is taken to be on the ground.
+    pub fn new(name: &str, nominal: &PoseDeg, cfg: TrackConfig) -> Self {
+        let prior = GroundEstimate::prior(nominal.z, nominal.roll_deg.to_radians(), nominal.pitch_deg.to_radians());
+        SensorTrack {
+            name: name.to_string(),
+            pre: Preprocessor::new(cfg.preprocess),
+            map: GpisMap::new(cfg.map),
+            scratch: Preprocessed::default(),
+            qbuf: Vec::new(),
+            pose: Se2::IDENTITY,
+            vel: Vector3::zeros(),
+            last_stamp: None,
+            last_map_stamp: None,
+            prior,
+            level: prior,
+            level0: None,
+            counters: TrackCounters::default(),
+            surface: Target::new(Vec::new(), Vec::new()),
+            quality: 0.0,
+            ground_window: heapless::HistoryBuf::new(),
+            cfg,
+        }
+    }
+
+    /// Processes one scan (the slice may be shared memory: it is only read).
+    pub fn process(&mut self, stamp_ns: u64, scan: &[Point]) -> Result<TrackUpdate, ScanDropped> {
+        if let Some(last) = self.last_stamp {
+            if stamp_ns <= last {
+                self.counters.dropped_scans += 1;
+                return Err(ScanDropped::OutOfOrder { stamp_ns, last_ns: last });
+            }
+        }
+        let dt = self.last_stamp.map_or(0.0, |l| (stamp_ns - l) as f64 * 1e-9);
+        let deskew = (dt > 0.0 && dt < 0.5).then_some(self.vel);
+        let mut pre = std::mem::take(&mut self.scratch);
+        let res = self.pre.run(scan, &self.prior, &self.level, deskew, &mut pre);
+        self.counters.invalid_points.merge(&pre.drops);
+        if let Err(e) = res {
+            self.scratch = pre;
+            self.counters.dropped_scans += 1;
+            return Err(e.into());
+        }
+        self.counters.scans += 1;
+
+        // 1. Predict with constant velocity; 2. register on the field.
+        let (pose, cov, source) = if self.map.is_empty() {
+            (Se2::IDENTITY, Matrix3::zeros(), PoseSource::Origin)
+        } else {
+            let pred = self.pose.compose(&Se2::new(self.vel.x * dt, self.vel.y * dt, self.vel.z * dt));
+            let mut reg = register(&self.map, &pre.bev, pred, &self.cfg.odometry, &mut self.qbuf);
+            let frac = |r: &Option<crate::odometry::Registration>| r.map_or(0.0, |r| r.inliers as f64 / pre.bev.len().max(1) as f64);
+            // Before the first velocity estimate the prediction is a guess: use the wide basin too.
+            if frac(&reg) < 0.6 * self.quality || self.counters.scans <= 2 {
+                // Lost the field's basin (a sharp change of yaw rate, a gap):
+                // a wide-basin ICP on the map's surface points, then the field again.
+                self.counters.recoveries += 1;
+                let src: Vec<nalgebra::Vector2<f64>> = pre.bev.iter().step_by((pre.bev.len() / 600).max(1)).map(|b| b.p).collect();
+                if let Some(c) = self.surface.align(&src, None, pred, &[3.0, 2.0, 1.2, 0.7, 0.4], 4, 0.2) {
+                    let again = register(&self.map, &pre.bev, c.pose, &self.cfg.odometry, &mut self.qbuf);
+                    if frac(&again) > frac(&reg) {
+                        reg = again;
+                    }
+                }
+            }
+            let f = frac(&reg);
+            self.quality = if self.quality == 0.0 { f } else { 0.9 * self.quality + 0.1 * f };
+            match reg {
+                Some(r) => (r.pose, r.cov, PoseSource::Registered),
+                None => {
+                    self.counters.predicted += 1;
+                    (pred, Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.01)), PoseSource::Predicted)
+                }
+            }
+        };
+        // 3. Motion model.
+        if dt > 0.0 && dt < 1.0 {
+            let d = self.pose.inverse().compose(&pose);
+            self.vel = Vector3::new(d.x, d.y, d.theta) / dt;
+        } else {
+            self.vel = Vector3::zeros();
+        }
+        self.pose = pose;
+        // 4. Ground: a rigid mount moves slowly, so the levelling attitude
+        // is the median of the recent estimates; once it is established, an
+        // estimate far from it (a roof, a ramp, a single ring) is rejected.
+        let mut ground = pre.ground;
+        if let Some(g) = ground {
+            let established = self.ground_window.len() >= 5;
+            let consistent = (g.height - self.level.height).abs() < 0.15
+                && (g.roll - self.level.roll).abs() < 1f64.to_radians()
+                && (g.pitch - self.level.pitch).abs() < 1f64.to_radians();
+            if !established || consistent {
+                self.ground_window.write(g);
+                let med = |f: fn(&GroundEstimate) -> f64| {
+                    let mut v: heapless::Vec<f64, GROUND_WINDOW> = self.ground_window.iter().map(f).collect();
+                    v.sort_unstable_by(f64::total_cmp);
+                    v[v.len() / 2]
+                };
+                self.level = GroundEstimate { height: med(|g| g.height), roll: med(|g| g.roll), pitch: med(|g| g.pitch), ..g };
+                if self.level0.is_none() && self.ground_window.len() >= 5 {
+                    self.level0 = Some(self.level);
+                }
+                self.prior = self.level;
+            } else {
+                self.counters.ground_outliers += 1;
+                ground = None;
+            }
+        }
+        // 5. Map update, amortised.
+        let due = self.last_map_stamp.is_none_or(|l| (stamp_ns - l) as f64 * 1e-9 >= self.cfg.map_update_interval_s - 1e-6);
+        if due && source != PoseSource::Predicted {
+            self.map.integrate(&pre.bev, &pose);
+            let sp = self.map.surface_points(0.1, 1);
+            self.surface = Target::new(sp.iter().map(|s| s.p).collect(), sp.iter().map(|s| s.n).collect());
+            self.last_map_stamp = Some(stamp_ns);
+            self.counters.map_updates += 1;
+        }
+        self.last_stamp = Some(stamp_ns);
+        let upd = TrackUpdate { stamp_ns, pose, cov, ground, level: self.level, source, bev_points: pre.bev.len() as u32 };
+        self.scratch = pre;
+        Ok(upd)
+    }
+
+    /// The 6-DoF sensor pose of an update in the odometry frame (identity at
+    /// the first scan): planar odometry for x, y, yaw; the ground estimate
+    /// for z (height change over the ground), roll and pitch.
+    pub fn pose3d(&self, u: &TrackUpdate) -> Isometry3<f64> {
+        let l0 = self.level0.unwrap_or(u.level);
+        let lk = tilt_rotation(u.level.roll, u.level.pitch);
+        let l0r = tilt_rotation(l0.roll, l0.pitch);
+        let planar = iso_of_se2(&u.pose) * iso_from_xyzrpy(0.0, 0.0, u.level.height - l0.height, 0.0, 0.0, 0.0);
+        let lk_iso = Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_rotation_matrix(&lk));
+        let l0_iso = Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_rotation_matrix(&l0r));
+        l0_iso.inverse() * planar * lk_iso
+    }
+
+    /// The BEV points of the last processed scan (levelled sensor frame).
+    pub fn last_bev(&self) -> &[crate::preprocess::bev::BevPoint] {
+        &self.scratch.bev
+    }
+
+    /// The map (for surface extraction and inspection).
+    pub fn map(&self) -> &GpisMap {
+        &self.map
+    }
+
+    /// Map counters.
+    pub fn map_stats(&self) -> MapStats {
+        self.map.stats()
+    }
+
+    /// Track counters.
+    pub fn counters(&self) -> TrackCounters {
+        self.counters
+    }
+}
