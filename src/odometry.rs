@@ -6,7 +6,8 @@
 //! near the surface), Jacobian J = n̂ᵀ [I₂ | J₂ R p] with n̂ = ∇f/‖∇f‖ and
 //! J₂ = [[0, −1], [1, 0]]. Weights combine a Geman–McClure kernel on r,
 //! w = 1/(1 + (r/c)²)², whose scale c shrinks over the iterations, with the
-//! GP's confidence at q; the step solves (Σ w JᵀJ + λI) δ = −Σ w Jᵀ r.
+//! GP's confidence at q; the step solves (Σ w JᵀJ/σ² + P) δ = −(Σ w Jᵀ r/σ² + P Δ), with
+//! the constant-velocity prediction as a prior of information P.
 //! A redescending kernel matters: with Cauchy weights the few points on
 //! vegetation and moving cars pulled a static scan 2 mm off.
 
@@ -34,6 +35,10 @@ pub struct OdometryConfig {
     pub var_half_weight: f64,
     /// Fewer usable points than this: the registration fails.
     pub min_points: usize,
+    /// σ of the constant-velocity prediction's translation, per scan (m).
+    pub prior_sigma_m: f64,
+    /// σ of the prediction's yaw, per scan (deg).
+    pub prior_sigma_deg: f64,
 }
 
 impl Default for OdometryConfig {
@@ -46,6 +51,8 @@ impl Default for OdometryConfig {
             max_residual_m: 0.6,
             var_half_weight: 0.002,
             min_points: 30,
+            prior_sigma_m: 0.2,
+            prior_sigma_deg: 1.0,
         }
     }
 }
@@ -63,7 +70,7 @@ pub struct Registration {
     pub points: usize,
     /// Weighted RMS residual (m).
     pub rmse: f64,
-    /// Points whose residual is within 3 final kernel scales.
+    /// Points whose residual is within 3 final (adapted) kernel scales.
     pub inliers: usize,
     /// True when the step fell below the threshold.
     pub converged: bool,
@@ -83,8 +90,19 @@ pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, cfg: &OdometryConfi
         .collect();
     let mut pose = init;
     let mut last = None;
+    let prior = Matrix3::from_diagonal(&Vector3::new(
+        cfg.prior_sigma_m.powi(-2),
+        cfg.prior_sigma_m.powi(-2),
+        cfg.prior_sigma_deg.to_radians().powi(-2),
+    ));
     let mut scale = cfg.robust_start_m.max(cfg.robust_m);
+    // The final scale adapts to the residual noise (1.4826·MAD of the
+    // inlier residuals, as KISS-ICP adapts its threshold): a 3 cm kernel
+    // on 5 cm range noise makes the cost too bumpy to converge.
+    let mut floor = cfg.robust_m;
+    let mut absres: Vec<f64> = Vec::with_capacity(scan.len());
     for it in 1..=cfg.max_iterations {
+        absres.clear();
         let (r, t) = (pose.r(), pose.t());
         let mut h = Matrix3::zeros();
         let mut g = Vector3::zeros();
@@ -113,27 +131,38 @@ pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, cfg: &OdometryConfi
             cost += w * res * res;
             wsum += w;
             n += 1;
-            if res.abs() < 3.0 * cfg.robust_m {
+            if res.abs() < 3.0 * floor {
                 inl += 1;
+            }
+            if res.abs() < 3.0 * scale {
+                absres.push(res.abs());
             }
         }
         if n < cfg.min_points {
             return None;
         }
-        // A whisper of damping keeps degenerate directions (a corridor) at
-        // the prediction instead of letting them wander.
-        let lambda = 1e-9 * h.trace();
-        let hd = h + Matrix3::identity() * lambda;
-        let delta = -(hd.try_inverse()? * g);
+        // MAP step with the constant-velocity prediction as a weak prior: the
+        // scan decides wherever it has information, the motion model keeps a
+        // degenerate direction (a corridor, a sparse scene) from wandering.
+        let s2 = (cost / wsum).max(1e-5);
+        let dp = Vector3::new(pose.x - init.x, pose.y - init.y, crate::geometry::wrap_angle(pose.theta - init.theta));
+        let a = h / s2 + prior;
+        let b = g / s2 + prior * dp;
+        let a_inv = a.try_inverse()?;
+        let delta = -(a_inv * b);
         pose = Se2::new(pose.x + delta.x, pose.y + delta.y, pose.theta + delta.z);
         let step = Vector3::new(delta.x, delta.y, 10.0 * delta.z).norm();
-        let dof = (n as f64 - 3.0).max(1.0);
-        let s2 = cost / wsum * (n as f64 / dof);
-        let cov = hd.try_inverse()? * (s2 * wsum / n as f64).max(1e-12) * (wsum / n as f64).recip().min(1e6);
-        let reg = Registration { pose, cov, iterations: it, points: n, rmse: (cost / wsum).sqrt(), inliers: inl, converged: step < cfg.converge_m && scale <= cfg.robust_m };
+        let reg = Registration { pose, cov: a_inv, iterations: it, points: n, rmse: (cost / wsum).sqrt(), inliers: inl, converged: step < cfg.converge_m && scale <= floor };
         last = Some(reg);
-        let annealed = scale <= cfg.robust_m;
-        scale = (scale * 0.5).max(cfg.robust_m);
+        // The floor is re-estimated only while annealing: once the kernel
+        // stops moving, the weights must too, or Gauss–Newton never settles.
+        if scale > floor && absres.len() >= cfg.min_points {
+            let mid = absres.len() / 2;
+            let (_, med, _) = absres.select_nth_unstable_by(mid, f64::total_cmp);
+            floor = (2.0 * 1.4826 * *med).clamp(cfg.robust_m, cfg.robust_start_m);
+        }
+        let annealed = scale <= floor;
+        scale = (scale * 0.5).max(floor);
         if reg.converged && annealed {
             break;
         }

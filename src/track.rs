@@ -79,8 +79,12 @@ pub struct TrackUpdate {
     pub level: GroundEstimate,
     /// How the pose was obtained.
     pub source: PoseSource,
-    /// BEV points used.
+    /// BEV points of the scan.
     pub bev_points: u32,
+    /// Points within the field's inlier band after registration.
+    pub inliers: u32,
+    /// Gauss–Newton iterations.
+    pub iterations: u32,
 }
 
 /// Counters of one track.
@@ -100,6 +104,8 @@ pub struct TrackCounters {
     pub recoveries: u64,
     /// Ground estimates rejected as inconsistent with the smoothed attitude.
     pub ground_outliers: u64,
+    /// Times the map was restarted after the track was lost.
+    pub map_resets: u64,
 }
 
 /// Odometry, ground and map of one sensor.
@@ -125,9 +131,14 @@ pub struct SensorTrack {
     surface: Target,
     /// Running inlier fraction of good registrations.
     quality: f64,
+    /// Consecutive scans without a registration.
+    lost: u32,
     /// Recent accepted ground estimates.
     ground_window: heapless::HistoryBuf<GroundEstimate, GROUND_WINDOW>,
 }
+
+/// Consecutive unregistered scans after which the map restarts.
+const LOST_RESET_SCANS: u32 = 5;
 
 /// Ground estimates in the levelling median.
 const GROUND_WINDOW: usize = 15;
@@ -155,6 +166,7 @@ impl SensorTrack {
             surface: Target::new(Vec::new(), Vec::new()),
             quality: 0.0,
             ground_window: heapless::HistoryBuf::new(),
+            lost: 0,
             cfg,
         }
     }
@@ -180,6 +192,7 @@ impl SensorTrack {
         self.counters.scans += 1;
 
         // 1. Predict with constant velocity; 2. register on the field.
+        let mut reg_info = (0, 0);
         let (pose, cov, source) = if self.map.is_empty() {
             (Se2::IDENTITY, Matrix3::zeros(), PoseSource::Origin)
         } else {
@@ -201,10 +214,15 @@ impl SensorTrack {
             }
             let f = frac(&reg);
             self.quality = if self.quality == 0.0 { f } else { 0.9 * self.quality + 0.1 * f };
+            reg_info = reg.map_or((0, 0), |r| (r.inliers as u32, r.iterations));
             match reg {
-                Some(r) => (r.pose, r.cov, PoseSource::Registered),
+                Some(r) => {
+                    self.lost = 0;
+                    (r.pose, r.cov, PoseSource::Registered)
+                }
                 None => {
                     self.counters.predicted += 1;
+                    self.lost += 1;
                     (pred, Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.01)), PoseSource::Predicted)
                 }
             }
@@ -243,9 +261,19 @@ impl SensorTrack {
                 ground = None;
             }
         }
+        // A map that no scan registers on any more (a long gap, a scene
+        // change) is restarted from here rather than followed blindly.
+        if self.lost >= LOST_RESET_SCANS {
+            self.map.clear();
+            self.surface = Target::new(Vec::new(), Vec::new());
+            self.last_map_stamp = None;
+            self.quality = 0.0;
+            self.lost = 0;
+            self.counters.map_resets += 1;
+        }
         // 5. Map update, amortised.
         let due = self.last_map_stamp.is_none_or(|l| (stamp_ns - l) as f64 * 1e-9 >= self.cfg.map_update_interval_s - 1e-6);
-        if due && source != PoseSource::Predicted {
+        if due && (source != PoseSource::Predicted || self.map.is_empty()) {
             self.map.integrate(&pre.bev, &pose);
             let sp = self.map.surface_points(0.1, 1);
             self.surface = Target::new(sp.iter().map(|s| s.p).collect(), sp.iter().map(|s| s.n).collect());
@@ -253,7 +281,7 @@ impl SensorTrack {
             self.counters.map_updates += 1;
         }
         self.last_stamp = Some(stamp_ns);
-        let upd = TrackUpdate { stamp_ns, pose, cov, ground, level: self.level, source, bev_points: pre.bev.len() as u32 };
+        let upd = TrackUpdate { stamp_ns, pose, cov, ground, level: self.level, source, bev_points: pre.bev.len() as u32, inliers: reg_info.0, iterations: reg_info.1 };
         self.scratch = pre;
         Ok(upd)
     }

@@ -165,6 +165,14 @@ impl GpisMap {
         Vector2::new((k.0 as f64 + 0.5) * self.cfg.cell_m, (k.1 as f64 + 0.5) * self.cfg.cell_m)
     }
 
+    /// Forgets everything (after the track was lost): the pool is kept.
+    pub fn clear(&mut self) {
+        let all: Vec<u32> = self.index.values().copied().collect();
+        for ci in all {
+            self.remove(ci);
+        }
+    }
+
     /// True before the first update.
     pub fn is_empty(&self) -> bool {
         self.index.is_empty()
