@@ -204,39 +204,56 @@ impl GpisMap {
     /// so the local geometry is the reliable source), oriented toward the
     /// sensor, with noise from the fit residual and the incidence angle.
     fn observe(&mut self, scan: &[BevPoint]) -> Vec<Obs> {
+        // Neighbours within `normal_radius`, widened to the 4 nearest within
+        // twice that: far or grazing surfaces return sparse points, and a
+        // fence seen edge-on still has a normal across it.
         let rad = self.cfg.normal_radius_m;
+        let wide = 2.0 * rad;
         self.grid.clear();
-        let gk = |p: &Vector2<f64>| ((p.x / rad).floor() as i32, (p.y / rad).floor() as i32);
+        let gk = |p: &Vector2<f64>| ((p.x / wide).floor() as i32, (p.y / wide).floor() as i32);
         for (i, b) in scan.iter().enumerate() {
             let e = self.grid.entry(gk(&b.p)).or_default();
             let _ = e.push(i as u32); // a full bucket only thins a dense spot
         }
         let mut out = Vec::with_capacity(scan.len());
+        let mut cand: Vec<(f64, Vector2<f64>)> = Vec::with_capacity(64);
         for b in scan {
             let (kx, ky) = gk(&b.p);
-            let mut mean = Vector2::zeros();
-            let mut cnt = 0.0;
-            let mut nb: heapless::Vec<Vector2<f64>, 144> = heapless::Vec::new();
+            cand.clear();
             for dx in -1..=1 {
                 for dy in -1..=1 {
                     if let Some(bucket) = self.grid.get(&(kx + dx, ky + dy)) {
                         for &j in bucket {
                             let q = scan[j as usize].p;
-                            if (q - b.p).norm_squared() <= rad * rad {
-                                mean += q;
-                                cnt += 1.0;
-                                let _ = nb.push(q);
+                            let d2 = (q - b.p).norm_squared();
+                            if d2 <= wide * wide {
+                                cand.push((d2, q));
                             }
                         }
                     }
                 }
             }
-            if cnt < 3.0 {
+            cand.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+            let close = cand.iter().take_while(|c| c.0 <= rad * rad).count();
+            let take = close.max(4.min(cand.len()));
+            let nb = &cand[..take];
+            let cnt = nb.len() as f64;
+            let mut mean = Vector2::zeros();
+            for q in nb {
+                mean += q.1;
+            }
+            let range = b.p.norm();
+            if nb.len() < 2 {
+                // An isolated return (a pole, a post) has no local geometry:
+                // its surface faces the sensor, as the occupancy gradient of
+                // GPisMap's observation model would say. A weak normal.
+                let n = -b.p / range;
+                out.push(Obs { p: b.p, n, var_pos: 4e-4 + (2e-4 * range).powi(2), var_grad: 0.08 });
                 continue;
             }
             mean /= cnt;
             let mut c = Matrix2::zeros();
-            for q in &nb {
+            for (_, q) in nb {
                 let d = q - mean;
                 c += d * d.transpose();
             }
@@ -251,11 +268,11 @@ impl GpisMap {
             if n.dot(&b.p) > 0.0 {
                 n = -n; // toward the sensor: free space
             }
-            let range = b.p.norm();
             let cos_inc = (n.dot(&(-b.p)) / range).clamp(0.0, 1.0);
             // Planarity: 0 on a clean line, 0.5 for an isotropic blob.
             let curv = lmin / (lmin + lmax);
-            let var_grad = (4.0 * curv).powi(2) + 0.01 / cos_inc.max(0.2);
+            // Few neighbours: a line through 2–3 points is a weak normal.
+            let var_grad = (4.0 * curv).powi(2) + 0.01 / cos_inc.max(0.2) + if nb.len() < 4 { 0.03 } else { 0.0 };
             let var_pos = (lmin + 2.5e-5 + (2e-4 * range).powi(2)) / cos_inc.max(0.3).powi(2);
             // The point itself, not its projection on the fitted line: on a
             // curved surface (a pole, a tree) the projection is biased

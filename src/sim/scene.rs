@@ -256,6 +256,26 @@ impl Scene {
                 }
                 s += w + rng.range(2.0, 12.0) / p.density.max(0.1);
             }
+            // Suburbs: where buildings are sparse, property lines carry fences
+            // and hedges (low, long, with gaps for driveways).
+            if p.density < 1.0 {
+                let mut s = rng.range(0.0, 10.0);
+                while s < path.length() {
+                    let w = rng.range(6.0, 20.0);
+                    if rng.uniform() < 0.6 {
+                        let (q, _) = path.at(s + w / 2.0);
+                        let off = rng.range(6.5, 9.0);
+                        let (sn, cs) = q.theta.sin_cos();
+                        let thick = if rng.uniform() < 0.5 { 0.08 } else { 0.6 }; // fence or hedge
+                        push(
+                            Shape::Box { cx: q.x - side * off * sn, cy: q.y + side * off * cs, heading: q.theta + rng.range(-0.05, 0.05), a: w / 2.0, b: thick / 2.0, z0: -1.0, z1: rng.range(1.0, 1.8) },
+                            5.0,
+                            &mut shapes,
+                        );
+                    }
+                    s += w + rng.range(2.0, 8.0);
+                }
+            }
             // Parked cars, poles, trees: the street furniture.
             let mut s = rng.range(0.0, 8.0);
             while s < path.length() {
