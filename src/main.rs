@@ -205,7 +205,7 @@ fn cmd_import(a: ImportArgs) -> Result<ExitCode> {
         period_ns,
         start_ns: sim::START_NS,
     });
-    let rep = import::import(kind, &a.src, &a.out, split, period_ns)?;
+    let rep = import::import(kind, &a.src, &a.out, split, a.sensor_pose, period_ns)?;
     println!("wrote {}: {} scans per sensor, {} points", a.out.display(), rep.scans, rep.points);
     Ok(ExitCode::SUCCESS)
 }

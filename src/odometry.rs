@@ -78,7 +78,9 @@ pub struct Registration {
 
 /// Registers `scan` (levelled sensor frame) against `map` starting from `init`.
 /// `None` when too few points see the field.
-pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, cfg: &OdometryConfig, scratch: &mut Vec<f64>) -> Option<Registration> {
+/// `prior_weight` scales the information of the prediction prior: 1 for a
+/// constant-velocity prediction, 0 when there is no velocity yet.
+pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, prior_weight: f64, cfg: &OdometryConfig, scratch: &mut Vec<f64>) -> Option<Registration> {
     // Confidence weights from the GP variance, once at the initial pose:
     // the variance changes slowly and is the costly part of a query.
     let conf: Vec<f32> = scan
@@ -94,7 +96,8 @@ pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, cfg: &OdometryConfi
         cfg.prior_sigma_m.powi(-2),
         cfg.prior_sigma_m.powi(-2),
         cfg.prior_sigma_deg.to_radians().powi(-2),
-    ));
+    )) * prior_weight
+        + Matrix3::identity() * 1e-6;
     let mut scale = cfg.robust_start_m.max(cfg.robust_m);
     // The final scale adapts to the residual noise (1.4826·MAD of the
     // inlier residuals, as KISS-ICP adapts its threshold): a 3 cm kernel
@@ -201,7 +204,7 @@ mod tests {
         let truth = Se2::new(0.12, -0.08, 0.6f64.to_radians());
         let moved: Vec<BevPoint> = out.bev.iter().map(|b| BevPoint { p: truth.inverse().apply(&b.p), ..*b }).collect();
         let mut s = Vec::new();
-        let reg = register(&map, &moved, Se2::IDENTITY, &OdometryConfig::default(), &mut s).unwrap();
+        let reg = register(&map, &moved, Se2::IDENTITY, 0.0, &OdometryConfig::default(), &mut s).unwrap();
         let e = reg.pose.compose(&truth.inverse());
         eprintln!("known-motion error: {:.4} mm, {:.5} deg, {reg:?}", 1e3 * (e.x.powi(2) + e.y.powi(2)).sqrt(), e.theta.to_degrees());
         assert!(reg.converged, "{reg:?}");

@@ -133,6 +133,8 @@ pub struct SensorTrack {
     quality: f64,
     /// Consecutive scans without a registration.
     lost: u32,
+    /// Scans without a ground estimate before the first one.
+    no_ground: u32,
     /// Recent accepted ground estimates.
     ground_window: heapless::HistoryBuf<GroundEstimate, GROUND_WINDOW>,
 }
@@ -167,6 +169,7 @@ impl SensorTrack {
             quality: 0.0,
             ground_window: heapless::HistoryBuf::new(),
             lost: 0,
+            no_ground: 0,
             cfg,
         }
     }
@@ -197,7 +200,9 @@ impl SensorTrack {
             (Se2::IDENTITY, Matrix3::zeros(), PoseSource::Origin)
         } else {
             let pred = self.pose.compose(&Se2::new(self.vel.x * dt, self.vel.y * dt, self.vel.z * dt));
-            let mut reg = register(&self.map, &pre.bev, pred, &self.cfg.odometry, &mut self.qbuf);
+            // No velocity yet (the second scan, or after a gap): no prior.
+            let pw = if self.counters.scans <= 2 || dt >= 1.0 { 0.0 } else { 1.0 };
+            let mut reg = register(&self.map, &pre.bev, pred, pw, &self.cfg.odometry, &mut self.qbuf);
             let frac = |r: &Option<crate::odometry::Registration>| r.map_or(0.0, |r| r.inliers as f64 / pre.bev.len().max(1) as f64);
             // Before the first velocity estimate the prediction is a guess: use the wide basin too.
             if frac(&reg) < 0.6 * self.quality || self.counters.scans <= 2 {
@@ -206,7 +211,7 @@ impl SensorTrack {
                 self.counters.recoveries += 1;
                 let src: Vec<nalgebra::Vector2<f64>> = pre.bev.iter().step_by((pre.bev.len() / 600).max(1)).map(|b| b.p).collect();
                 if let Some(c) = self.surface.align(&src, None, pred, &[3.0, 2.0, 1.2, 0.7, 0.4], 4, 0.2) {
-                    let again = register(&self.map, &pre.bev, c.pose, &self.cfg.odometry, &mut self.qbuf);
+                    let again = register(&self.map, &pre.bev, c.pose, pw, &self.cfg.odometry, &mut self.qbuf);
                     if frac(&again) > frac(&reg) {
                         reg = again;
                     }
@@ -239,6 +244,14 @@ impl SensorTrack {
         // is the median of the recent estimates; once it is established, an
         // estimate far from it (a roof, a ramp, a single ring) is rejected.
         let mut ground = pre.ground;
+        if ground.is_none() && self.ground_window.is_empty() {
+            // Still no ground after a while: the nominal height may not be
+            // the height over the ground. Widen the search, slowly.
+            self.no_ground += 1;
+            if self.no_ground > 20 {
+                self.prior.std_height = (self.prior.std_height * 1.1).min(0.5);
+            }
+        }
         if let Some(g) = ground {
             let established = self.ground_window.len() >= 5;
             let consistent = (g.height - self.level.height).abs() < 0.15

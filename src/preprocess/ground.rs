@@ -28,7 +28,7 @@ pub struct GroundEstimate {
 impl GroundEstimate {
     /// A prior with the given pose and a loose uncertainty.
     pub fn prior(height: f64, roll: f64, pitch: f64) -> Self {
-        GroundEstimate { height, roll, pitch, std_height: 0.5, std_roll: 0.05, std_pitch: 0.05, inliers: 0 }
+        GroundEstimate { height, roll, pitch, std_height: 0.1, std_roll: 0.05, std_pitch: 0.05, inliers: 0 }
     }
 
     /// Unit ground normal ("up") in the sensor frame.
@@ -49,6 +49,10 @@ impl GroundEstimate {
 pub struct GroundConfig {
     /// Candidate gate around the predicted plane at zero range (m).
     pub gate_m: f64,
+    /// The same gate while the ground is not acquired yet (the prior is
+    /// only the nominal mounting, whose z may not be the height over the
+    /// ground if the vehicle frame's origin is not on it).
+    pub acquire_gate_m: f64,
     /// Extra gate per metre of range (covers a tilt error of the prior).
     pub gate_per_m: f64,
     /// Ground points farther than this are not used (m): far ground bends.
@@ -65,10 +69,19 @@ pub struct GroundConfig {
     pub max_candidates: u32,
 }
 
+impl GroundConfig {
+    /// The height gate for `prior`: three of its σ, between `gate_m` and
+    /// `acquire_gate_m` (a prior that keeps finding no ground widens).
+    pub fn gate(&self, prior: &GroundEstimate) -> f64 {
+        (3.0 * prior.std_height).clamp(self.gate_m, self.acquire_gate_m)
+    }
+}
+
 impl Default for GroundConfig {
     fn default() -> Self {
         GroundConfig {
             gate_m: 0.4,
+            acquire_gate_m: 1.5,
             gate_per_m: 0.04,
             max_tilt_deg: 2.5,
             max_range_m: 60.0,
@@ -78,6 +91,14 @@ impl Default for GroundConfig {
             max_candidates: 3000,
         }
     }
+}
+
+/// Smallest spread of elevation angles (rad) that a ground sample and its
+/// inliers must show: a bit more than one ring spacing of dense sensors.
+const MIN_ELEVATION_SPREAD: f64 = 0.15 * std::f64::consts::PI / 180.0;
+
+fn elevation(p: &Vector3<f64>) -> f64 {
+    p.z.atan2((p.x * p.x + p.y * p.y).sqrt())
 }
 
 /// Fits the ground to `cands` (sensor-frame points already gated near the
@@ -98,6 +119,12 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         let j = (rng.next_u64() % n as u64) as usize;
         let k = (rng.next_u64() % n as u64) as usize;
         let (a, b, c) = (pts[i], pts[j], pts[k]);
+        // Three returns of one ring lie on a cone that is nearly a plane
+        // through the sensor; a sample must span elevations to be ground.
+        let (ea, eb, ec) = (elevation(&a), elevation(&b), elevation(&c));
+        if ea.max(eb).max(ec) - ea.min(eb).min(ec) < MIN_ELEVATION_SPREAD {
+            continue;
+        }
         let nrm = (b - a).cross(&(c - a));
         let len = nrm.norm();
         // Degenerate or nearly collinear samples, and planes far from level.
@@ -116,7 +143,7 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
             continue;
         }
         let d = -nrm.dot(&a);
-        if (d - prior.height).abs() > cfg.gate_m {
+        if (d - prior.height).abs() > cfg.gate(prior) {
             continue;
         }
         // Ground is the lowest surface: candidates well below a plane are
@@ -174,6 +201,12 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         sol = (x.x, x.y, x.z, inv * sigma2, used, nl);
     }
     let (_, _, c, cov, used, nl) = sol;
+    // The same test on the inliers: a plane explained by one ring is not ground.
+    let mut els: Vec<f64> = pts.iter().filter(|p| (nrm.dot(p) + d).abs() < cfg.ransac_threshold_m * 0.6).map(elevation).collect();
+    els.sort_unstable_by(f64::total_cmp);
+    if els.len() < 10 || els[els.len() * 9 / 10] - els[els.len() / 10] < MIN_ELEVATION_SPREAD {
+        return None;
+    }
     let up_level = nrm;
     let up_sensor = level.transpose() * up_level;
     let (roll, pitch) = tilt_from_up(&up_sensor);

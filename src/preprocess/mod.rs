@@ -125,6 +125,7 @@ impl Preprocessor {
         let gate = RangeGate { min: self.cfg.min_range_m, max: self.cfg.max_range_m };
         let gc = self.cfg.ground;
         let up_prior = prior.up();
+        let gate_h = gc.gate(prior);
         let up_level = level.up();
         let tilt = crate::geometry::tilt_rotation(level.roll, level.pitch);
         self.cands.clear();
@@ -156,7 +157,7 @@ impl Preprocessor {
             out.valid += 1;
             let p = Vector3::new(pt.x as f64, pt.y as f64, pt.z as f64);
             let r = r2.sqrt();
-            if r2 < ground_r2 && prior.height_of(&up_prior, &p).abs() < gc.gate_m + gc.gate_per_m * r {
+            if r2 < ground_r2 && prior.height_of(&up_prior, &p).abs() < gate_h + gc.gate_per_m * r {
                 self.cands.push(p);
             }
             if r2 < bev_r2 {

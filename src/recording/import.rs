@@ -261,7 +261,9 @@ pub struct ImportReport {
 
 /// Imports a folder as a single-sensor recording (`split = None`) or as a
 /// front/rear dual recording with a known extrinsic.
-pub fn import(kind: SourceKind, src: &Path, out: &Path, split: Option<SplitOptions>, period_ns: u64) -> Result<ImportReport> {
+/// `sensor_pose` is the source sensor's pose in the vehicle frame (the
+/// nominal of a single-sensor recording).
+pub fn import(kind: SourceKind, src: &Path, out: &Path, split: Option<SplitOptions>, sensor_pose: PoseDeg, period_ns: u64) -> Result<ImportReport> {
     let files = list_source(kind, src)?;
     let fields = vec![Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring];
     let mut rep = ImportReport::default();
@@ -271,7 +273,7 @@ pub fn import(kind: SourceKind, src: &Path, out: &Path, split: Option<SplitOptio
             let meta = RecordingMeta {
                 format: 1,
                 reference: "lidar".into(),
-                sensors: vec![SensorMeta { name: "lidar".into(), fields, nominal: PoseDeg::default() }],
+                sensors: vec![SensorMeta { name: "lidar".into(), fields, nominal: sensor_pose }],
             };
             let mut w = RecordingWriter::create(out, meta)?;
             for (i, f) in files.iter().enumerate() {
