@@ -41,11 +41,17 @@ pub type Result<T> = std::result::Result<T, Error>;
 impl Error {
     /// An I/O error on `path`.
     pub fn io(path: &Path, source: std::io::Error) -> Self {
-        Error::Io { path: path.to_path_buf(), source }
+        Error::Io {
+            path: path.to_path_buf(),
+            source,
+        }
     }
 
     /// A format error on `path`.
     pub fn format(path: &Path, msg: impl Into<String>) -> Self {
-        Error::Format { path: path.to_path_buf(), msg: msg.into() }
+        Error::Format {
+            path: path.to_path_buf(),
+            msg: msg.into(),
+        }
     }
 }

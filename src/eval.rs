@@ -58,7 +58,9 @@ pub fn odometry_errors(est: &[TimedPose], gt: &[TimedPose]) -> OdometryErrors {
     for i in (0..n).step_by(10) {
         for len in (10..=100).step_by(10) {
             let len = len as f64;
-            let Some(j) = (i..n).find(|&j| dist[j] - dist[i] >= len) else { break };
+            let Some(j) = (i..n).find(|&j| dist[j] - dist[i] >= len) else {
+                break;
+            };
             let e = rel_err(i, j);
             te += e.t().norm() / len;
             re += wrap_angle(e.theta).abs().to_degrees() / len;
@@ -67,7 +69,9 @@ pub fn odometry_errors(est: &[TimedPose], gt: &[TimedPose]) -> OdometryErrors {
     }
     let (mut y2, mut t2, mut k) = (0.0, 0.0, 0usize);
     for i in 0..n {
-        let Some(j) = (i + 1..n).find(|&j| pairs[j].0 - pairs[i].0 >= 1.0 - 1e-3) else { break };
+        let Some(j) = (i + 1..n).find(|&j| pairs[j].0 - pairs[i].0 >= 1.0 - 1e-3) else {
+            break;
+        };
         let e = rel_err(i, j);
         y2 += wrap_angle(e.theta).to_degrees().powi(2);
         t2 += e.t().norm_squared();
@@ -90,10 +94,15 @@ mod tests {
 
     #[test]
     fn perfect_and_scaled_trajectories() {
-        let gt: Vec<TimedPose> = (0..600).map(|i| (i as f64 * 0.1, iso_from_xyzrpy(i as f64 * 0.8, 0.0, 0.0, 0.0, 0.0, 0.0))).collect();
+        let gt: Vec<TimedPose> = (0..600)
+            .map(|i| (i as f64 * 0.1, iso_from_xyzrpy(i as f64 * 0.8, 0.0, 0.0, 0.0, 0.0, 0.0)))
+            .collect();
         let e = odometry_errors(&gt, &gt);
         assert!(e.trans_pct < 1e-9 && e.segments > 0);
-        let scaled: Vec<TimedPose> = gt.iter().map(|(t, p)| (*t, iso_from_xyzrpy(p.translation.vector.x * 1.01, 0.0, 0.0, 0.0, 0.0, 0.0))).collect();
+        let scaled: Vec<TimedPose> = gt
+            .iter()
+            .map(|(t, p)| (*t, iso_from_xyzrpy(p.translation.vector.x * 1.01, 0.0, 0.0, 0.0, 0.0, 0.0)))
+            .collect();
         let e = odometry_errors(&scaled, &gt);
         assert!((e.trans_pct - 1.0).abs() < 1e-6, "{e:?}");
     }

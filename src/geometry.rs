@@ -35,11 +35,19 @@ pub struct Se2 {
 
 impl Se2 {
     /// The identity.
-    pub const IDENTITY: Se2 = Se2 { x: 0.0, y: 0.0, theta: 0.0 };
+    pub const IDENTITY: Se2 = Se2 {
+        x: 0.0,
+        y: 0.0,
+        theta: 0.0,
+    };
 
     /// Builds a pose; the angle is wrapped.
     pub fn new(x: f64, y: f64, theta: f64) -> Self {
-        Se2 { x, y, theta: wrap_angle(theta) }
+        Se2 {
+            x,
+            y,
+            theta: wrap_angle(theta),
+        }
     }
 
     /// Translation part.
@@ -115,12 +123,21 @@ impl PoseDeg {
     pub fn from_iso(iso: &Isometry3<f64>) -> Self {
         let (r, p, y) = iso.rotation.euler_angles();
         let t = iso.translation.vector;
-        PoseDeg { x: t.x, y: t.y, z: t.z, roll_deg: r.to_degrees(), pitch_deg: p.to_degrees(), yaw_deg: y.to_degrees() }
+        PoseDeg {
+            x: t.x,
+            y: t.y,
+            z: t.z,
+            roll_deg: r.to_degrees(),
+            pitch_deg: p.to_degrees(),
+            yaw_deg: y.to_degrees(),
+        }
     }
 
     /// True when every field is finite.
     pub fn is_finite(&self) -> bool {
-        [self.x, self.y, self.z, self.roll_deg, self.pitch_deg, self.yaw_deg].iter().all(|v| v.is_finite())
+        [self.x, self.y, self.z, self.roll_deg, self.pitch_deg, self.yaw_deg]
+            .iter()
+            .all(|v| v.is_finite())
     }
 }
 
@@ -192,9 +209,21 @@ mod tests {
 
     #[test]
     fn rpy_roundtrip_and_convention() {
-        let p = PoseDeg { x: -1.2, y: 0.05, z: 1.88, roll_deg: 0.3, pitch_deg: -0.2, yaw_deg: 179.2 };
+        let p = PoseDeg {
+            x: -1.2,
+            y: 0.05,
+            z: 1.88,
+            roll_deg: 0.3,
+            pitch_deg: -0.2,
+            yaw_deg: 179.2,
+        };
         let q = PoseDeg::from_iso(&p.to_iso());
-        for (a, b) in [(p.x, q.x), (p.roll_deg, q.roll_deg), (p.pitch_deg, q.pitch_deg), (p.yaw_deg, q.yaw_deg)] {
+        for (a, b) in [
+            (p.x, q.x),
+            (p.roll_deg, q.roll_deg),
+            (p.pitch_deg, q.pitch_deg),
+            (p.yaw_deg, q.yaw_deg),
+        ] {
             assert!((a - b).abs() < 1e-9, "{a} vs {b}");
         }
         // R = Rz·Ry·Rx

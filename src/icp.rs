@@ -42,7 +42,11 @@ impl Target {
     /// Builds the tree over `pts` with unit `normals`.
     pub fn new(pts: Vec<Vector2<f64>>, normals: Vec<Vector2<f64>>) -> Self {
         let arr: Vec<[f64; 2]> = pts.iter().map(|p| [p.x, p.y]).collect();
-        let tree = if arr.is_empty() { None } else { ImmutableKdTree::new_from_slice(&arr).ok() };
+        let tree = if arr.is_empty() {
+            None
+        } else {
+            ImmutableKdTree::new_from_slice(&arr).ok()
+        };
         Target { pts, normals, tree }
     }
 
@@ -72,7 +76,15 @@ impl Target {
     /// Aligns `src` (with optional source normals for the compatibility
     /// gate) to the target from `init`, once per gate in `gates` (m,
     /// shrinking: a wide basin first), up to `iters` iterations per gate.
-    pub fn align(&self, src: &[Vector2<f64>], src_normals: Option<&[Vector2<f64>]>, init: Se2, gates: &[f64], iters: u32, huber_m: f64) -> Option<IcpResult> {
+    pub fn align(
+        &self,
+        src: &[Vector2<f64>],
+        src_normals: Option<&[Vector2<f64>]>,
+        init: Se2,
+        gates: &[f64],
+        iters: u32,
+        huber_m: f64,
+    ) -> Option<IcpResult> {
         let mut pose = init;
         let mut last = None;
         let mut total = 0;
@@ -110,7 +122,13 @@ impl Target {
                 }
                 let delta = -((h + Matrix3::identity() * (1e-9 * h.trace())).try_inverse()? * g);
                 pose = Se2::new(pose.x + delta.x, pose.y + delta.y, pose.theta + delta.z);
-                last = Some(IcpResult { pose, info: h, pairs: n, rmse: (ss / n as f64).sqrt(), iterations: total });
+                last = Some(IcpResult {
+                    pose,
+                    info: h,
+                    pairs: n,
+                    rmse: (ss / n as f64).sqrt(),
+                    iterations: total,
+                });
                 if Vector3::new(delta.x, delta.y, 10.0 * delta.z).norm() < 1e-6 {
                     break;
                 }

@@ -2,11 +2,11 @@
 pub mod error;
 pub mod eval;
 pub mod geometry;
+pub mod gpis;
 pub mod icp;
 pub mod odometry;
+pub mod preprocess;
 pub mod recording;
 pub mod scan;
 pub mod sim;
 pub mod track;
-pub mod gpis;
-pub mod preprocess;

@@ -68,11 +68,22 @@ fn main() -> ExitCode {
 
 /// Parses "x,y,z,roll_deg,pitch_deg,yaw_deg".
 fn parse_pose(s: &str) -> std::result::Result<PoseDeg, String> {
-    let v: Vec<f64> = s.split(',').map(|t| t.trim().parse::<f64>()).collect::<std::result::Result<_, _>>().map_err(|e| format!("{e}"))?;
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|t| t.trim().parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| format!("{e}"))?;
     if v.len() != 6 || v.iter().any(|x| !x.is_finite()) {
         return Err("expected six finite numbers: x,y,z,roll_deg,pitch_deg,yaw_deg".into());
     }
-    Ok(PoseDeg { x: v[0], y: v[1], z: v[2], roll_deg: v[3], pitch_deg: v[4], yaw_deg: v[5] })
+    Ok(PoseDeg {
+        x: v[0],
+        y: v[1],
+        z: v[2],
+        roll_deg: v[3],
+        pitch_deg: v[4],
+        yaw_deg: v[5],
+    })
 }
 
 #[derive(Args)]
@@ -126,7 +137,18 @@ struct SimulateArgs {
 
 /// `selfcal simulate`: a procedural drive written as a v1 recording.
 fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
-    let mut o = SimOptions { seed: a.seed, duration_s: a.duration, path: a.path, speed: a.speed, range_noise: a.noise, dropout: a.dropout, beams: a.beams, fov_deg: a.fov, per_point_time: a.per_point_time, ..SimOptions::default() };
+    let mut o = SimOptions {
+        seed: a.seed,
+        duration_s: a.duration,
+        path: a.path,
+        speed: a.speed,
+        range_noise: a.noise,
+        dropout: a.dropout,
+        beams: a.beams,
+        fov_deg: a.fov,
+        per_point_time: a.per_point_time,
+        ..SimOptions::default()
+    };
     o.scene.density = a.density;
     o.scene.movers = a.movers;
     if let Some(err) = a.nominal_error {
@@ -136,8 +158,17 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
     if let (Some(at), Some(d)) = (a.change_at, a.change) {
         o.change = Some((at, d));
     }
-    if !(a.duration > 0.0 && a.speed >= 0.0 && a.noise >= 0.0 && (0.0..1.0).contains(&a.dropout) && a.beams > 0 && a.fov > 0.0 && a.fov <= 360.0) {
-        bail!(selfcal::error::Error::Input("simulate: duration > 0, speed ≥ 0, noise ≥ 0, 0 ≤ dropout < 1, beams > 0, 0 < fov ≤ 360".into()));
+    if !(a.duration > 0.0
+        && a.speed >= 0.0
+        && a.noise >= 0.0
+        && (0.0..1.0).contains(&a.dropout)
+        && a.beams > 0
+        && a.fov > 0.0
+        && a.fov <= 360.0)
+    {
+        bail!(selfcal::error::Error::Input(
+            "simulate: duration > 0, speed ≥ 0, noise ≥ 0, 0 ≤ dropout < 1, beams > 0, 0 < fov ≤ 360".into()
+        ));
     }
     let t0 = std::time::Instant::now();
     let rep = sim::simulate(&o, &a.out)?;
@@ -229,7 +260,10 @@ struct OdometryArgs {
 fn cmd_odometry(a: OdometryArgs) -> Result<ExitCode> {
     let rec = Recording::open(&a.recording)?;
     let name = a.sensor.unwrap_or_else(|| rec.meta.reference.clone());
-    let si = rec.meta.sensor_index(&name).ok_or_else(|| selfcal::error::Error::Input(format!("no sensor {name:?} in {}", a.recording.display())))?;
+    let si = rec
+        .meta
+        .sensor_index(&name)
+        .ok_or_else(|| selfcal::error::Error::Input(format!("no sensor {name:?} in {}", a.recording.display())))?;
     let mut track = SensorTrack::new(&name, &rec.meta.sensors[si].nominal, TrackConfig::default());
     let mut poses = Vec::new();
     let mut pts = Vec::new();

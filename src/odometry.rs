@@ -80,7 +80,14 @@ pub struct Registration {
 /// `None` when too few points see the field.
 /// `prior_weight` scales the information of the prediction prior: 1 for a
 /// constant-velocity prediction, 0 when there is no velocity yet.
-pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, prior_weight: f64, cfg: &OdometryConfig, scratch: &mut Vec<f64>) -> Option<Registration> {
+pub fn register(
+    map: &GpisMap,
+    scan: &[BevPoint],
+    init: Se2,
+    prior_weight: f64,
+    cfg: &OdometryConfig,
+    scratch: &mut Vec<f64>,
+) -> Option<Registration> {
     // Confidence weights from the GP variance, once at the initial pose:
     // the variance changes slowly and is the costly part of a query.
     let conf: Vec<f32> = scan
@@ -148,14 +155,26 @@ pub fn register(map: &GpisMap, scan: &[BevPoint], init: Se2, prior_weight: f64, 
         // scan decides wherever it has information, the motion model keeps a
         // degenerate direction (a corridor, a sparse scene) from wandering.
         let s2 = (cost / wsum).max(1e-5);
-        let dp = Vector3::new(pose.x - init.x, pose.y - init.y, crate::geometry::wrap_angle(pose.theta - init.theta));
+        let dp = Vector3::new(
+            pose.x - init.x,
+            pose.y - init.y,
+            crate::geometry::wrap_angle(pose.theta - init.theta),
+        );
         let a = h / s2 + prior;
         let b = g / s2 + prior * dp;
         let a_inv = a.try_inverse()?;
         let delta = -(a_inv * b);
         pose = Se2::new(pose.x + delta.x, pose.y + delta.y, pose.theta + delta.z);
         let step = Vector3::new(delta.x, delta.y, 10.0 * delta.z).norm();
-        let reg = Registration { pose, cov: a_inv, iterations: it, points: n, rmse: (cost / wsum).sqrt(), inliers: inl, converged: step < cfg.converge_m && scale <= floor };
+        let reg = Registration {
+            pose,
+            cov: a_inv,
+            iterations: it,
+            points: n,
+            rmse: (cost / wsum).sqrt(),
+            inliers: inl,
+            converged: step < cfg.converge_m && scale <= floor,
+        };
         last = Some(reg);
         // The floor is re-estimated only while annealing: once the kernel
         // stops moving, the weights must too, or Gauss–Newton never settles.
@@ -183,8 +202,8 @@ pub fn transform_points(pose: &Se2, pts: &[Vector2<f64>]) -> Vec<Vector2<f64>> {
 mod tests {
     use super::*;
     use crate::gpis::map::MapConfig;
-    use crate::preprocess::{PreprocessConfig, Preprocessed, Preprocessor};
     use crate::preprocess::ground::GroundEstimate;
+    use crate::preprocess::{PreprocessConfig, Preprocessed, Preprocessor};
     use crate::sim::{render_scan, rng::Rng, SimOptions, World};
 
     #[test]
@@ -202,11 +221,22 @@ mod tests {
         map.integrate(&out.bev, &Se2::IDENTITY);
         // The same scan moved by a known motion must register back to it.
         let truth = Se2::new(0.12, -0.08, 0.6f64.to_radians());
-        let moved: Vec<BevPoint> = out.bev.iter().map(|b| BevPoint { p: truth.inverse().apply(&b.p), ..*b }).collect();
+        let moved: Vec<BevPoint> = out
+            .bev
+            .iter()
+            .map(|b| BevPoint {
+                p: truth.inverse().apply(&b.p),
+                ..*b
+            })
+            .collect();
         let mut s = Vec::new();
         let reg = register(&map, &moved, Se2::IDENTITY, 0.0, &OdometryConfig::default(), &mut s).unwrap();
         let e = reg.pose.compose(&truth.inverse());
-        eprintln!("known-motion error: {:.4} mm, {:.5} deg, {reg:?}", 1e3 * (e.x.powi(2) + e.y.powi(2)).sqrt(), e.theta.to_degrees());
+        eprintln!(
+            "known-motion error: {:.4} mm, {:.5} deg, {reg:?}",
+            1e3 * (e.x.powi(2) + e.y.powi(2)).sqrt(),
+            e.theta.to_degrees()
+        );
         assert!(reg.converged, "{reg:?}");
         assert!((e.x.powi(2) + e.y.powi(2)).sqrt() < 1e-3, "translation error {e:?}");
         assert!(e.theta.to_degrees().abs() < 0.01, "yaw error {}", e.theta.to_degrees());

@@ -264,7 +264,12 @@ impl SensorTrack {
                     v.sort_unstable_by(f64::total_cmp);
                     v[v.len() / 2]
                 };
-                self.level = GroundEstimate { height: med(|g| g.height), roll: med(|g| g.roll), pitch: med(|g| g.pitch), ..g };
+                self.level = GroundEstimate {
+                    height: med(|g| g.height),
+                    roll: med(|g| g.roll),
+                    pitch: med(|g| g.pitch),
+                    ..g
+                };
                 if self.level0.is_none() && self.ground_window.len() >= 5 {
                     self.level0 = Some(self.level);
                 }
@@ -285,7 +290,9 @@ impl SensorTrack {
             self.counters.map_resets += 1;
         }
         // 5. Map update, amortised.
-        let due = self.last_map_stamp.is_none_or(|l| (stamp_ns - l) as f64 * 1e-9 >= self.cfg.map_update_interval_s - 1e-6);
+        let due = self
+            .last_map_stamp
+            .is_none_or(|l| (stamp_ns - l) as f64 * 1e-9 >= self.cfg.map_update_interval_s - 1e-6);
         if due && (source != PoseSource::Predicted || self.map.is_empty()) {
             self.map.integrate(&pre.bev, &pose);
             let sp = self.map.surface_points(0.1, 1);
@@ -294,7 +301,17 @@ impl SensorTrack {
             self.counters.map_updates += 1;
         }
         self.last_stamp = Some(stamp_ns);
-        let upd = TrackUpdate { stamp_ns, pose, cov, ground, level: self.level, source, bev_points: pre.bev.len() as u32, inliers: reg_info.0, iterations: reg_info.1 };
+        let upd = TrackUpdate {
+            stamp_ns,
+            pose,
+            cov,
+            ground,
+            level: self.level,
+            source,
+            bev_points: pre.bev.len() as u32,
+            inliers: reg_info.0,
+            iterations: reg_info.1,
+        };
         self.scratch = pre;
         Ok(upd)
     }

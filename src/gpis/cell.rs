@@ -105,7 +105,13 @@ impl LocalGp {
                 l.push(lm[(i, j)]);
             }
         }
-        let mut gp = LocalGp { xs, has_grad, alpha: Vec::new(), l, kern };
+        let mut gp = LocalGp {
+            xs,
+            has_grad,
+            alpha: Vec::new(),
+            l,
+            kern,
+        };
         // α = L⁻ᵀ L⁻¹ y
         gp.forward(&mut y);
         gp.backward(&mut y);
@@ -148,8 +154,8 @@ impl LocalGp {
         let n = v.len();
         for i in (0..n).rev() {
             let mut s = v[i];
-            for j in i + 1..n {
-                s -= self.l[j * (j + 1) / 2 + i] * v[j];
+            for (j, vj) in v.iter().enumerate().skip(i + 1) {
+                s -= self.l[j * (j + 1) / 2 + i] * vj;
             }
             v[i] = s / self.l[i * (i + 1) / 2 + i];
         }
@@ -201,7 +207,14 @@ mod tests {
     use super::*;
 
     fn sp(p: Vector2<f64>, n: Vector2<f64>) -> SurfacePoint {
-        SurfacePoint { p, n, var_pos: 1e-4, var_grad: 1e-3, hits: 1, last_seen: 0 }
+        SurfacePoint {
+            p,
+            n,
+            var_pos: 1e-4,
+            var_grad: 1e-3,
+            hits: 1,
+            last_seen: 0,
+        }
     }
 
     /// Zero level of the GP along a ray from `from` in direction `dir`.
@@ -249,7 +262,9 @@ mod tests {
     #[test]
     fn wall_zero_level_normals_and_variance() {
         // Wall y = 1 seen from below: normals point to −y.
-        let pts: Vec<SurfacePoint> = (0..13).map(|i| sp(Vector2::new(-0.75 + i as f64 * 0.125, 1.0), Vector2::new(0.0, -1.0))).collect();
+        let pts: Vec<SurfacePoint> = (0..13)
+            .map(|i| sp(Vector2::new(-0.75 + i as f64 * 0.125, 1.0), Vector2::new(0.0, -1.0)))
+            .collect();
         let gp = LocalGp::train(&pts, Tps::new(8.0)).unwrap();
         let mut s = Vec::new();
         for x in [-0.5, -0.2, 0.0, 0.31, 0.5] {

@@ -51,7 +51,11 @@ impl Tps {
 
     /// A kernel with region radius `r_max` and ε = `eps_rel`·R.
     pub fn with_eps(r_max: f64, eps_rel: f64) -> Self {
-        Tps { r_max, ln_r: r_max.ln(), eps2: (eps_rel * r_max).powi(2) }
+        Tps {
+            r_max,
+            ln_r: r_max.ln(),
+            eps2: (eps_rel * r_max).powi(2),
+        }
     }
 
     /// k for a distance r (on ρ = √(r² + ε²)).
@@ -113,7 +117,12 @@ mod tests {
     fn derivatives_match_finite_differences() {
         let t = Tps::new(4.0);
         let h = 1e-6;
-        for d in [Vector2::new(0.3, -0.7), Vector2::new(1.5, 0.2), Vector2::new(-0.05, 0.01), Vector2::new(2.5, 2.0)] {
+        for d in [
+            Vector2::new(0.3, -0.7),
+            Vector2::new(1.5, 0.2),
+            Vector2::new(-0.05, 0.01),
+            Vector2::new(2.5, 2.0),
+        ] {
             let kt = t.terms(d);
             // Value matches the scalar form.
             assert!((kt.k - t.k(d.norm())).abs() < 1e-12);
@@ -130,7 +139,11 @@ mod tests {
                     let mut e = Vector2::zeros();
                     e[j] = h;
                     let fd = -(t.terms(d + e).dk[i] - t.terms(d - e).dk[i]) / (2.0 * h);
-                    assert!((fd - kt.ddk[(i, j)]).abs() < 1e-5 * (1.0 + fd.abs()), "ddk {i}{j}: {fd} vs {}", kt.ddk[(i, j)]);
+                    assert!(
+                        (fd - kt.ddk[(i, j)]).abs() < 1e-5 * (1.0 + fd.abs()),
+                        "ddk {i}{j}: {fd} vs {}",
+                        kt.ddk[(i, j)]
+                    );
                 }
             }
         }

@@ -248,7 +248,12 @@ impl GpisMap {
                 // its surface faces the sensor, as the occupancy gradient of
                 // GPisMap's observation model would say. A weak normal.
                 let n = -b.p / range;
-                out.push(Obs { p: b.p, n, var_pos: 4e-4 + (2e-4 * range).powi(2), var_grad: 0.08 });
+                out.push(Obs {
+                    p: b.p,
+                    n,
+                    var_pos: 4e-4 + (2e-4 * range).powi(2),
+                    var_grad: 0.08,
+                });
                 continue;
             }
             mean /= cnt;
@@ -277,7 +282,12 @@ impl GpisMap {
             // The point itself, not its projection on the fitted line: on a
             // curved surface (a pole, a tree) the projection is biased
             // inward; noise is averaged by fusion over scans instead.
-            out.push(Obs { p: b.p, n, var_pos, var_grad });
+            out.push(Obs {
+                p: b.p,
+                n,
+                var_pos,
+                var_grad,
+            });
         }
         out
     }
@@ -311,7 +321,14 @@ impl GpisMap {
                 // Contradicting evidence (a moved object, a bad pose):
                 // a young point is replaced, an established one loses confidence.
                 if sp.hits < 3 {
-                    *sp = SurfacePoint { p: o.p, n: o.n, var_pos: o.var_pos, var_grad: o.var_grad, hits: 1, last_seen: upd };
+                    *sp = SurfacePoint {
+                        p: o.p,
+                        n: o.n,
+                        var_pos: o.var_pos,
+                        var_grad: o.var_grad,
+                        hits: 1,
+                        last_seen: upd,
+                    };
                 } else {
                     sp.var_pos *= 2.0;
                 }
@@ -335,7 +352,14 @@ impl GpisMap {
             }
             return;
         }
-        let sp = SurfacePoint { p: o.p, n: o.n, var_pos: o.var_pos.max(min_var), var_grad: o.var_grad, hits: 1, last_seen: upd };
+        let sp = SurfacePoint {
+            p: o.p,
+            n: o.n,
+            var_pos: o.var_pos.max(min_var),
+            var_grad: o.var_grad,
+            hits: 1,
+            last_seen: upd,
+        };
         let ci = match self.index.get(&key) {
             Some(&ci) => ci,
             None => match self.alloc(key, &o.p) {
@@ -349,7 +373,12 @@ impl GpisMap {
         let cell = &mut self.cells[ci as usize];
         if cell.pts.push(sp).is_err() {
             // Full cell: the new point replaces the least certain one if it is better.
-            let (wk, wv) = cell.pts.iter().enumerate().map(|(k, p)| (k, p.var_pos / p.hits as f64)).fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+            let (wk, wv) = cell
+                .pts
+                .iter()
+                .enumerate()
+                .map(|(k, p)| (k, p.var_pos / p.hits as f64))
+                .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
             if sp.var_pos < wv {
                 cell.pts[wk] = sp;
             } else {
@@ -372,10 +401,20 @@ impl GpisMap {
 
     fn alloc(&mut self, key: Key, near: &Vector2<f64>) -> Option<u32> {
         let ci = if let Some(ci) = self.free.pop() {
-            self.cells[ci as usize] = Cell { key, pts: heapless::Vec::new(), gp: None, dirty: true };
+            self.cells[ci as usize] = Cell {
+                key,
+                pts: heapless::Vec::new(),
+                gp: None,
+                dirty: true,
+            };
             ci
         } else if self.cells.len() < self.cfg.max_cells {
-            self.cells.push(Cell { key, pts: heapless::Vec::new(), gp: None, dirty: true });
+            self.cells.push(Cell {
+                key,
+                pts: heapless::Vec::new(),
+                gp: None,
+                dirty: true,
+            });
             (self.cells.len() - 1) as u32
         } else {
             // Pool full: evict the cell farthest from this observation
@@ -390,7 +429,12 @@ impl GpisMap {
             }
             self.remove(far);
             let ci = self.free.pop()?;
-            self.cells[ci as usize] = Cell { key, pts: heapless::Vec::new(), gp: None, dirty: true };
+            self.cells[ci as usize] = Cell {
+                key,
+                pts: heapless::Vec::new(),
+                gp: None,
+                dirty: true,
+            };
             ci
         };
         self.index.insert(key, ci);
@@ -409,7 +453,12 @@ impl GpisMap {
 
     fn evict_far(&mut self, vehicle: &Vector2<f64>) {
         let r2 = self.cfg.keep_radius_m * self.cfg.keep_radius_m;
-        let far: Vec<u32> = self.index.iter().filter(|(k, _)| (self.centre(**k) - vehicle).norm_squared() > r2).map(|(_, &ci)| ci).collect();
+        let far: Vec<u32> = self
+            .index
+            .iter()
+            .filter(|(k, _)| (self.centre(**k) - vehicle).norm_squared() > r2)
+            .map(|(_, &ci)| ci)
+            .collect();
         for ci in far {
             self.remove(ci);
         }
@@ -515,7 +564,11 @@ impl GpisMap {
                     continue;
                 }
                 let p = sp.p - g * (f / g2);
-                out.push(SurfacePoint { p, n: g / g2.sqrt(), ..*sp });
+                out.push(SurfacePoint {
+                    p,
+                    n: g / g2.sqrt(),
+                    ..*sp
+                });
             }
         }
         out
@@ -555,7 +608,12 @@ mod tests {
         let n = (2.0 * half / step) as i32;
         for i in 0..=n {
             let s = -half + i as f64 * step;
-            for p in [Vector2::new(s, half), Vector2::new(s, -half), Vector2::new(half, s), Vector2::new(-half, s)] {
+            for p in [
+                Vector2::new(s, half),
+                Vector2::new(s, -half),
+                Vector2::new(half, s),
+                Vector2::new(-half, s),
+            ] {
                 v.push(BevPoint { p: p - at, count: 1 });
             }
         }
@@ -579,7 +637,11 @@ mod tests {
 
     #[test]
     fn pool_is_bounded_and_evicts_by_distance() {
-        let cfg = MapConfig { max_cells: 300, keep_radius_m: 30.0, ..MapConfig::default() };
+        let cfg = MapConfig {
+            max_cells: 300,
+            keep_radius_m: 30.0,
+            ..MapConfig::default()
+        };
         let mut m = GpisMap::new(cfg);
         // Drive along a corridor of two walls for 200 m.
         for k in 0..100 {
@@ -587,8 +649,14 @@ mod tests {
             let mut v = Vec::new();
             for i in 0..200 {
                 let x = -20.0 + i as f64 * 0.1;
-                v.push(BevPoint { p: Vector2::new(x, 3.0), count: 1 });
-                v.push(BevPoint { p: Vector2::new(x, -3.0), count: 1 });
+                v.push(BevPoint {
+                    p: Vector2::new(x, 3.0),
+                    count: 1,
+                });
+                v.push(BevPoint {
+                    p: Vector2::new(x, -3.0),
+                    count: 1,
+                });
             }
             m.integrate(&v, &Se2::new(x0, 0.0, 0.0));
             let st = m.stats();

@@ -44,7 +44,12 @@ mod tests {
 
     #[test]
     fn one_centroid_per_voxel() {
-        let pts = vec![Vector2::new(0.01, 0.01), Vector2::new(0.03, 0.05), Vector2::new(-0.05, 0.02), Vector2::new(1.0, 1.0)];
+        let pts = vec![
+            Vector2::new(0.01, 0.01),
+            Vector2::new(0.03, 0.05),
+            Vector2::new(-0.05, 0.02),
+            Vector2::new(1.0, 1.0),
+        ];
         let (mut k, mut out) = (Vec::new(), Vec::new());
         voxel_downsample(&pts, 0.1, &mut k, &mut out);
         assert_eq!(out.len(), 3);

@@ -28,7 +28,15 @@ pub struct GroundEstimate {
 impl GroundEstimate {
     /// A prior with the given pose and a loose uncertainty.
     pub fn prior(height: f64, roll: f64, pitch: f64) -> Self {
-        GroundEstimate { height, roll, pitch, std_height: 0.1, std_roll: 0.05, std_pitch: 0.05, inliers: 0 }
+        GroundEstimate {
+            height,
+            roll,
+            pitch,
+            std_height: 0.1,
+            std_roll: 0.05,
+            std_pitch: 0.05,
+            inliers: 0,
+        }
     }
 
     /// Unit ground normal ("up") in the sensor frame.
@@ -202,7 +210,11 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
     }
     let (_, _, c, cov, used, nl) = sol;
     // The same test on the inliers: a plane explained by one ring is not ground.
-    let mut els: Vec<f64> = pts.iter().filter(|p| (nrm.dot(p) + d).abs() < cfg.ransac_threshold_m * 0.6).map(elevation).collect();
+    let mut els: Vec<f64> = pts
+        .iter()
+        .filter(|p| (nrm.dot(p) + d).abs() < cfg.ransac_threshold_m * 0.6)
+        .map(elevation)
+        .collect();
     els.sort_unstable_by(f64::total_cmp);
     if els.len() < 10 || els[els.len() * 9 / 10] - els[els.len() / 10] < MIN_ELEVATION_SPREAD {
         return None;

@@ -122,7 +122,10 @@ impl Preprocessor {
         if scan.len() > self.cfg.max_points {
             return Err(ScanRejected::Oversized(scan.len()));
         }
-        let gate = RangeGate { min: self.cfg.min_range_m, max: self.cfg.max_range_m };
+        let gate = RangeGate {
+            min: self.cfg.min_range_m,
+            max: self.cfg.max_range_m,
+        };
         let gc = self.cfg.ground;
         let up_prior = prior.up();
         let gate_h = gc.gate(prior);

@@ -93,7 +93,10 @@ impl RecordingMeta {
     pub fn parse(text: &str, path: &Path) -> Result<Self> {
         let raw: RawMeta = toml::from_str(text).map_err(|e| Error::format(path, e.to_string()))?;
         if raw.format != 1 {
-            return Err(Error::format(path, format!("unsupported format {} (this build reads 1)", raw.format)));
+            return Err(Error::format(
+                path,
+                format!("unsupported format {} (this build reads 1)", raw.format),
+            ));
         }
         let mut sensors = Vec::new();
         for s in raw.sensor {
@@ -106,7 +109,10 @@ impl RecordingMeta {
             let mut fields = Vec::new();
             for f in &s.fields {
                 let fld = Field::parse(f).ok_or_else(|| {
-                    Error::format(path, format!("sensor {:?}: unknown field name {:?} (known: x y z intensity ring t)", s.name, f))
+                    Error::format(
+                        path,
+                        format!("sensor {:?}: unknown field name {:?} (known: x y z intensity ring t)", s.name, f),
+                    )
                 })?;
                 if fields.contains(&fld) {
                     return Err(Error::format(path, format!("sensor {:?}: field {:?} listed twice", s.name, f)));
@@ -121,15 +127,26 @@ impl RecordingMeta {
             if !s.nominal.is_finite() {
                 return Err(Error::format(path, format!("sensor {:?}: nominal extrinsic is not finite", s.name)));
             }
-            sensors.push(SensorMeta { name: s.name, fields, nominal: s.nominal });
+            sensors.push(SensorMeta {
+                name: s.name,
+                fields,
+                nominal: s.nominal,
+            });
         }
         if sensors.is_empty() {
             return Err(Error::format(path, "no [[sensor]] entries"));
         }
         if !sensors.iter().any(|s| s.name == raw.reference) {
-            return Err(Error::format(path, format!("reference {:?} is not one of the sensors", raw.reference)));
+            return Err(Error::format(
+                path,
+                format!("reference {:?} is not one of the sensors", raw.reference),
+            ));
         }
-        Ok(RecordingMeta { format: 1, reference: raw.reference, sensors })
+        Ok(RecordingMeta {
+            format: 1,
+            reference: raw.reference,
+            sensors,
+        })
     }
 
     /// Serialises to TOML text.
@@ -225,7 +242,9 @@ impl Recording {
             for ent in rd {
                 let ent = ent.map_err(|e| Error::io(&sdir, e))?;
                 let path = ent.path();
-                let Some(name) = path.file_name().and_then(|n| n.to_str()) else { continue };
+                let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+                    continue;
+                };
                 let Some(stem) = name.strip_suffix(".bin") else { continue };
                 let stamp: u64 = stem
                     .parse()
@@ -234,11 +253,18 @@ impl Recording {
             }
             list.sort_by_key(|r| r.stamp_ns);
             if let Some(w) = list.windows(2).find(|w| w[0].stamp_ns == w[1].stamp_ns) {
-                return Err(Error::format(&w[1].path, format!("duplicate stamp {} (also {})", w[1].stamp_ns, w[0].path.display())));
+                return Err(Error::format(
+                    &w[1].path,
+                    format!("duplicate stamp {} (also {})", w[1].stamp_ns, w[0].path.display()),
+                ));
             }
             scans.push(list);
         }
-        Ok(Recording { dir: dir.to_path_buf(), meta, scans })
+        Ok(Recording {
+            dir: dir.to_path_buf(),
+            meta,
+            scans,
+        })
     }
 
     /// Reads `ground_truth.toml` when present.
@@ -268,10 +294,14 @@ impl Recording {
 /// Decodes packed little-endian f32 records with the given layout.
 pub fn decode_points(bytes: &[u8], fields: &[Field], path: &Path, out: &mut Vec<Point>) -> Result<()> {
     let rec = 4 * fields.len();
-    if bytes.len() % rec != 0 {
+    if !bytes.len().is_multiple_of(rec) {
         return Err(Error::format(
             path,
-            format!("truncated scan: {} bytes is not a whole number of {}-byte records", bytes.len(), rec),
+            format!(
+                "truncated scan: {} bytes is not a whole number of {}-byte records",
+                bytes.len(),
+                rec
+            ),
         ));
     }
     out.clear();
@@ -334,7 +364,11 @@ impl RecordingWriter {
         }
         let p = dir.join("recording.toml");
         fs::write(&p, meta.to_toml()).map_err(|e| Error::io(&p, e))?;
-        Ok(RecordingWriter { dir: dir.to_path_buf(), meta, buf: Vec::new() })
+        Ok(RecordingWriter {
+            dir: dir.to_path_buf(),
+            meta,
+            buf: Vec::new(),
+        })
     }
 
     /// Writes one scan of sensor index `si`.
@@ -389,7 +423,10 @@ future_key = "tolerated"
         let m = RecordingMeta::parse(SPEC_EXAMPLE, Path::new("r.toml")).unwrap();
         assert_eq!(m.reference, "front");
         assert_eq!(m.sensors.len(), 2);
-        assert_eq!(m.sensors[1].fields, vec![Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring]);
+        assert_eq!(
+            m.sensors[1].fields,
+            vec![Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring]
+        );
         assert_eq!(m.sensors[1].nominal.yaw_deg, 180.0);
         let again = RecordingMeta::parse(&m.to_toml(), Path::new("r.toml")).unwrap();
         assert_eq!(again, m);
@@ -405,14 +442,26 @@ future_key = "tolerated"
     #[test]
     fn bad_toml_is_an_error() {
         assert!(RecordingMeta::parse("format = [", Path::new("r.toml")).is_err());
-        assert!(RecordingMeta::parse("format = 2\nreference='a'\n[[sensor]]\nname='a'\nfields=['x','y','z']\nnominal={x=0,y=0,z=0,roll_deg=0,pitch_deg=0,yaw_deg=0}", Path::new("r.toml")).is_err());
+        assert!(RecordingMeta::parse(
+            "format = 2\nreference='a'\n[[sensor]]\nname='a'\nfields=['x','y','z']\nnominal={x=0,y=0,z=0,roll_deg=0,pitch_deg=0,yaw_deg=0}",
+            Path::new("r.toml")
+        )
+        .is_err());
     }
 
     #[test]
     fn points_roundtrip_and_truncation() {
         let fields = [Field::T, Field::X, Field::Ring, Field::Y, Field::Z, Field::Intensity];
         let pts: Vec<Point> = (0..50)
-            .map(|i| Point { x: i as f32 * 0.5, y: -(i as f32), z: 0.25, intensity: 7.0, t: i as f32 * 1e-3, ring: i as u16 % 32, flags: FLAG_HAS_T })
+            .map(|i| Point {
+                x: i as f32 * 0.5,
+                y: -(i as f32),
+                z: 0.25,
+                intensity: 7.0,
+                t: i as f32 * 1e-3,
+                ring: i as u16 % 32,
+                flags: FLAG_HAS_T,
+            })
             .collect();
         let mut b = Vec::new();
         encode_points(&pts, &fields, &mut b);

@@ -25,9 +25,7 @@ pub fn read_source_file(kind: SourceKind, path: &Path, out: &mut Vec<Point>) -> 
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     match kind {
         SourceKind::Kitti => decode_points(&bytes, &[Field::X, Field::Y, Field::Z, Field::Intensity], path, out),
-        SourceKind::Nuscenes => {
-            decode_points(&bytes, &[Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring], path, out)
-        }
+        SourceKind::Nuscenes => decode_points(&bytes, &[Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring], path, out),
         SourceKind::Pcd => read_pcd(&bytes, path, out),
     }
 }
@@ -91,7 +89,10 @@ pub fn read_pcd(bytes: &[u8], path: &Path, out: &mut Vec<Point>) -> Result<()> {
     let mut width_height = (None::<usize>, None::<usize>);
     let data_kind;
     loop {
-        let end = bytes[pos..].iter().position(|&c| c == b'\n').ok_or_else(|| err("PCD header ends before DATA".into()))?;
+        let end = bytes[pos..]
+            .iter()
+            .position(|&c| c == b'\n')
+            .ok_or_else(|| err("PCD header ends before DATA".into()))?;
         let line = std::str::from_utf8(&bytes[pos..pos + end]).map_err(|_| err("PCD header is not text".into()))?;
         pos += end + 1;
         let line = line.trim();
@@ -102,7 +103,9 @@ pub fn read_pcd(bytes: &[u8], path: &Path, out: &mut Vec<Point>) -> Result<()> {
         let key = it.next().unwrap_or("");
         let rest: Vec<&str> = it.collect();
         let nums = |rest: &[&str]| -> Result<Vec<usize>> {
-            rest.iter().map(|t| t.parse::<usize>().map_err(|_| err(format!("PCD {key}: bad number {t:?}")))).collect()
+            rest.iter()
+                .map(|t| t.parse::<usize>().map_err(|_| err(format!("PCD {key}: bad number {t:?}"))))
+                .collect()
         };
         match key {
             "VERSION" | "VIEWPOINT" => {}
@@ -193,7 +196,12 @@ pub fn read_pcd(bytes: &[u8], path: &Path, out: &mut Vec<Point>) -> Result<()> {
             let body = &bytes[pos..];
             let need = npts.checked_mul(rec).ok_or_else(|| err("PCD: POINTS too large".into()))?;
             if body.len() < need {
-                return Err(err(format!("truncated PCD: {} data bytes, POINTS {} needs {}", body.len(), npts, need)));
+                return Err(err(format!(
+                    "truncated PCD: {} data bytes, POINTS {} needs {}",
+                    body.len(),
+                    npts,
+                    need
+                )));
             }
             out.reserve(npts);
             for r in body[..need].chunks_exact(rec) {
@@ -211,7 +219,12 @@ pub fn read_pcd(bytes: &[u8], path: &Path, out: &mut Vec<Point>) -> Result<()> {
             for line in text.lines().filter(|l| !l.trim().is_empty()).take(npts) {
                 let vals: Vec<&str> = line.split_whitespace().collect();
                 if vals.len() != cols.len() {
-                    return Err(err(format!("PCD ascii record {}: {} values, header says {}", out.len() + 1, vals.len(), cols.len())));
+                    return Err(err(format!(
+                        "PCD ascii record {}: {} values, header says {}",
+                        out.len() + 1,
+                        vals.len(),
+                        cols.len()
+                    )));
                 }
                 let mut p = Point::default();
                 for (v, &(_, _, s)) in vals.iter().zip(&cols) {
@@ -263,7 +276,14 @@ pub struct ImportReport {
 /// front/rear dual recording with a known extrinsic.
 /// `sensor_pose` is the source sensor's pose in the vehicle frame (the
 /// nominal of a single-sensor recording).
-pub fn import(kind: SourceKind, src: &Path, out: &Path, split: Option<SplitOptions>, sensor_pose: PoseDeg, period_ns: u64) -> Result<ImportReport> {
+pub fn import(
+    kind: SourceKind,
+    src: &Path,
+    out: &Path,
+    split: Option<SplitOptions>,
+    sensor_pose: PoseDeg,
+    period_ns: u64,
+) -> Result<ImportReport> {
     let files = list_source(kind, src)?;
     let fields = vec![Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring];
     let mut rep = ImportReport::default();
@@ -273,7 +293,11 @@ pub fn import(kind: SourceKind, src: &Path, out: &Path, split: Option<SplitOptio
             let meta = RecordingMeta {
                 format: 1,
                 reference: "lidar".into(),
-                sensors: vec![SensorMeta { name: "lidar".into(), fields, nominal: sensor_pose }],
+                sensors: vec![SensorMeta {
+                    name: "lidar".into(),
+                    fields,
+                    nominal: sensor_pose,
+                }],
             };
             let mut w = RecordingWriter::create(out, meta)?;
             for (i, f) in files.iter().enumerate() {
@@ -293,8 +317,16 @@ pub fn import(kind: SourceKind, src: &Path, out: &Path, split: Option<SplitOptio
                 format: 1,
                 reference: "front".into(),
                 sensors: vec![
-                    SensorMeta { name: "front".into(), fields: fields.clone(), nominal: o.sensor_pose },
-                    SensorMeta { name: "rear".into(), fields, nominal: rear_nominal },
+                    SensorMeta {
+                        name: "front".into(),
+                        fields: fields.clone(),
+                        nominal: o.sensor_pose,
+                    },
+                    SensorMeta {
+                        name: "rear".into(),
+                        fields,
+                        nominal: rear_nominal,
+                    },
                 ],
             };
             let mut w = RecordingWriter::create(out, meta)?;
@@ -330,7 +362,12 @@ pub fn split_scan(pts: &[Point], half_fov: f64, rear_front: &Isometry3<f64>, fro
             front.push(*p);
         } else if (std::f64::consts::PI - az.abs()) <= half_fov {
             let q = rear_front * Point3::new(p.x as f64, p.y as f64, p.z as f64);
-            rear.push(Point { x: q.x as f32, y: q.y as f32, z: q.z as f32, ..*p });
+            rear.push(Point {
+                x: q.x as f32,
+                y: q.y as f32,
+                z: q.z as f32,
+                ..*p
+            });
         }
     }
 }
@@ -357,7 +394,10 @@ mod tests {
         assert_eq!(out.len(), 2);
         assert_eq!((out[1].x, out[1].intensity), (-1.0, 5.0));
         let short = &b[..b.len() - 4000 - 4];
-        assert!(read_pcd(short, Path::new("a.pcd"), &mut out).unwrap_err().to_string().contains("truncated"));
+        assert!(read_pcd(short, Path::new("a.pcd"), &mut out)
+            .unwrap_err()
+            .to_string()
+            .contains("truncated"));
     }
 
     #[test]
@@ -372,11 +412,31 @@ mod tests {
     #[test]
     fn split_puts_halves_in_their_frames() {
         let pts = vec![
-            Point { x: 10.0, y: 1.0, z: 0.0, ..Default::default() },
-            Point { x: -10.0, y: 1.0, z: 0.0, ..Default::default() },
-            Point { x: 0.0, y: 10.0, z: 0.0, ..Default::default() },
+            Point {
+                x: 10.0,
+                y: 1.0,
+                z: 0.0,
+                ..Default::default()
+            },
+            Point {
+                x: -10.0,
+                y: 1.0,
+                z: 0.0,
+                ..Default::default()
+            },
+            Point {
+                x: 0.0,
+                y: 10.0,
+                z: 0.0,
+                ..Default::default()
+            },
         ];
-        let f_rear = PoseDeg { x: -2.0, yaw_deg: 180.0, ..Default::default() }.to_iso();
+        let f_rear = PoseDeg {
+            x: -2.0,
+            yaw_deg: 180.0,
+            ..Default::default()
+        }
+        .to_iso();
         let (mut f, mut r) = (Vec::new(), Vec::new());
         split_scan(&pts, 60f64.to_radians(), &f_rear.inverse(), &mut f, &mut r);
         assert_eq!((f.len(), r.len()), (1, 1));

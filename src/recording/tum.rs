@@ -30,10 +30,16 @@ pub fn parse(text: &str, path: &Path) -> Result<Vec<TimedPose>> {
         }
         if let Some((prev, _)) = out.last() {
             if v[0] <= *prev {
-                return Err(Error::format(path, format!("line {}: stamp {} is not after {}", ln + 1, v[0], prev)));
+                return Err(Error::format(
+                    path,
+                    format!("line {}: stamp {} is not after {}", ln + 1, v[0], prev),
+                ));
             }
         }
-        out.push((v[0], Isometry3::from_parts(Translation3::new(v[1], v[2], v[3]), UnitQuaternion::from_quaternion(q))));
+        out.push((
+            v[0],
+            Isometry3::from_parts(Translation3::new(v[1], v[2], v[3]), UnitQuaternion::from_quaternion(q)),
+        ));
     }
     Ok(out)
 }
@@ -50,7 +56,11 @@ pub fn format(poses: &[TimedPose]) -> String {
     for (t, p) in poses {
         let q = p.rotation.quaternion();
         let v = p.translation.vector;
-        let _ = writeln!(s, "{t:.9} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}", v.x, v.y, v.z, q.i, q.j, q.k, q.w);
+        let _ = writeln!(
+            s,
+            "{t:.9} {:.6} {:.6} {:.6} {:.9} {:.9} {:.9} {:.9}",
+            v.x, v.y, v.z, q.i, q.j, q.k, q.w
+        );
     }
     s
 }
@@ -68,7 +78,12 @@ mod tests {
     #[test]
     fn roundtrip_and_order() {
         let poses: Vec<TimedPose> = (0..10)
-            .map(|i| (1.0 + i as f64 * 0.1, iso_from_xyzrpy(i as f64, 2.0, 0.1, 0.01, -0.02, 0.3 * i as f64)))
+            .map(|i| {
+                (
+                    1.0 + i as f64 * 0.1,
+                    iso_from_xyzrpy(i as f64, 2.0, 0.1, 0.01, -0.02, 0.3 * i as f64),
+                )
+            })
             .collect();
         let back = parse(&format(&poses), Path::new("t.tum")).unwrap();
         for ((t0, p0), (t1, p1)) in poses.iter().zip(&back) {

@@ -73,10 +73,31 @@ pub struct SimOptions {
 
 impl Default for SimOptions {
     fn default() -> Self {
-        let front = PoseDeg { x: 1.6, y: 0.0, z: 1.9, roll_deg: 0.0, pitch_deg: 0.0, yaw_deg: 0.0 };
-        let rear = PoseDeg { x: -1.2, y: 0.05, z: 1.88, roll_deg: 0.3, pitch_deg: -0.2, yaw_deg: 179.2 };
+        let front = PoseDeg {
+            x: 1.6,
+            y: 0.0,
+            z: 1.9,
+            roll_deg: 0.0,
+            pitch_deg: 0.0,
+            yaw_deg: 0.0,
+        };
+        let rear = PoseDeg {
+            x: -1.2,
+            y: 0.05,
+            z: 1.88,
+            roll_deg: 0.3,
+            pitch_deg: -0.2,
+            yaw_deg: 179.2,
+        };
         // Deployed rear off by 0.32 m and 2° (the issue's ≥ 0.3 m / 2° case).
-        let err = PoseDeg { x: 0.25, y: -0.2, z: 0.03, roll_deg: 0.2, pitch_deg: -0.2, yaw_deg: 2.0 };
+        let err = PoseDeg {
+            x: 0.25,
+            y: -0.2,
+            z: 0.03,
+            roll_deg: 0.2,
+            pitch_deg: -0.2,
+            yaw_deg: 2.0,
+        };
         SimOptions {
             seed: 1,
             duration_s: 60.0,
@@ -95,8 +116,18 @@ impl Default for SimOptions {
             dropout: 0.0,
             per_point_time: false,
             sensors: vec![
-                SimSensor { name: "front".into(), truth: front, nominal: front, stamp_offset_s: 0.0 },
-                SimSensor { name: "rear".into(), truth: rear, nominal: compose_deg(&rear, &err), stamp_offset_s: 0.05 },
+                SimSensor {
+                    name: "front".into(),
+                    truth: front,
+                    nominal: front,
+                    stamp_offset_s: 0.0,
+                },
+                SimSensor {
+                    name: "rear".into(),
+                    truth: rear,
+                    nominal: compose_deg(&rear, &err),
+                    stamp_offset_s: 0.05,
+                },
             ],
             change: None,
         }
@@ -137,7 +168,11 @@ impl World {
         };
         let path = Path::new(o.path, len.max(20.0));
         let scene = Scene::generate(&path, &SceneParams { seed: o.seed, ..o.scene });
-        World { path, scene, speed: o.speed }
+        World {
+            path,
+            scene,
+            speed: o.speed,
+        }
     }
 
     /// The vehicle's pose at time `t` (s): on the ground, attitude from its slope.
@@ -197,7 +232,9 @@ pub fn render_scan(o: &SimOptions, world: &World, si: usize, t: f64, rng: &mut R
         for (b, d0) in dirs.iter().enumerate() {
             let ds = Vector3::new(d0.x * ca, d0.x * sa, d0.z);
             let dw = pose.rotation * ds;
-            let Some(r) = world.scene.cast(&origin, &dw, o.max_range, &movers) else { continue };
+            let Some(r) = world.scene.cast(&origin, &dw, o.max_range, &movers) else {
+                continue;
+            };
             if r < o.min_range {
                 continue;
             }
@@ -234,7 +271,15 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
     let meta = RecordingMeta {
         format: 1,
         reference: o.sensors[0].name.clone(),
-        sensors: o.sensors.iter().map(|s| SensorMeta { name: s.name.clone(), fields: fields.clone(), nominal: s.nominal }).collect(),
+        sensors: o
+            .sensors
+            .iter()
+            .map(|s| SensorMeta {
+                name: s.name.clone(),
+                fields: fields.clone(),
+                nominal: s.nominal,
+            })
+            .collect(),
     };
     let writer = RecordingWriter::create(dir, meta)?;
     let mut gt = GroundTruth::default();
@@ -243,7 +288,10 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
     }
     if let Some((at, _)) = o.change {
         let last = o.sensors.len() - 1;
-        let ch = ExtrinsicChange { at_ns: START_NS + (at * 1e9) as u64, extrinsic: truth_at(o, last, at) };
+        let ch = ExtrinsicChange {
+            at_ns: START_NS + (at * 1e9) as u64,
+            extrinsic: truth_at(o, last, at),
+        };
         gt.change.insert(o.sensors[last].name.clone(), vec![ch]);
     }
     writer.write_ground_truth(&gt)?;
@@ -286,7 +334,11 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
             .collect();
         tum::write(&dir.join(format!("{}.tum", s.name)), &poses)?;
     }
-    Ok(SimReport { scans: nscan, points, path_length: world.path.length() })
+    Ok(SimReport {
+        scans: nscan,
+        points,
+        path_length: world.path.length(),
+    })
 }
 
 /// Absolute stamp (ns) of simulation time `t` (s).

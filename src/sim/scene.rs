@@ -13,7 +13,15 @@ use nalgebra::Vector3;
 #[derive(Debug, Clone, Copy)]
 pub enum Shape {
     /// Oriented box: centre (x, y), heading, half-lengths (a along, b across), z range.
-    Box { cx: f64, cy: f64, heading: f64, a: f64, b: f64, z0: f64, z1: f64 },
+    Box {
+        cx: f64,
+        cy: f64,
+        heading: f64,
+        a: f64,
+        b: f64,
+        z0: f64,
+        z1: f64,
+    },
     /// Vertical cylinder.
     Cylinder { cx: f64, cy: f64, r: f64, z0: f64, z1: f64 },
     /// Sphere (tree crowns).
@@ -24,7 +32,15 @@ impl Shape {
     /// Ray parameter of the first hit with `t ∈ (tmin, tmax)`.
     pub fn intersect(&self, o: &Vector3<f64>, d: &Vector3<f64>, tmin: f64, tmax: f64) -> Option<f64> {
         match *self {
-            Shape::Box { cx, cy, heading, a, b, z0, z1 } => {
+            Shape::Box {
+                cx,
+                cy,
+                heading,
+                a,
+                b,
+                z0,
+                z1,
+            } => {
                 let (s, c) = heading.sin_cos();
                 let (ox, oy) = (o.x - cx, o.y - cy);
                 let lo = [c * ox + s * oy, -s * ox + c * oy, o.z];
@@ -190,7 +206,13 @@ pub struct SceneParams {
 
 impl Default for SceneParams {
     fn default() -> Self {
-        SceneParams { seed: 1, density: 1.0, slope: 0.01, undulation: 0.15, movers: 4 }
+        SceneParams {
+            seed: 1,
+            density: 1.0,
+            slope: 0.01,
+            undulation: 0.15,
+            movers: 4,
+        }
     }
 }
 
@@ -249,7 +271,15 @@ impl Scene {
                     let (cx, cy) = (q.x - side * off * sn, q.y + side * off * cs);
                     let tilt = rng.range(-0.15, 0.15);
                     push(
-                        Shape::Box { cx, cy, heading: q.theta + tilt, a: w / 2.0, b: depth / 2.0, z0: -5.0, z1: rng.range(6.0, 20.0) },
+                        Shape::Box {
+                            cx,
+                            cy,
+                            heading: q.theta + tilt,
+                            a: w / 2.0,
+                            b: depth / 2.0,
+                            z0: -5.0,
+                            z1: rng.range(6.0, 20.0),
+                        },
                         7.0,
                         &mut shapes,
                     );
@@ -268,7 +298,15 @@ impl Scene {
                         let (sn, cs) = q.theta.sin_cos();
                         let thick = if rng.uniform() < 0.5 { 0.08 } else { 0.6 }; // fence or hedge
                         push(
-                            Shape::Box { cx: q.x - side * off * sn, cy: q.y + side * off * cs, heading: q.theta + rng.range(-0.05, 0.05), a: w / 2.0, b: thick / 2.0, z0: -1.0, z1: rng.range(1.0, 1.8) },
+                            Shape::Box {
+                                cx: q.x - side * off * sn,
+                                cy: q.y + side * off * cs,
+                                heading: q.theta + rng.range(-0.05, 0.05),
+                                a: w / 2.0,
+                                b: thick / 2.0,
+                                z0: -1.0,
+                                z1: rng.range(1.0, 1.8),
+                            },
                             5.0,
                             &mut shapes,
                         );
@@ -285,15 +323,47 @@ impl Scene {
                 let u = rng.uniform();
                 if u < 0.45 * p.density {
                     let (cx, cy) = at(rng.range(3.6, 4.4));
-                    push(Shape::Box { cx, cy, heading: q.theta + rng.range(-0.05, 0.05), a: 2.3, b: 0.9, z0: -1.0, z1: rng.range(1.4, 1.8) }, 2.4, &mut shapes);
+                    push(
+                        Shape::Box {
+                            cx,
+                            cy,
+                            heading: q.theta + rng.range(-0.05, 0.05),
+                            a: 2.3,
+                            b: 0.9,
+                            z0: -1.0,
+                            z1: rng.range(1.4, 1.8),
+                        },
+                        2.4,
+                        &mut shapes,
+                    );
                 } else if u < 0.65 {
                     let (cx, cy) = at(rng.range(5.5, 7.0));
-                    push(Shape::Cylinder { cx, cy, r: rng.range(0.08, 0.2), z0: -1.0, z1: rng.range(4.0, 8.0) }, 4.0, &mut shapes);
+                    push(
+                        Shape::Cylinder {
+                            cx,
+                            cy,
+                            r: rng.range(0.08, 0.2),
+                            z0: -1.0,
+                            z1: rng.range(4.0, 8.0),
+                        },
+                        4.0,
+                        &mut shapes,
+                    );
                 } else if u < 0.85 {
                     let (cx, cy) = at(rng.range(6.0, 8.0));
                     let h = rng.range(2.5, 3.5);
                     let r = rng.range(1.5, 2.5);
-                    push(Shape::Cylinder { cx, cy, r: rng.range(0.15, 0.3), z0: -1.0, z1: h + 0.5 }, 4.0, &mut shapes);
+                    push(
+                        Shape::Cylinder {
+                            cx,
+                            cy,
+                            r: rng.range(0.15, 0.3),
+                            z0: -1.0,
+                            z1: h + 0.5,
+                        },
+                        4.0,
+                        &mut shapes,
+                    );
                     push(Shape::Sphere { cx, cy, cz: h + r, r }, 3.5, &mut shapes);
                 }
                 s += rng.range(5.0, 14.0);
@@ -306,12 +376,25 @@ impl Scene {
             let off = rng.range(25.0, 45.0);
             let (sn, cs) = q.theta.sin_cos();
             push(
-                Shape::Box { cx: q.x - side * off * sn, cy: q.y + side * off * cs, heading: q.theta + rng.range(-0.6, 0.6), a: rng.range(10.0, 30.0), b: 0.3, z0: -5.0, z1: rng.range(2.0, 4.0) },
+                Shape::Box {
+                    cx: q.x - side * off * sn,
+                    cy: q.y + side * off * cs,
+                    heading: q.theta + rng.range(-0.6, 0.6),
+                    a: rng.range(10.0, 30.0),
+                    b: 0.3,
+                    z0: -5.0,
+                    z1: rng.range(2.0, 4.0),
+                },
                 8.0,
                 &mut shapes,
             );
         }
-        let ground = Ground { sx: p.slope, sy: -0.5 * p.slope, amp: p.undulation, wavelength: 120.0 };
+        let ground = Ground {
+            sx: p.slope,
+            sy: -0.5 * p.slope,
+            amp: p.undulation,
+            wavelength: 120.0,
+        };
         let movers = (0..p.movers)
             .map(|i| {
                 let oncoming = i % 2 == 1;
@@ -344,14 +427,26 @@ impl Scene {
         for (i, s) in shapes.iter().enumerate() {
             let b = s.bounds();
             let (i0, j0) = (((b.0 - x0) / CELL) as usize, ((b.1 - y0) / CELL) as usize);
-            let (i1, j1) = ((((b.2 - x0) / CELL) as usize).min(gw - 1), (((b.3 - y0) / CELL) as usize).min(gh - 1));
+            let (i1, j1) = (
+                (((b.2 - x0) / CELL) as usize).min(gw - 1),
+                (((b.3 - y0) / CELL) as usize).min(gh - 1),
+            );
             for j in j0..=j1 {
                 for ii in i0..=i1 {
                     grid[j * gw + ii].push(i as u32);
                 }
             }
         }
-        Scene { shapes, ground, movers, grid, gx0: x0, gy0: y0, gw, gh }
+        Scene {
+            shapes,
+            ground,
+            movers,
+            grid,
+            gx0: x0,
+            gy0: y0,
+            gw,
+            gh,
+        }
     }
 
     /// Casts a ray (unit `d`); `movers` are the moving shapes at this instant.
@@ -373,8 +468,16 @@ impl Scene {
             let step_j: i64 = if dy >= 0.0 { 1 } else { -1 };
             let tdx = if dx.abs() > 1e-12 { (1.0 / dx).abs() } else { f64::INFINITY };
             let tdy = if dy.abs() > 1e-12 { (1.0 / dy).abs() } else { f64::INFINITY };
-            let mut tx = if dx.abs() > 1e-12 { ((if dx > 0.0 { i as f64 + 1.0 } else { i as f64 }) - px) / dx } else { f64::INFINITY };
-            let mut ty = if dy.abs() > 1e-12 { ((if dy > 0.0 { j as f64 + 1.0 } else { j as f64 }) - py) / dy } else { f64::INFINITY };
+            let mut tx = if dx.abs() > 1e-12 {
+                ((if dx > 0.0 { i as f64 + 1.0 } else { i as f64 }) - px) / dx
+            } else {
+                f64::INFINITY
+            };
+            let mut ty = if dy.abs() > 1e-12 {
+                ((if dy > 0.0 { j as f64 + 1.0 } else { j as f64 }) - py) / dy
+            } else {
+                f64::INFINITY
+            };
             let mut t_enter = 0.0;
             while t_enter < best {
                 if i >= 0 && j >= 0 && (i as usize) < self.gw && (j as usize) < self.gh {
@@ -383,7 +486,11 @@ impl Scene {
                             best = t;
                         }
                     }
-                } else if (i < 0 && step_i < 0) || (j < 0 && step_j < 0) || (i >= self.gw as i64 && step_i > 0) || (j >= self.gh as i64 && step_j > 0) {
+                } else if (i < 0 && step_i < 0)
+                    || (j < 0 && step_j < 0)
+                    || (i >= self.gw as i64 && step_i > 0)
+                    || (j >= self.gh as i64 && step_j > 0)
+                {
                     break;
                 }
                 if tx < ty {
@@ -409,7 +516,15 @@ impl Scene {
                 let (sn, cs) = q.theta.sin_cos();
                 let (cx, cy) = (q.x - m.offset * sn, q.y + m.offset * cs);
                 let gz = self.ground.z(cx, cy);
-                Shape::Box { cx, cy, heading: q.theta, a: 2.3, b: 0.9, z0: gz - 0.5, z1: gz + 1.6 }
+                Shape::Box {
+                    cx,
+                    cy,
+                    heading: q.theta,
+                    a: 2.3,
+                    b: 0.9,
+                    z0: gz - 0.5,
+                    z1: gz + 1.6,
+                }
             })
             .collect()
     }
@@ -423,18 +538,42 @@ mod tests {
     fn shapes_intersect() {
         let o = Vector3::new(0.0, 0.0, 1.0);
         let d = Vector3::new(1.0, 0.0, 0.0);
-        let b = Shape::Box { cx: 10.0, cy: 0.0, heading: 0.3, a: 1.0, b: 1.0, z0: 0.0, z1: 3.0 };
+        let b = Shape::Box {
+            cx: 10.0,
+            cy: 0.0,
+            heading: 0.3,
+            a: 1.0,
+            b: 1.0,
+            z0: 0.0,
+            z1: 3.0,
+        };
         let t = b.intersect(&o, &d, 0.0, 100.0).unwrap();
         assert!(t > 8.5 && t < 9.5);
-        let c = Shape::Cylinder { cx: 5.0, cy: 0.0, r: 0.5, z0: 0.0, z1: 3.0 };
+        let c = Shape::Cylinder {
+            cx: 5.0,
+            cy: 0.0,
+            r: 0.5,
+            z0: 0.0,
+            z1: 3.0,
+        };
         assert!((c.intersect(&o, &d, 0.0, 100.0).unwrap() - 4.5).abs() < 1e-9);
-        let s = Shape::Sphere { cx: 5.0, cy: 0.0, cz: 1.0, r: 1.0 };
+        let s = Shape::Sphere {
+            cx: 5.0,
+            cy: 0.0,
+            cz: 1.0,
+            r: 1.0,
+        };
         assert!((s.intersect(&o, &d, 0.0, 100.0).unwrap() - 4.0).abs() < 1e-9);
     }
 
     #[test]
     fn ground_hit_matches_height() {
-        let g = Ground { sx: 0.02, sy: -0.01, amp: 0.2, wavelength: 50.0 };
+        let g = Ground {
+            sx: 0.02,
+            sy: -0.01,
+            amp: 0.2,
+            wavelength: 50.0,
+        };
         let o = Vector3::new(3.0, 1.0, g.z(3.0, 1.0) + 1.9);
         let d = Vector3::new(1.0, 0.2, -0.06).normalize();
         let t = g.intersect(&o, &d, 200.0).unwrap();

@@ -92,7 +92,10 @@ impl Path {
                 let r = ((length - 2.0 * RAMP) / (4.0 + 3.0 * std::f64::consts::PI)).max(5.0);
                 let start = Se2::new(0.0, 0.0, q / 2.0);
                 let miss = |l: f64| {
-                    let e = integrate(&[Piece::Line(l), Piece::Turn(3.0 * q, r)], start, false).last().map(|x| x.0).unwrap_or(start);
+                    let e = integrate(&[Piece::Line(l), Piece::Turn(3.0 * q, r)], start, false)
+                        .last()
+                        .map(|x| x.0)
+                        .unwrap_or(start);
                     e.x + e.y
                 };
                 let (mut l0, mut l1) = (r, r * 1.1);
@@ -106,14 +109,28 @@ impl Path {
                     l1 = l2.max(0.5);
                     f1 = miss(l1);
                 }
-                vec![Piece::Line(l1), Piece::Turn(3.0 * q, r), Piece::Line(2.0 * l1), Piece::Turn(-3.0 * q, r), Piece::Line(l1)]
+                vec![
+                    Piece::Line(l1),
+                    Piece::Turn(3.0 * q, r),
+                    Piece::Line(2.0 * l1),
+                    Piece::Turn(-3.0 * q, r),
+                    Piece::Line(l1),
+                ]
             }
         };
         // The figure-eight starts at the crossing heading 45°.
-        let start = if kind == PathKind::FigureEight { Se2::new(0.0, 0.0, q / 2.0) } else { Se2::IDENTITY };
+        let start = if kind == PathKind::FigureEight {
+            Se2::new(0.0, 0.0, q / 2.0)
+        } else {
+            Se2::IDENTITY
+        };
         let table = integrate(&pieces, start, true);
         let n = table.len() - 1;
-        Path { table, length: n as f64 * DS, closed: kind != PathKind::Straight }
+        Path {
+            table,
+            length: n as f64 * DS,
+            closed: kind != PathKind::Straight,
+        }
     }
 
     /// Total length (m).
@@ -123,7 +140,11 @@ impl Path {
 
     /// Pose and signed curvature at arc length `s` (wrapping for closed paths).
     pub fn at(&self, s: f64) -> (Se2, f64) {
-        let s = if self.closed { s.rem_euclid(self.length) } else { s.clamp(0.0, self.length) };
+        let s = if self.closed {
+            s.rem_euclid(self.length)
+        } else {
+            s.clamp(0.0, self.length)
+        };
         let f = s / DS;
         let i = (f.floor() as usize).min(self.table.len() - 2);
         let u = f - i as f64;
@@ -153,7 +174,11 @@ fn integrate(pieces: &[Piece], start: Se2, with_curvature: bool) -> Vec<(Se2, f6
         let s = i as f64 * DS;
         let km = kappa(s + DS / 2.0);
         let th_mid = pose.theta + km * DS / 2.0;
-        pose = Se2::new(pose.x + DS * th_mid.cos(), pose.y + DS * th_mid.sin(), wrap_angle(pose.theta + km * DS));
+        pose = Se2::new(
+            pose.x + DS * th_mid.cos(),
+            pose.y + DS * th_mid.sin(),
+            wrap_angle(pose.theta + km * DS),
+        );
         let k = if with_curvature { kappa(s + DS) } else { 0.0 };
         table.push((pose, k));
     }
@@ -171,7 +196,10 @@ mod tests {
             assert!((p.length() - len).abs() < 0.05 * len, "{kind:?} length {}", p.length());
             let (end, _) = p.at(p.length() - 1e-9);
             let (st, _) = p.at(0.0);
-            assert!((end.t() - st.t()).norm() < 0.05 && wrap_angle(end.theta - st.theta).abs() < 1e-3, "{kind:?} closes: {end:?} vs {st:?}");
+            assert!(
+                (end.t() - st.t()).norm() < 0.05 && wrap_angle(end.theta - st.theta).abs() < 1e-3,
+                "{kind:?} closes: {end:?} vs {st:?}"
+            );
             let mut prev = p.at(0.0);
             for i in 1..(p.length() * 10.0) as usize {
                 let q = p.at(i as f64 * 0.1);

@@ -1,0 +1,161 @@
+//! Malformed recordings and scans: clear errors that name the file, counted
+//! drops, never a panic.
+
+mod common;
+
+use selfcal::geometry::PoseDeg;
+use selfcal::recording::{Field, Recording, RecordingMeta, RecordingWriter, SensorMeta};
+use selfcal::scan::Point;
+use selfcal::track::{ScanDropped, SensorTrack, TrackConfig};
+use std::process::Command;
+
+fn small_recording(dir: &std::path::Path) {
+    let meta = RecordingMeta {
+        format: 1,
+        reference: "front".into(),
+        sensors: vec![SensorMeta {
+            name: "front".into(),
+            fields: vec![Field::X, Field::Y, Field::Z, Field::Intensity],
+            nominal: PoseDeg::default(),
+        }],
+    };
+    let mut w = RecordingWriter::create(dir, meta).unwrap();
+    let pts: Vec<Point> = (0..100)
+        .map(|i| Point {
+            x: 5.0 + i as f32 * 0.1,
+            y: 1.0,
+            z: 0.2,
+            ..Default::default()
+        })
+        .collect();
+    for k in 0..3 {
+        w.write_scan(0, 1_000_000_000 + k * 100_000_000, &pts).unwrap();
+    }
+}
+
+fn selfcal(args: &[&str]) -> (i32, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_selfcal")).args(args).output().unwrap();
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
+#[test]
+fn writer_reader_roundtrip_is_lossless() {
+    let d = common::TempDir::new("rt");
+    small_recording(d.path());
+    let rec = Recording::open(d.path()).unwrap();
+    assert_eq!(rec.scans[0].len(), 3);
+    let pts = rec.read_scan(0, &rec.scans[0][1]).unwrap();
+    assert_eq!(pts.len(), 100);
+    assert_eq!(pts[7].x, 5.0 + 7.0 * 0.1);
+}
+
+#[test]
+fn truncated_scan_names_the_file_and_exits_3() {
+    let d = common::TempDir::new("trunc");
+    small_recording(d.path());
+    let f = d.path().join("front/1100000000.bin");
+    let b = std::fs::read(&f).unwrap();
+    std::fs::write(&f, &b[..b.len() - 5]).unwrap();
+    let rec = Recording::open(d.path()).unwrap();
+    let e = rec.read_scan(0, &rec.scans[0][1]).unwrap_err().to_string();
+    assert!(e.contains("1100000000.bin") && e.contains("truncated"), "{e}");
+    let (code, err) = selfcal(&[
+        "odometry",
+        d.path().to_str().unwrap(),
+        "--out",
+        d.path().join("t.tum").to_str().unwrap(),
+    ]);
+    assert_eq!(code, 3, "{err}");
+    assert!(err.contains("1100000000.bin"), "{err}");
+}
+
+#[test]
+fn bad_toml_and_unknown_field_are_errors() {
+    let d = common::TempDir::new("toml");
+    small_recording(d.path());
+    let p = d.path().join("recording.toml");
+    let good = std::fs::read_to_string(&p).unwrap();
+    std::fs::write(&p, "format = 1\nreference = \n").unwrap();
+    let e = Recording::open(d.path()).unwrap_err().to_string();
+    assert!(e.contains("recording.toml"), "{e}");
+    std::fs::write(&p, good.replace("\"intensity\"", "\"intensty\"")).unwrap();
+    let e = Recording::open(d.path()).unwrap_err().to_string();
+    assert!(e.contains("intensty") && e.contains("recording.toml"), "{e}");
+    let (code, _) = selfcal(&["odometry", d.path().to_str().unwrap(), "--out", "/dev/null"]);
+    assert_eq!(code, 3);
+}
+
+#[test]
+fn missing_scan_folder_and_bad_names_are_errors() {
+    let d = common::TempDir::new("missing");
+    small_recording(d.path());
+    std::fs::write(d.path().join("front/notastamp.bin"), b"").unwrap();
+    let e = Recording::open(d.path()).unwrap_err().to_string();
+    assert!(e.contains("notastamp.bin"), "{e}");
+    std::fs::remove_dir_all(d.path().join("front")).unwrap();
+    let e = Recording::open(d.path()).unwrap_err().to_string();
+    assert!(e.contains("front"), "{e}");
+}
+
+#[test]
+fn track_counts_bad_points_and_drops_bad_scans() {
+    let mut tr = SensorTrack::new(
+        "s",
+        &PoseDeg {
+            z: 1.9,
+            ..Default::default()
+        },
+        TrackConfig::default(),
+    );
+    let mut pts: Vec<Point> = (0..2000)
+        .map(|i| {
+            let a = i as f32 * 0.003;
+            Point {
+                x: 10.0 * a.cos(),
+                y: 10.0 * a.sin(),
+                z: 0.5,
+                ..Default::default()
+            }
+        })
+        .collect();
+    pts.push(Point {
+        x: f32::NAN,
+        ..Default::default()
+    });
+    pts.push(Point {
+        x: f32::INFINITY,
+        ..Default::default()
+    });
+    pts.push(Point::default());
+    pts.push(Point {
+        x: 500.0,
+        ..Default::default()
+    });
+    tr.process(1_000, &pts).unwrap();
+    let c = tr.counters();
+    assert_eq!(c.invalid_points.non_finite, 2);
+    assert_eq!(c.invalid_points.origin, 1);
+    assert_eq!(c.invalid_points.too_far, 1);
+    // Out of order and repeated stamps are dropped, not processed.
+    assert!(matches!(tr.process(1_000, &pts), Err(ScanDropped::OutOfOrder { .. })));
+    assert!(matches!(tr.process(500, &pts), Err(ScanDropped::OutOfOrder { .. })));
+    // Empty and all-invalid scans are rejected.
+    assert!(tr.process(2_000, &[]).is_err());
+    assert!(tr
+        .process(
+            3_000,
+            &[Point {
+                x: f32::NAN,
+                ..Default::default()
+            }; 10]
+        )
+        .is_err());
+    // Oversized scans are rejected before any work.
+    let mut cfg = TrackConfig::default();
+    cfg.preprocess.max_points = 100;
+    let mut small = SensorTrack::new("s", &PoseDeg::default(), cfg);
+    assert!(small.process(1, &pts).is_err());
+    assert_eq!(tr.counters().dropped_scans, 4);
+    // The track still works afterwards.
+    assert!(tr.process(100_000_000, &pts).is_ok());
+}

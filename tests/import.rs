@@ -1,0 +1,83 @@
+//! The importers on the real 64-beam scans in `shared/data/kitti-straight-22`.
+
+mod common;
+
+use selfcal::geometry::{se2_of_iso, PoseDeg};
+use selfcal::recording::import::{import, list_source, read_source_file, SourceKind, SplitOptions};
+use selfcal::recording::Recording;
+
+#[test]
+fn pcd_files_read_exactly_points_records() {
+    let dir = common::shared_data().join("kitti-straight-22");
+    let files = list_source(SourceKind::Pcd, &dir).unwrap();
+    assert_eq!(files.len(), 22);
+    let mut pts = Vec::new();
+    for f in &files {
+        read_source_file(SourceKind::Pcd, f, &mut pts).unwrap();
+        let head = std::fs::read(f).unwrap();
+        let text = String::from_utf8_lossy(&head[..400.min(head.len())]);
+        let n: usize = text
+            .lines()
+            .find(|l| l.starts_with("POINTS"))
+            .unwrap()
+            .split_whitespace()
+            .nth(1)
+            .unwrap()
+            .parse()
+            .unwrap();
+        assert_eq!(pts.len(), n, "{}", f.display());
+        assert!(pts.len() > 100_000);
+        // A 64-beam sensor ~1.7 m over the road: most points are finite and in range.
+        let finite = pts.iter().filter(|p| p.x.is_finite() && p.x.abs() < 150.0).count();
+        assert!(finite as f64 > 0.99 * n as f64);
+    }
+}
+
+#[test]
+fn dual_split_and_odometry_on_real_scans() {
+    let out = common::TempDir::new("kitti");
+    let split = SplitOptions {
+        fov_deg: 120.0,
+        sensor_pose: PoseDeg {
+            z: 1.73,
+            ..Default::default()
+        },
+        front_rear: PoseDeg {
+            x: -0.5,
+            y: 0.05,
+            z: -0.02,
+            roll_deg: 0.3,
+            pitch_deg: -0.2,
+            yaw_deg: 179.2,
+        },
+        nominal_perturbation: PoseDeg {
+            x: 0.25,
+            y: -0.2,
+            yaw_deg: 2.0,
+            ..Default::default()
+        },
+        period_ns: 100_000_000,
+        start_ns: 1_000_000_000,
+    };
+    let rep = import(
+        SourceKind::Pcd,
+        &common::shared_data().join("kitti-straight-22"),
+        out.path(),
+        Some(split),
+        PoseDeg::default(),
+        100_000_000,
+    )
+    .unwrap();
+    assert_eq!(rep.scans, 22);
+    let rec = Recording::open(out.path()).unwrap();
+    let gt = rec.ground_truth().unwrap().unwrap();
+    assert!((gt.extrinsic["rear"].yaw_deg.abs() - 179.2).abs() < 1e-6);
+    // Both halves see the ~17 m straight drive (under 1° of yaw).
+    for s in ["front", "rear"] {
+        let traj = common::run_odometry(&rec, s);
+        let last = se2_of_iso(&traj.last().unwrap().1);
+        let dist = (last.x * last.x + last.y * last.y).sqrt();
+        assert!((15.5..18.5).contains(&dist), "{s}: {dist} m");
+        assert!(last.theta.to_degrees().abs() < 1.5, "{s}: yaw {}", last.theta.to_degrees());
+    }
+}

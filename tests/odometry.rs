@@ -1,0 +1,51 @@
+//! Odometry accuracy on the project's own simulated 60 s urban loop
+//! (32 beams, 120° FoV), against the targets.
+
+mod common;
+
+use selfcal::eval::odometry_errors;
+use selfcal::recording::{tum, Recording};
+use selfcal::sim::{simulate, SimOptions};
+
+fn check(noise: f64, seed: u64, sensors: &[&str], max_trans_pct: f64, max_rot: f64, max_yaw_1s: Option<f64>) {
+    let dir = common::TempDir::new(&format!("odo{seed}"));
+    let o = SimOptions {
+        seed,
+        range_noise: noise,
+        ..SimOptions::default()
+    };
+    simulate(&o, dir.path()).unwrap();
+    let rec = Recording::open(dir.path()).unwrap();
+    for s in sensors {
+        let est = common::run_odometry(&rec, s);
+        let gt = tum::read(&dir.path().join(format!("{s}.tum"))).unwrap();
+        let e = odometry_errors(&est, &gt);
+        eprintln!("noise {noise} {s}: {e:?}");
+        assert!(e.segments > 400, "{e:?}");
+        assert!(
+            e.trans_pct <= max_trans_pct,
+            "{s}: relative translation {:.3} % > {max_trans_pct}",
+            e.trans_pct
+        );
+        assert!(
+            e.rot_deg_per_100m <= max_rot,
+            "{s}: rotation {:.3} deg/100 m > {max_rot}",
+            e.rot_deg_per_100m
+        );
+        if let Some(m) = max_yaw_1s {
+            assert!(e.yaw_rms_1s_deg <= m, "{s}: 1 s yaw RMS {:.4} deg > {m}", e.yaw_rms_1s_deg);
+        }
+    }
+}
+
+#[test]
+fn clean_loop_meets_targets() {
+    // Targets: ≤ 0.3 %, ≤ 0.1 deg/100 m, ≤ 0.02 deg RMS over 1 s.
+    check(0.0, 1, &["front", "rear"], 0.3, 0.1, Some(0.02));
+}
+
+#[test]
+fn noisy_loop_meets_target() {
+    // Target with 0.05 m range noise: ≤ 0.6 %.
+    check(0.05, 2, &["front", "rear"], 0.6, 0.3, None);
+}
