@@ -35,6 +35,9 @@ pub struct OdometryConfig {
     pub var_half_weight: f64,
     /// Fewer usable points than this: the registration fails.
     pub min_points: usize,
+    /// At most this many scan points enter the registration (an even
+    /// subsample): past ~1500 the estimate stops improving, the cost not.
+    pub max_points: usize,
     /// σ of the constant-velocity prediction's translation, per scan (m).
     pub prior_sigma_m: f64,
     /// σ of the prediction's yaw, per scan (deg).
@@ -51,6 +54,7 @@ impl Default for OdometryConfig {
             max_residual_m: 0.6,
             var_half_weight: 0.002,
             min_points: 30,
+            max_points: 1500,
             prior_sigma_m: 0.2,
             prior_sigma_deg: 1.0,
         }
@@ -88,6 +92,14 @@ pub fn register(
     cfg: &OdometryConfig,
     scratch: &mut Vec<f64>,
 ) -> Option<Registration> {
+    let stride = scan.len().div_ceil(cfg.max_points.max(1)).max(1);
+    let sub: Vec<BevPoint>;
+    let scan = if stride > 1 {
+        sub = scan.iter().step_by(stride).copied().collect();
+        &sub[..]
+    } else {
+        scan
+    };
     // Confidence weights from the GP variance, once at the initial pose:
     // the variance changes slowly and is the costly part of a query.
     let conf: Vec<f32> = scan

@@ -94,6 +94,20 @@ pub struct Preprocessor {
     seq: u64,
     /// Lowest height above the plane per cell of a square grid around the sensor.
     local_min: Vec<f32>,
+    /// Points of the height band, levelled (derived values, not raw copies).
+    band: Vec<BandPoint>,
+}
+
+/// A height-band point between the two passes.
+#[derive(Debug, Clone, Copy)]
+struct BandPoint {
+    x: f64,
+    y: f64,
+    h: f32,
+    r: f32,
+    cell: u32,
+    /// Point time, NaN when the scan has none.
+    t: f32,
 }
 
 impl Preprocessor {
@@ -145,10 +159,13 @@ impl Preprocessor {
         self.local_min.clear();
         self.local_min.resize(side * side, f32::INFINITY);
         let cell_of = |q: &Vector3<f64>| -> Option<usize> {
-            let i = (q.x / cell).floor() as i64 + half as i64;
-            let j = (q.y / cell).floor() as i64 + half as i64;
-            (i >= 0 && j >= 0 && (i as usize) < side && (j as usize) < side).then(|| j as usize * side + i as usize)
+            // Offset to positive before truncating: cheaper than floor().
+            let i = (q.x / cell + half as f64) as i64;
+            let j = (q.y / cell + half as f64) as i64;
+            (q.x / cell + half as f64 >= 0.0 && q.y / cell + half as f64 >= 0.0 && (i as usize) < side && (j as usize) < side)
+                .then(|| j as usize * side + i as usize)
         };
+        self.band.clear();
         for pt in scan {
             let r2 = match gate.check(pt) {
                 Ok(r2) => r2 as f64,
@@ -164,37 +181,31 @@ impl Preprocessor {
                 self.cands.push(p);
             }
             if r2 < bev_r2 {
-                if let Some(c) = cell_of(&(tilt * p)) {
-                    let h = level.height_of(&up_level, &p) as f32;
-                    if h < self.local_min[c] {
-                        self.local_min[c] = h;
+                let q = tilt * p;
+                if let Some(c) = cell_of(&q) {
+                    let h = level.height_of(&up_level, &p);
+                    if (h as f32) < self.local_min[c] {
+                        self.local_min[c] = h as f32;
+                    }
+                    if h >= self.cfg.band_min_m && h <= self.cfg.band_max_m {
+                        let t = if pt.flags & FLAG_HAS_T != 0 { pt.t } else { f32::NAN };
+                        self.band.push(BandPoint { x: q.x, y: q.y, h: h as f32, r: r as f32, cell: c as u32, t });
                     }
                 }
             }
         }
-        // Pass 2: the non-ground points of the band, flattened.
-        for pt in scan {
-            let Ok(r2) = gate.check(pt) else { continue };
-            let r2 = r2 as f64;
-            if r2 >= bev_r2 {
+        // Pass 2, over the band only: drop ground that bends above the
+        // plane, flatten the rest.
+        for bp in &self.band {
+            let m = self.local_min[bp.cell as usize] as f64;
+            let h = bp.h as f64;
+            if h - m < self.cfg.local_ground_m && m < self.cfg.band_min_m + self.cfg.ground_bend_per_m * bp.r as f64 {
                 continue;
             }
-            let p = Vector3::new(pt.x as f64, pt.y as f64, pt.z as f64);
-            let h = level.height_of(&up_level, &p);
-            if h < self.cfg.band_min_m || h > self.cfg.band_max_m {
-                continue;
-            }
-            let q = tilt * p;
-            if let Some(c) = cell_of(&q) {
-                let m = self.local_min[c] as f64;
-                if h - m < self.cfg.local_ground_m && m < self.cfg.band_min_m + self.cfg.ground_bend_per_m * r2.sqrt() {
-                    continue; // ground that bends above the plane
-                }
-            }
-            let mut f = Vector2::new(q.x, q.y);
-            if let (Some(m), true) = (motion, pt.flags & FLAG_HAS_T != 0) {
+            let mut f = Vector2::new(bp.x, bp.y);
+            if let (Some(m), false) = (motion, bp.t.is_nan()) {
                 // First-order de-skew to the scan stamp: p(0) = Exp(v·t)·p(t).
-                let t = pt.t as f64;
+                let t = bp.t as f64;
                 let (s, c) = (m.z * t).sin_cos();
                 f = Vector2::new(c * f.x - s * f.y + m.x * t, s * f.x + c * f.y + m.y * t);
             }
