@@ -74,7 +74,16 @@ fn kitti(c: &mut Criterion) {
         })
         .collect();
     let n = scans.iter().map(|s| s.1.len()).sum::<usize>() / scans.len();
-    bench_sequence(c, &format!("track/kitti_{}k", n / 1000), &scans, PoseDeg { z: 1.73, ..Default::default() }, 2);
+    bench_sequence(
+        c,
+        &format!("track/kitti_{}k", n / 1000),
+        &scans,
+        PoseDeg {
+            z: 1.73,
+            ..Default::default()
+        },
+        2,
+    );
 }
 
 criterion_group! {

@@ -62,8 +62,9 @@ pub fn odometry_errors(est: &[TimedPose], gt: &[TimedPose]) -> OdometryErrors {
                 break;
             };
             let e = rel_err(i, j);
-            te += e.t().norm() / len;
-            re += wrap_angle(e.theta).abs().to_degrees() / len;
+            let d = dist[j] - dist[i];
+            te += e.t().norm() / d;
+            re += wrap_angle(e.theta).abs().to_degrees() / d;
             segs += 1;
         }
     }

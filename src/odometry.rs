@@ -121,7 +121,7 @@ pub fn register(
     // The final scale adapts to the residual noise (1.4826·MAD of the
     // inlier residuals, as KISS-ICP adapts its threshold): a 3 cm kernel
     // on 5 cm range noise makes the cost too bumpy to converge.
-    let mut floor = cfg.robust_m;
+    let mut floor = cfg.robust_start_m.max(cfg.robust_m);
     let mut absres: Vec<f64> = Vec::with_capacity(scan.len());
     for it in 1..=cfg.max_iterations {
         absres.clear();
@@ -188,12 +188,13 @@ pub fn register(
             converged: step < cfg.converge_m && scale <= floor,
         };
         last = Some(reg);
-        // The floor is re-estimated only while annealing: once the kernel
-        // stops moving, the weights must too, or Gauss–Newton never settles.
-        if scale > floor && absres.len() >= cfg.min_points {
+        // The floor follows the residual noise down but never back up: a
+        // misaligned start must not freeze a wide kernel, and weights that
+        // can only tighten let Gauss–Newton settle.
+        if absres.len() >= cfg.min_points {
             let mid = absres.len() / 2;
             let (_, med, _) = absres.select_nth_unstable_by(mid, f64::total_cmp);
-            floor = (2.0 * 1.4826 * *med).clamp(cfg.robust_m, cfg.robust_start_m);
+            floor = floor.min((2.0 * 1.4826 * *med).clamp(cfg.robust_m, cfg.robust_start_m));
         }
         let annealed = scale <= floor;
         scale = (scale * 0.5).max(floor);

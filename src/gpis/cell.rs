@@ -39,49 +39,82 @@ pub struct FieldSample {
     pub var: f64,
 }
 
+/// Most training points one GP takes.
+pub const MAX_TRAIN: usize = 16;
+
 /// Gradient noise above which a normal is not used as an observation.
 pub const GRAD_TRUST_VAR: f64 = 0.1;
 
 /// A trained local GP.
 #[derive(Debug, Clone)]
 pub struct LocalGp {
-    xs: Vec<Vector2<f64>>,
-    has_grad: Vec<bool>,
-    alpha: Vec<f64>,
+    xs: heapless::Vec<Vector2<f64>, MAX_TRAIN>,
+    has_grad: heapless::Vec<bool, MAX_TRAIN>,
+    alpha: heapless::Vec<f64, { 3 * MAX_TRAIN }>,
     /// Packed lower Cholesky factor, row-major: row i holds L[i][0..=i].
-    l: Vec<f64>,
+    /// f32 is plenty for the variance, the only thing it serves; the mean
+    /// uses α, solved in f64.
+    l: heapless::Vec<f32, { 3 * MAX_TRAIN * (3 * MAX_TRAIN + 1) / 2 }>,
     kern: Tps,
 }
 
 impl LocalGp {
+    /// An untrained GP (no field) with `kern`.
+    pub fn new(kern: Tps) -> LocalGp {
+        LocalGp {
+            xs: heapless::Vec::new(),
+            has_grad: heapless::Vec::new(),
+            alpha: heapless::Vec::new(),
+            l: heapless::Vec::new(),
+            kern,
+        }
+    }
+
     /// Trains on `pts`. Returns `None` when there is nothing to train on or
     /// the covariance is not positive definite (then the cell has no field).
     pub fn train(pts: &[SurfacePoint], kern: Tps) -> Option<LocalGp> {
+        let mut gp = LocalGp::new(kern);
+        gp.fit(pts).then_some(gp)
+    }
+
+    /// Re-trains in place. Storage is fixed-size (at most `MAX_TRAIN`
+    /// points): a map retrains thousands of cells a minute, and the pool's
+    /// memory must not depend on what it saw. Extra points are ignored.
+    pub fn fit(&mut self, pts: &[SurfacePoint]) -> bool {
+        self.xs.clear();
+        self.has_grad.clear();
+        self.alpha.clear();
+        self.l.clear();
         if pts.is_empty() {
-            return None;
+            return false;
         }
-        let xs: Vec<Vector2<f64>> = pts.iter().map(|p| p.p).collect();
-        let has_grad: Vec<bool> = pts.iter().map(|p| p.var_grad <= GRAD_TRUST_VAR).collect();
+        let pts = &pts[..pts.len().min(MAX_TRAIN)];
+        for p in pts {
+            let _ = self.xs.push(p.p);
+            let _ = self.has_grad.push(p.var_grad <= GRAD_TRUST_VAR);
+        }
+        let kern = self.kern;
+        let xs = &self.xs;
         // Row index of each observation: (point, component 0 = value, 1/2 = gradient x/y).
-        let mut rows: Vec<(usize, u8)> = Vec::with_capacity(pts.len() * 3);
-        for (i, g) in has_grad.iter().enumerate() {
-            rows.push((i, 0));
+        let mut rows: heapless::Vec<(u8, u8), { 3 * MAX_TRAIN }> = heapless::Vec::new();
+        for (i, g) in self.has_grad.iter().enumerate().take(MAX_TRAIN) {
+            let _ = rows.push((i as u8, 0));
             if *g {
-                rows.push((i, 1));
-                rows.push((i, 2));
+                let _ = rows.push((i as u8, 1));
+                let _ = rows.push((i as u8, 2));
             }
         }
         let n = rows.len();
-        let mut y = vec![0.0; n];
+        let mut y = [0.0f64; 3 * MAX_TRAIN];
         let mut k = Mat::<f64>::zeros(n, n);
         for a in 0..n {
-            let (i, ca) = rows[a];
+            let (i, ca) = (rows[a].0 as usize, rows[a].1);
             y[a] = match ca {
                 0 => 0.0,
                 c => pts[i].n[c as usize - 1],
             };
             for b in 0..=a {
-                let (j, cb) = rows[b];
+                let (j, cb) = (rows[b].0 as usize, rows[b].1);
                 let t = kern.terms(xs[i] - xs[j]);
                 let v = match (ca, cb) {
                     (0, 0) => t.k,
@@ -97,29 +130,39 @@ impl LocalGp {
                 _ => pts[i].var_grad.max(1e-4),
             };
         }
-        let llt = k.llt(Side::Lower).ok()?;
+        let Ok(llt) = k.llt(Side::Lower) else {
+            self.xs.clear();
+            return false;
+        };
         let lm = llt.L();
-        let mut l = Vec::with_capacity(n * (n + 1) / 2);
         for i in 0..n {
             for j in 0..=i {
-                l.push(lm[(i, j)]);
+                let _ = self.l.push(lm[(i, j)] as f32);
             }
         }
-        let mut gp = LocalGp {
-            xs,
-            has_grad,
-            alpha: Vec::new(),
-            l,
-            kern,
-        };
-        // α = L⁻ᵀ L⁻¹ y
-        gp.forward(&mut y);
-        gp.backward(&mut y);
-        gp.alpha = y;
-        if gp.alpha.iter().any(|a| !a.is_finite()) {
-            return None;
+        // α = L⁻ᵀ L⁻¹ y, in f64 on faer's factor.
+        let y = &mut y[..n];
+        for i in 0..n {
+            let mut s = y[i];
+            for j in 0..i {
+                s -= lm[(i, j)] * y[j];
+            }
+            y[i] = s / lm[(i, i)];
         }
-        Some(gp)
+        for i in (0..n).rev() {
+            let mut s = y[i];
+            for j in i + 1..n {
+                s -= lm[(j, i)] * y[j];
+            }
+            y[i] = s / lm[(i, i)];
+        }
+        if y.iter().any(|a| !a.is_finite()) {
+            self.xs.clear();
+            self.l.clear();
+            return false;
+        }
+        let _ = self.alpha.extend_from_slice(y);
+        true
     }
 
     /// Number of training points.
@@ -127,14 +170,14 @@ impl LocalGp {
         self.xs.len()
     }
 
-    /// True when the GP has no points (never, for a trained GP).
+    /// True when the GP has no field (untrained, or its training failed).
     pub fn is_empty(&self) -> bool {
         self.xs.is_empty()
     }
 
-    /// Approximate heap bytes held.
-    pub fn heap_bytes(&self) -> usize {
-        self.xs.capacity() * 16 + self.has_grad.capacity() + (self.alpha.capacity() + self.l.capacity()) * 8
+    /// Bytes held (fixed: the storage is inline).
+    pub fn bytes(&self) -> usize {
+        std::mem::size_of::<Self>()
     }
 
     fn forward(&self, v: &mut [f64]) {
@@ -143,21 +186,10 @@ impl LocalGp {
             let row = &self.l[off..off + i + 1];
             let mut s = v[i];
             for j in 0..i {
-                s -= row[j] * v[j];
+                s -= row[j] as f64 * v[j];
             }
-            v[i] = s / row[i];
+            v[i] = s / row[i] as f64;
             off += i + 1;
-        }
-    }
-
-    fn backward(&self, v: &mut [f64]) {
-        let n = v.len();
-        for i in (0..n).rev() {
-            let mut s = v[i];
-            for (j, vj) in v.iter().enumerate().skip(i + 1) {
-                s -= self.l[j * (j + 1) / 2 + i] * vj;
-            }
-            v[i] = s / self.l[i * (i + 1) / 2 + i];
         }
     }
 

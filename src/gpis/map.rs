@@ -53,8 +53,8 @@ impl Default for MapConfig {
         MapConfig {
             cell_m: 0.5,
             min_spacing_m: 0.125,
-            max_cells: 24_000,
-            keep_radius_m: 140.0,
+            max_cells: 8192,
+            keep_radius_m: 100.0,
             kernel_radius_m: 8.0,
             kernel_eps_rel: super::kernel::DEFAULT_EPS_REL,
             max_gp_points: 16,
@@ -95,8 +95,15 @@ type Index = HashMap<Key, u32, BuildHasherDefault<KeyHasher>>;
 struct Cell {
     key: Key,
     pts: heapless::Vec<SurfacePoint, CELL_POINTS>,
-    gp: Option<LocalGp>,
+    /// The GP's buffers live as long as the slot: retraining reuses them.
+    gp: LocalGp,
     dirty: bool,
+}
+
+impl Cell {
+    fn field(&self) -> Option<&LocalGp> {
+        (!self.gp.is_empty()).then_some(&self.gp)
+    }
 }
 
 /// Counters describing the map.
@@ -116,6 +123,8 @@ pub struct MapStats {
     pub rejected: u64,
     /// Approximate heap bytes.
     pub heap_bytes: usize,
+    /// Pool slots (fixed).
+    pub slots: usize,
 }
 
 /// One sensor's GPIS map.
@@ -123,7 +132,6 @@ pub struct MapStats {
 pub struct GpisMap {
     /// Settings.
     pub cfg: MapConfig,
-    kern: Tps,
     cells: Vec<Cell>,
     free: Vec<u32>,
     index: Index,
@@ -145,10 +153,20 @@ struct Obs {
 impl GpisMap {
     /// An empty map.
     pub fn new(cfg: MapConfig) -> Self {
+        let kern = Tps::with_eps(cfg.kernel_radius_m, cfg.kernel_eps_rel);
         GpisMap {
-            kern: Tps::with_eps(cfg.kernel_radius_m, cfg.kernel_eps_rel),
-            cells: Vec::with_capacity(cfg.max_cells),
-            free: Vec::new(),
+            // The whole pool is allocated and touched up front: the memory
+            // budget is fixed from the first scan, whatever the drive brings.
+            cells: vec![
+                Cell {
+                    key: (i32::MIN, i32::MIN),
+                    pts: heapless::Vec::new(),
+                    gp: LocalGp::new(kern),
+                    dirty: false
+                };
+                cfg.max_cells
+            ],
+            free: (0..cfg.max_cells as u32).rev().collect(),
             index: Index::default(),
             updates: 0,
             stats: MapStats::default(),
@@ -277,7 +295,7 @@ impl GpisMap {
             // Planarity: 0 on a clean line, 0.5 for an isotropic blob.
             let curv = lmin / (lmin + lmax);
             // Few neighbours: a line through 2–3 points is a weak normal.
-            let var_grad = (4.0 * curv).powi(2) + 0.01 / cos_inc.max(0.2) + if nb.len() < 4 { 0.03 } else { 0.0 };
+            let var_grad = (4.0 * curv).powi(2) + 0.01 / cos_inc.max(0.2) + if nb.len() < 4 { 0.1 } else { 0.0 };
             let var_pos = (lmin + 2.5e-5 + (2e-4 * range).powi(2)) / cos_inc.max(0.3).powi(2);
             // The point itself, not its projection on the fitted line: on a
             // curved surface (a pole, a tree) the projection is biased
@@ -401,21 +419,7 @@ impl GpisMap {
 
     fn alloc(&mut self, key: Key, near: &Vector2<f64>) -> Option<u32> {
         let ci = if let Some(ci) = self.free.pop() {
-            self.cells[ci as usize] = Cell {
-                key,
-                pts: heapless::Vec::new(),
-                gp: None,
-                dirty: true,
-            };
             ci
-        } else if self.cells.len() < self.cfg.max_cells {
-            self.cells.push(Cell {
-                key,
-                pts: heapless::Vec::new(),
-                gp: None,
-                dirty: true,
-            });
-            (self.cells.len() - 1) as u32
         } else {
             // Pool full: evict the cell farthest from this observation
             // (which is near the vehicle), unless the new one is farther.
@@ -428,15 +432,13 @@ impl GpisMap {
                 return None;
             }
             self.remove(far);
-            let ci = self.free.pop()?;
-            self.cells[ci as usize] = Cell {
-                key,
-                pts: heapless::Vec::new(),
-                gp: None,
-                dirty: true,
-            };
-            ci
+            self.free.pop()?
         };
+        let cell = &mut self.cells[ci as usize];
+        cell.key = key;
+        cell.pts.clear();
+        cell.gp.fit(&[]);
+        cell.dirty = true;
         self.index.insert(key, ci);
         Some(ci)
     }
@@ -444,7 +446,7 @@ impl GpisMap {
     fn remove(&mut self, ci: u32) {
         let key = self.cells[ci as usize].key;
         self.index.remove(&key);
-        self.cells[ci as usize].gp = None;
+        self.cells[ci as usize].gp.fit(&[]);
         self.cells[ci as usize].pts.clear();
         self.free.push(ci);
         self.stats.evicted += 1;
@@ -493,11 +495,13 @@ impl GpisMap {
                 }
             }
             support.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
-            support.truncate(self.cfg.max_gp_points);
+            support.truncate(self.cfg.max_gp_points.min(super::cell::MAX_TRAIN));
             let pts: Vec<SurfacePoint> = support.iter().map(|s| s.1).collect();
             let cell = &mut self.cells[ci as usize];
             let own = cell.pts.iter().any(|p| p.var_pos <= max_var && p.var_grad <= GRAD_TRUST_VAR);
-            cell.gp = if own { LocalGp::train(&pts, self.kern) } else { None };
+            if !own || !cell.gp.fit(&pts) {
+                cell.gp.fit(&[]);
+            }
             cell.dirty = false;
             self.stats.trainings += 1;
         }
@@ -509,7 +513,7 @@ impl GpisMap {
     fn gp_for(&self, x: &Vector2<f64>) -> Option<&LocalGp> {
         let key = self.key(x);
         if let Some(&ci) = self.index.get(&key) {
-            if let Some(gp) = &self.cells[ci as usize].gp {
+            if let Some(gp) = self.cells[ci as usize].field() {
                 return Some(gp);
             }
         }
@@ -521,7 +525,7 @@ impl GpisMap {
                 }
                 let k = (key.0 + dx, key.1 + dy);
                 if let Some(&ci) = self.index.get(&k) {
-                    if let Some(gp) = &self.cells[ci as usize].gp {
+                    if let Some(gp) = self.cells[ci as usize].field() {
                         let d2 = (self.centre(k) - x).norm_squared();
                         if best.is_none_or(|b| d2 < b.1) {
                             best = Some((gp, d2));
@@ -553,7 +557,7 @@ impl GpisMap {
         let v2 = max_sigma_m * max_sigma_m;
         for &ci in self.index.values() {
             let cell = &self.cells[ci as usize];
-            let Some(gp) = &cell.gp else { continue };
+            let Some(gp) = cell.field() else { continue };
             for sp in &cell.pts {
                 if sp.var_pos > v2 || sp.hits < min_hits {
                     continue;
@@ -580,16 +584,16 @@ impl GpisMap {
         s.cells = self.index.len();
         s.gps = 0;
         s.points = 0;
-        let mut heap = self.cells.capacity() * std::mem::size_of::<Cell>() + self.index.capacity() * 24 + self.free.capacity() * 4;
+        let heap = self.cells.capacity() * std::mem::size_of::<Cell>() + self.index.capacity() * 24 + self.free.capacity() * 4;
         for &ci in self.index.values() {
             let c = &self.cells[ci as usize];
             s.points += c.pts.len();
-            if let Some(gp) = &c.gp {
+            if c.field().is_some() {
                 s.gps += 1;
-                heap += gp.heap_bytes();
             }
         }
         s.heap_bytes = heap;
+        s.slots = self.cells.len();
         s
     }
 }

@@ -189,7 +189,14 @@ impl Preprocessor {
                     }
                     if h >= self.cfg.band_min_m && h <= self.cfg.band_max_m {
                         let t = if pt.flags & FLAG_HAS_T != 0 { pt.t } else { f32::NAN };
-                        self.band.push(BandPoint { x: q.x, y: q.y, h: h as f32, r: r as f32, cell: c as u32, t });
+                        self.band.push(BandPoint {
+                            x: q.x,
+                            y: q.y,
+                            h: h as f32,
+                            r: r as f32,
+                            cell: c as u32,
+                            t,
+                        });
                     }
                 }
             }
