@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 fn bench_sequence(c: &mut Criterion, name: &str, scans: &[(u64, Vec<Point>)], nominal: PoseDeg, warm: usize) {
     let mut track = SensorTrack::new("bench", &nominal, TrackConfig::default());
     let mut next = 0usize;
-    let mut restart = |track: &mut SensorTrack, next: &mut usize| {
+    let restart = |track: &mut SensorTrack, next: &mut usize| {
         *track = SensorTrack::new("bench", &nominal, TrackConfig::default());
         for (st, p) in &scans[..warm] {
             let _ = track.process(*st, p);
