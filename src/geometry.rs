@@ -83,6 +83,29 @@ impl Se2 {
         Se2::new(self.x + s * (o.x - self.x), self.y + s * (o.y - self.y), self.theta + s * dth)
     }
 
+    /// The SE(2) exponential of a twist (vx, vy, ω) applied for unit time:
+    /// motion along a circular arc.
+    pub fn exp(vx: f64, vy: f64, w: f64) -> Se2 {
+        let (a, b) = if w.abs() < 1e-9 { (1.0, 0.0) } else { (w.sin() / w, (1.0 - w.cos()) / w) };
+        Se2::new(a * vx - b * vy, b * vx + a * vy, w)
+    }
+
+    /// The twist whose exponential is this pose.
+    pub fn log(&self) -> (f64, f64, f64) {
+        let w = self.theta;
+        let (a, b) = if w.abs() < 1e-9 { (1.0, 0.0) } else { (w.sin() / w, (1.0 - w.cos()) / w) };
+        // Inverse of [[a, −b], [b, a]].
+        let det = a * a + b * b;
+        ((a * self.x + b * self.y) / det, (-b * self.x + a * self.y) / det, w)
+    }
+
+    /// Geodesic interpolation: constant twist from `self` (s = 0) to `o`
+    /// (s = 1). A vehicle's path between two scans is an arc, not a chord.
+    pub fn interpolate(&self, o: &Se2, s: f64) -> Se2 {
+        let (vx, vy, w) = self.inverse().compose(o).log();
+        self.compose(&Se2::exp(vx * s, vy * s, w * s))
+    }
+
     /// As a nalgebra isometry.
     pub fn to_iso(&self) -> Isometry2<f64> {
         Isometry2::new(self.t(), self.theta)
@@ -205,6 +228,19 @@ mod tests {
         let ab = a.compose(&b);
         assert!((iso.translation.vector.x - ab.x).abs() < 1e-12);
         assert!((iso.rotation.angle() - ab.theta).abs() < 1e-12);
+    }
+
+    #[test]
+    fn exp_log_and_arc_interpolation() {
+        let p = Se2::new(0.8, 0.13, 0.066);
+        let (vx, vy, w) = p.log();
+        let q = Se2::exp(vx, vy, w);
+        assert!((q.x - p.x).abs() < 1e-12 && (q.y - p.y).abs() < 1e-12 && (q.theta - p.theta).abs() < 1e-12);
+        // Half-way along a circle of radius 10 is on the circle.
+        let a = Se2::new(10.0, 0.0, std::f64::consts::FRAC_PI_2);
+        let b = Se2::new(0.0, 10.0, std::f64::consts::PI);
+        let m = a.interpolate(&b, 0.5);
+        assert!((m.t().norm() - 10.0).abs() < 1e-9);
     }
 
     #[test]

@@ -2,6 +2,7 @@
 pub mod error;
 pub mod eval;
 pub mod geometry;
+pub mod handeye;
 pub mod gpis;
 pub mod icp;
 pub mod odometry;

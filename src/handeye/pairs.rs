@@ -1,0 +1,164 @@
+//! Motion pairs: both trajectories interpolated at common key times (the
+//! sensors need not share stamps), relative motions over a fixed interval,
+//! rotation-consistency gate.
+
+use crate::geometry::{rot2, wrap_angle, Se2};
+use nalgebra::Matrix3;
+
+/// One trajectory sample: a scan's pose in its sensor's odometry frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrajSample {
+    /// Stamp (ns).
+    pub stamp_ns: u64,
+    /// Planar pose of the levelled sensor frame.
+    pub pose: Se2,
+    /// Its covariance.
+    pub cov: Matrix3<f64>,
+    /// False when the registration failed (a predicted pose).
+    pub ok: bool,
+}
+
+/// A pair of simultaneous relative motions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MotionPair {
+    /// Start of the interval (ns).
+    pub t0_ns: u64,
+    /// Reference motion A.
+    pub a: Se2,
+    /// Target motion B.
+    pub b: Se2,
+    /// Covariance of A's translation (m²).
+    pub cov_ta: nalgebra::Matrix2<f64>,
+    /// Covariance of B's translation (m²).
+    pub cov_tb: nalgebra::Matrix2<f64>,
+    /// Variance of A's rotation (rad²).
+    pub var_ra: f64,
+}
+
+/// Pairing settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PairConfig {
+    /// Interval of a relative motion (s).
+    pub interval_s: f64,
+    /// Spacing of key times (s).
+    pub step_s: f64,
+    /// Pairs whose rotations differ by more than this are rejected (deg):
+    /// θ_A = θ_B holds for any X in the plane, so a mismatch is an odometry fault.
+    pub rotation_gate_deg: f64,
+    /// Pairs that move less than this are skipped (m): no information.
+    pub min_translation_m: f64,
+    /// Floor of a relative translation's σ (m): odometry covariances are optimistic.
+    pub min_sigma_m: f64,
+}
+
+impl Default for PairConfig {
+    fn default() -> Self {
+        PairConfig { interval_s: 1.0, step_s: 0.5, rotation_gate_deg: 0.5, min_translation_m: 0.5, min_sigma_m: 0.01 }
+    }
+}
+
+/// Pairing counters.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct PairStats {
+    /// Pairs made.
+    pub pairs: usize,
+    /// Rejected by the rotation gate.
+    pub rotation_rejected: usize,
+    /// Skipped: an interval with a failed registration.
+    pub unregistered: usize,
+    /// Skipped: too little motion.
+    pub still: usize,
+}
+
+/// Interpolates a trajectory at `t` (ns); `None` outside it or across a
+/// failed registration.
+fn interp(tr: &[TrajSample], t: u64) -> Option<(Se2, Matrix3<f64>)> {
+    let i = tr.partition_point(|s| s.stamp_ns <= t);
+    if i == 0 || i >= tr.len() + 1 {
+        return None;
+    }
+    if i == tr.len() {
+        return (tr[i - 1].stamp_ns == t && tr[i - 1].ok).then_some((tr[i - 1].pose, tr[i - 1].cov));
+    }
+    let (a, b) = (&tr[i - 1], &tr[i]);
+    if !(a.ok && b.ok) || b.stamp_ns - a.stamp_ns > 500_000_000 {
+        return None;
+    }
+    let u = (t - a.stamp_ns) as f64 / (b.stamp_ns - a.stamp_ns) as f64;
+    Some((a.pose.interpolate(&b.pose, u), a.cov * (1.0 - u) + b.cov * u))
+}
+
+/// Relative motion a⁻¹·b with its translation covariance in a's frame.
+fn relative(a: &(Se2, Matrix3<f64>), b: &(Se2, Matrix3<f64>), floor: f64) -> (Se2, nalgebra::Matrix2<f64>, f64) {
+    let m = a.0.inverse().compose(&b.0);
+    let r = rot2(a.0.theta).transpose();
+    let c = a.1.fixed_view::<2, 2>(0, 0) + b.1.fixed_view::<2, 2>(0, 0);
+    let cov = r * c * r.transpose() + nalgebra::Matrix2::identity() * (floor * floor);
+    (m, cov, a.1[(2, 2)] + b.1[(2, 2)])
+}
+
+/// Builds motion pairs from the reference and target trajectories.
+pub fn motion_pairs(reference: &[TrajSample], target: &[TrajSample], cfg: &PairConfig) -> (Vec<MotionPair>, PairStats) {
+    let mut out = Vec::new();
+    let mut st = PairStats::default();
+    let (Some(r0), Some(t0)) = (reference.first(), target.first()) else { return (out, st) };
+    let (Some(r1), Some(t1)) = (reference.last(), target.last()) else { return (out, st) };
+    let start = r0.stamp_ns.max(t0.stamp_ns);
+    let end = r1.stamp_ns.min(t1.stamp_ns);
+    let dt = (cfg.interval_s * 1e9) as u64;
+    let step = ((cfg.step_s * 1e9) as u64).max(1);
+    let mut t = start;
+    while t + dt <= end {
+        let ends = (interp(reference, t), interp(reference, t + dt), interp(target, t), interp(target, t + dt));
+        t += step;
+        let (Some(ra), Some(rb), Some(ta), Some(tb)) = ends else {
+            st.unregistered += 1;
+            continue;
+        };
+        let (a, cov_ta, var_ra) = relative(&ra, &rb, cfg.min_sigma_m);
+        let (b, cov_tb, _) = relative(&ta, &tb, cfg.min_sigma_m);
+        if a.t().norm() < cfg.min_translation_m && a.theta.abs() < 1f64.to_radians() {
+            st.still += 1;
+            continue;
+        }
+        if wrap_angle(a.theta - b.theta).abs() > cfg.rotation_gate_deg.to_radians() {
+            st.rotation_rejected += 1;
+            continue;
+        }
+        out.push(MotionPair { t0_ns: t - step, a, b, cov_ta, cov_tb, var_ra: var_ra.max(1e-10) });
+    }
+    st.pairs = out.len();
+    (out, st)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pairs_from_unsynchronised_trajectories_satisfy_ax_xb() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        // Reference drives a circle; target samples are offset by 37 ms.
+        let ref_at = |t: f64| Se2::new(20.0 * (0.2 * t).sin(), 20.0 * (1.0 - (0.2 * t).cos()), 0.2 * t);
+        let mk = |off: f64, f: &dyn Fn(f64) -> Se2| -> Vec<TrajSample> {
+            (0..200)
+                .map(|i| {
+                    let t = off + i as f64 * 0.1;
+                    TrajSample { stamp_ns: (1e9 + t * 1e9) as u64, pose: f(t), cov: Matrix3::identity() * 1e-6, ok: true }
+                })
+                .collect()
+        };
+        let r = mk(0.0, &ref_at);
+        // The target's pose in its own odometry frame: X⁻¹ · R(0)⁻¹ · R(t) · X.
+        let tgt = mk(0.037, &|t| x.inverse().compose(&ref_at(0.037).inverse()).compose(&ref_at(t)).compose(&x));
+        let (pairs, st) = motion_pairs(&r, &tgt, &PairConfig::default());
+        assert!(pairs.len() > 30, "{st:?}");
+        for p in &pairs {
+            let lhs = p.a.compose(&x);
+            let rhs = x.compose(&p.b);
+            // Arc interpolation of a circle is exact.
+            assert!((lhs.t() - rhs.t()).norm() < 1e-6 && wrap_angle(lhs.theta - rhs.theta).abs() < 1e-4, "{lhs:?} vs {rhs:?}");
+        }
+    }
+}

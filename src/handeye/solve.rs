@@ -1,0 +1,266 @@
+//! Solving A X = X B in the plane (gpis-digest §7).
+//!
+//! Residual per pair: r = (R_A − I) t_X + t_A − R(θ_X) t_B, with Jacobian
+//! ∂r/∂t_X = R_A − I and ∂r/∂θ_X = −R(θ_X) J₂ t_B. Its covariance is
+//! Σ = Σ_tA + (R_A J₂ t_X) σ²_θA (·)ᵀ + R_X Σ_tB R_Xᵀ. A closed-form SVD
+//! start (the stacked system [R_A − I, −K(t_B)] (t, c, s) = −t_A), then
+//! Gauss–Newton with Huber weights on the Mahalanobis norm and a weak prior
+//! at the nominal extrinsic, which only decides the DoF the motion did not.
+
+use super::pairs::MotionPair;
+use crate::geometry::{rot2, wrap_angle, Se2};
+use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
+
+/// Hand-eye settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HandEyeConfig {
+    /// Huber threshold on the Mahalanobis norm of a pair's residual.
+    pub huber: f64,
+    /// Gauss–Newton iterations at most.
+    pub max_iterations: u32,
+    /// σ of the prior at the nominal translation (m).
+    pub prior_sigma_m: f64,
+    /// σ of the prior at the nominal yaw (deg).
+    pub prior_sigma_deg: f64,
+    /// A translation DoF is determined when the data alone give a σ below this (m).
+    pub observable_sigma_m: f64,
+    /// Yaw is determined when the data alone give a σ below this (deg).
+    pub observable_sigma_deg: f64,
+    /// Lever (m) that scales yaw in the excitation eigenvalues.
+    pub lever_m: f64,
+    /// Fewer pairs than this: no estimate.
+    pub min_pairs: usize,
+}
+
+impl Default for HandEyeConfig {
+    fn default() -> Self {
+        HandEyeConfig {
+            huber: 3.0,
+            max_iterations: 50,
+            prior_sigma_m: 5.0,
+            prior_sigma_deg: 30.0,
+            observable_sigma_m: 0.03,
+            observable_sigma_deg: 0.1,
+            lever_m: 1.0,
+            min_pairs: 10,
+        }
+    }
+}
+
+/// How well the motion excited each DoF.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Excitation {
+    /// Standard deviation of the reference's rotations over the pairs (deg).
+    pub yaw_spread_deg: f64,
+    /// Pairs turning left by more than 2°.
+    pub left_turns: usize,
+    /// Pairs turning right by more than 2°.
+    pub right_turns: usize,
+    /// Smallest eigenvalue of the lever-scaled data information.
+    pub lambda_min: f64,
+    /// Its condition number.
+    pub condition: f64,
+    /// σ (x m, y m, yaw deg) from the data alone.
+    pub sigma: [f64; 3],
+    /// Which of x, y, yaw the data determined.
+    pub observable: [bool; 3],
+}
+
+/// A hand-eye estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct HandEyeSolution {
+    /// X = T_ref_target (planar, levelled frames).
+    pub x: Se2,
+    /// Covariance of (x, y, yaw), including the prior.
+    pub cov: Matrix3<f64>,
+    /// Excitation.
+    pub excitation: Excitation,
+    /// χ² / dof of the weighted residuals (≈ 1 when the covariances are right).
+    pub chi2_dof: f64,
+    /// Pairs used.
+    pub pairs: usize,
+    /// Pairs within the Huber threshold.
+    pub inliers: usize,
+}
+
+const J2: Matrix2<f64> = Matrix2::new(0.0, -1.0, 1.0, 0.0);
+
+/// Residual, Jacobian and covariance of one pair at X.
+fn pair_terms(p: &MotionPair, x: &Se2) -> (Vector2<f64>, Matrix2x3<f64>, Matrix2<f64>) {
+    let ra = rot2(p.a.theta);
+    let rx = x.r();
+    let r = (ra - Matrix2::identity()) * x.t() + p.a.t() - rx * p.b.t();
+    let mut j = Matrix2x3::zeros();
+    j.fixed_view_mut::<2, 2>(0, 0).copy_from(&(ra - Matrix2::identity()));
+    j.set_column(2, &(-(rx * J2 * p.b.t())));
+    let g = ra * J2 * x.t();
+    let cov = p.cov_ta + g * g.transpose() * p.var_ra + rx * p.cov_tb * rx.transpose();
+    (r, j, cov)
+}
+
+/// Closed-form start: least squares on (t_x, t_y, c, s) by SVD; `None`
+/// when the system is degenerate in yaw.
+pub fn closed_form(pairs: &[MotionPair], nominal: &Se2) -> Option<Se2> {
+    let n = pairs.len();
+    if n < 2 {
+        return None;
+    }
+    let mut a = DMatrix::<f64>::zeros(2 * n, 4);
+    let mut b = DVector::<f64>::zeros(2 * n);
+    for (k, p) in pairs.iter().enumerate() {
+        let w = 1.0 / (p.cov_ta.trace() + p.cov_tb.trace()).sqrt().max(1e-4);
+        let ra = rot2(p.a.theta) - Matrix2::identity();
+        let tb = p.b.t();
+        let kt = Matrix2::new(tb.x, -tb.y, tb.y, tb.x);
+        for r in 0..2 {
+            a[(2 * k + r, 0)] = w * ra[(r, 0)];
+            a[(2 * k + r, 1)] = w * ra[(r, 1)];
+            a[(2 * k + r, 2)] = -w * kt[(r, 0)];
+            a[(2 * k + r, 3)] = -w * kt[(r, 1)];
+            b[2 * k + r] = -w * p.a.t()[r];
+        }
+    }
+    let svd = a.svd(true, true);
+    let u = svd.solve(&b, 1e-9).ok()?;
+    let (c, s) = (u[2], u[3]);
+    if (c * c + s * s).sqrt() < 0.5 {
+        return None; // ‖(c, s)‖ ≈ 1 is the sanity check (COC reads it as scale)
+    }
+    let theta = s.atan2(c);
+    // Without turns the translation columns are zero and the minimum-norm
+    // solution says t = 0; keep the nominal there, Gauss–Newton decides.
+    let excited = pairs.iter().filter(|p| p.a.theta.abs() > 2f64.to_radians()).count() >= 3;
+    let (tx, ty) = if excited { (u[0], u[1]) } else { (nominal.x, nominal.y) };
+    Some(Se2::new(tx, ty, theta))
+}
+
+/// Solves for X from `pairs`, starting from the closed form (or `nominal`).
+pub fn solve(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandEyeSolution> {
+    if pairs.len() < cfg.min_pairs {
+        return None;
+    }
+    let mut x = closed_form(pairs, nominal).unwrap_or(*nominal);
+    let prior = Matrix3::from_diagonal(&Vector3::new(
+        cfg.prior_sigma_m.powi(-2),
+        cfg.prior_sigma_m.powi(-2),
+        cfg.prior_sigma_deg.to_radians().powi(-2),
+    ));
+    let eval = |x: &Se2| -> (Matrix3<f64>, Vector3<f64>, f64, f64, usize) {
+        let (mut h, mut g, mut cost, mut chi2, mut inl) = (Matrix3::zeros(), Vector3::zeros(), 0.0, 0.0, 0usize);
+        for p in pairs {
+            let (r, j, cov) = pair_terms(p, x);
+            let Some(w) = cov.try_inverse() else { continue };
+            let d2 = (r.transpose() * w * r)[0];
+            let d = d2.sqrt();
+            let hw = if d <= cfg.huber {
+                inl += 1;
+                1.0
+            } else {
+                cfg.huber / d
+            };
+            h += j.transpose() * w * j * hw;
+            g += j.transpose() * w * r * hw;
+            cost += if d <= cfg.huber { d2 } else { 2.0 * cfg.huber * d - cfg.huber * cfg.huber };
+            chi2 += hw * d2;
+        }
+        (h, g, cost, chi2, inl)
+    };
+    let dp = |x: &Se2| Vector3::new(x.x - nominal.x, x.y - nominal.y, wrap_angle(x.theta - nominal.theta));
+    let total = |x: &Se2| {
+        let e = dp(x);
+        eval(x).2 + (e.transpose() * prior * e)[0]
+    };
+    let mut cost = total(&x);
+    for _ in 0..cfg.max_iterations {
+        let (h, g, ..) = eval(&x);
+        let e = dp(&x);
+        let step = -((h + prior).try_inverse()? * (g + prior * e));
+        // Halve the step until the robust cost decreases (Gauss–Newton with
+        // a line search; the residual is linear in t, so this is rare).
+        let mut s = 1.0;
+        let mut improved = false;
+        for _ in 0..8 {
+            let cand = Se2::new(x.x + s * step.x, x.y + s * step.y, x.theta + s * step.z);
+            let c = total(&cand);
+            if c <= cost {
+                x = cand;
+                cost = c;
+                improved = true;
+                break;
+            }
+            s *= 0.5;
+        }
+        if !improved || Vector3::new(step.x, step.y, step.z).norm() < 1e-9 {
+            break;
+        }
+    }
+    let (h, _, _, chi2, inl) = eval(&x);
+    let dof = (2 * pairs.len()) as f64 - 3.0;
+    let chi2_dof = chi2 / dof.max(1.0);
+    // Inflate by the residual scale when the odometry covariances were
+    // optimistic (never deflate: a good fit does not make the data better).
+    let scale = chi2_dof.max(1.0);
+    let cov = (h + prior).try_inverse()? * scale;
+    let hd = h + Matrix3::identity() * 1e-12;
+    let sig_data = hd.try_inverse().map(|c| c.diagonal().map(|v| (v.max(0.0) * scale).sqrt())).unwrap_or(Vector3::repeat(f64::INFINITY));
+    let l = cfg.lever_m;
+    let d = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 1.0 / l));
+    let eig = (d * h * d).symmetric_eigen();
+    let (lmin, lmax) = eig.eigenvalues.iter().fold((f64::MAX, 0.0f64), |(a, b), &v| (a.min(v), b.max(v)));
+    let thetas: Vec<f64> = pairs.iter().map(|p| p.a.theta.to_degrees()).collect();
+    let mean = thetas.iter().sum::<f64>() / thetas.len() as f64;
+    let spread = (thetas.iter().map(|t| (t - mean).powi(2)).sum::<f64>() / thetas.len() as f64).sqrt();
+    let sigma = [sig_data.x, sig_data.y, sig_data.z.to_degrees()];
+    let excitation = Excitation {
+        yaw_spread_deg: spread,
+        left_turns: thetas.iter().filter(|t| **t > 2.0).count(),
+        right_turns: thetas.iter().filter(|t| **t < -2.0).count(),
+        lambda_min: lmin.max(0.0),
+        condition: if lmin > 0.0 { lmax / lmin } else { f64::INFINITY },
+        sigma,
+        observable: [sigma[0] < cfg.observable_sigma_m, sigma[1] < cfg.observable_sigma_m, sigma[2] < cfg.observable_sigma_deg],
+    };
+    Some(HandEyeSolution { x, cov, excitation, chi2_dof, pairs: pairs.len(), inliers: inl })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::rng::Rng;
+
+    fn synth(x: &Se2, turns: bool, noise: f64, seed: u64) -> Vec<MotionPair> {
+        let mut rng = Rng::new(seed);
+        (0..120)
+            .map(|k| {
+                let th = if turns { (k as f64 * 0.37).sin() * 0.35 } else { 0.0 };
+                let a = Se2::new(8.0 * (th / 2.0).cos(), 8.0 * (th / 2.0).sin(), th);
+                let mut b = x.inverse().compose(&a).compose(x);
+                b = Se2::new(b.x + noise * rng.normal(), b.y + noise * rng.normal(), b.theta);
+                let c = Matrix2::identity() * (noise * noise).max(1e-8);
+                MotionPair { t0_ns: k, a, b, cov_ta: c, cov_tb: c, var_ra: 1e-8 }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn recovers_x_with_turns_from_far_starts() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let pairs = synth(&x, true, 0.005, 1);
+        for start in [Se2::new(-2.5, -0.2, 177f64.to_radians()), Se2::new(-1.8, 1.0, 169f64.to_radians())] {
+            let s = solve(&pairs, &start, &HandEyeConfig::default()).unwrap();
+            assert!((s.x.t() - x.t()).norm() < 0.01, "{:?}", s.x);
+            assert!(wrap_angle(s.x.theta - x.theta).abs().to_degrees() < 0.01);
+            assert!(s.excitation.observable.iter().all(|o| *o), "{:?}", s.excitation);
+        }
+    }
+
+    #[test]
+    fn straight_driving_determines_yaw_only() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let nominal = Se2::new(-2.5, -0.15, 177f64.to_radians());
+        let s = solve(&synth(&x, false, 0.005, 2), &nominal, &HandEyeConfig::default()).unwrap();
+        assert_eq!(s.excitation.observable, [false, false, true], "{:?}", s.excitation);
+        assert!(wrap_angle(s.x.theta - x.theta).abs().to_degrees() < 0.02);
+    }
+}
