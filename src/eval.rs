@@ -108,3 +108,77 @@ mod tests {
         assert!((e.trans_pct - 1.0).abs() < 1e-6, "{e:?}");
     }
 }
+
+/// Calibration errors against the ground truth (the paper's metrics).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct CalibrationErrors {
+    /// Error per DoF: estimate − truth (m, deg).
+    pub delta: crate::geometry::PoseDeg,
+    /// Horizontal (x, y) error (m).
+    pub planar_m: f64,
+    /// Mean backward–forward projection error of control points from the reference's scans (m).
+    pub projection_m: f64,
+    /// The same for the control points' directions at 100 m range (m).
+    pub projection_100m_m: f64,
+    /// Control points used.
+    pub control_points: usize,
+}
+
+/// Errors of an estimated T_ref_target given the true one; control points
+/// are points of the reference's scans (reference frame).
+pub fn calibration_errors(
+    est: &nalgebra::Isometry3<f64>,
+    truth: &nalgebra::Isometry3<f64>,
+    control: &[nalgebra::Point3<f64>],
+) -> CalibrationErrors {
+    use crate::geometry::{wrap_angle, PoseDeg};
+    let e = PoseDeg::from_iso(est);
+    let g = PoseDeg::from_iso(truth);
+    let delta = PoseDeg {
+        x: e.x - g.x,
+        y: e.y - g.y,
+        z: e.z - g.z,
+        roll_deg: wrap_angle((e.roll_deg - g.roll_deg).to_radians()).to_degrees(),
+        pitch_deg: wrap_angle((e.pitch_deg - g.pitch_deg).to_radians()).to_degrees(),
+        yaw_deg: wrap_angle((e.yaw_deg - g.yaw_deg).to_radians()).to_degrees(),
+    };
+    // Backward with the estimate into the target frame, forward with the truth.
+    let round = truth * est.inverse();
+    let (mut s, mut s100) = (0.0, 0.0);
+    for p in control {
+        s += (round * p - p).norm();
+        let d = p.coords.norm();
+        if d > 1e-6 {
+            let q = nalgebra::Point3::from(p.coords * (100.0 / d));
+            s100 += (round * q - q).norm();
+        }
+    }
+    let n = control.len().max(1) as f64;
+    CalibrationErrors {
+        delta,
+        planar_m: delta.x.hypot(delta.y),
+        projection_m: s / n,
+        projection_100m_m: s100 / n,
+        control_points: control.len(),
+    }
+}
+
+/// Up to `n` control points drawn evenly from a recording sensor's scans.
+pub fn control_points(rec: &crate::recording::Recording, si: usize, n: usize) -> crate::error::Result<Vec<nalgebra::Point3<f64>>> {
+    let scans = &rec.scans[si];
+    let mut out = Vec::with_capacity(n);
+    let gate = crate::scan::RangeGate::default();
+    let per = n.div_ceil(scans.len().min(40).max(1));
+    for sc in scans.iter().step_by((scans.len() / 40).max(1)) {
+        let pts = rec.read_scan(si, sc)?;
+        let valid: Vec<_> = pts.iter().filter(|p| gate.check(p).is_ok()).collect();
+        for p in valid.iter().step_by((valid.len() / per).max(1)).take(per) {
+            out.push(nalgebra::Point3::new(p.x as f64, p.y as f64, p.z as f64));
+        }
+        if out.len() >= n {
+            break;
+        }
+    }
+    out.truncate(n);
+    Ok(out)
+}

@@ -86,14 +86,22 @@ impl Se2 {
     /// The SE(2) exponential of a twist (vx, vy, ω) applied for unit time:
     /// motion along a circular arc.
     pub fn exp(vx: f64, vy: f64, w: f64) -> Se2 {
-        let (a, b) = if w.abs() < 1e-9 { (1.0, 0.0) } else { (w.sin() / w, (1.0 - w.cos()) / w) };
+        let (a, b) = if w.abs() < 1e-9 {
+            (1.0, 0.0)
+        } else {
+            (w.sin() / w, (1.0 - w.cos()) / w)
+        };
         Se2::new(a * vx - b * vy, b * vx + a * vy, w)
     }
 
     /// The twist whose exponential is this pose.
     pub fn log(&self) -> (f64, f64, f64) {
         let w = self.theta;
-        let (a, b) = if w.abs() < 1e-9 { (1.0, 0.0) } else { (w.sin() / w, (1.0 - w.cos()) / w) };
+        let (a, b) = if w.abs() < 1e-9 {
+            (1.0, 0.0)
+        } else {
+            (w.sin() / w, (1.0 - w.cos()) / w)
+        };
         // Inverse of [[a, −b], [b, a]].
         let det = a * a + b * b;
         ((a * self.x + b * self.y) / det, (-b * self.x + a * self.y) / det, w)

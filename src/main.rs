@@ -17,6 +17,8 @@ mod exit {
     pub const FAILURE: u8 = 1;
     /// Bad input: a malformed recording, config or argument value.
     pub const BAD_INPUT: u8 = 3;
+    /// `calibrate` wrote a result, but its status is not `converged`.
+    pub const NOT_CONVERGED: u8 = 4;
 }
 
 #[derive(Parser)]
@@ -39,6 +41,10 @@ enum Cmd {
     Odometry(OdometryArgs),
     /// Measure per-scan time and memory over a long simulated drive.
     Bench(BenchArgs),
+    /// Calibrate every sensor of a recording against the reference.
+    Calibrate(CalibrateArgs),
+    /// Compare a calibration result with the recording's ground truth.
+    Eval(EvalArgs),
 }
 
 fn main() -> ExitCode {
@@ -52,6 +58,8 @@ fn main() -> ExitCode {
         Cmd::Import(a) => cmd_import(a),
         Cmd::Odometry(a) => cmd_odometry(a),
         Cmd::Bench(a) => cmd_bench(a),
+        Cmd::Calibrate(a) => cmd_calibrate(a),
+        Cmd::Eval(a) => cmd_eval(a),
     };
     match res {
         Ok(code) => code,
@@ -390,5 +398,135 @@ fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
         "scans {} (dropped {}, predicted {}, recovered {}, map resets {})",
         c.scans, c.dropped_scans, c.predicted, c.recoveries, c.map_resets
     );
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Args)]
+struct CalibrateArgs {
+    /// Recording directory.
+    recording: PathBuf,
+    /// Result JSON (one object per target; a single object for two sensors).
+    #[arg(long)]
+    out: PathBuf,
+    /// Estimator for the planar part.
+    #[arg(long, value_enum, default_value_t = selfcal::calibrate::Method::Full)]
+    method: selfcal::calibrate::Method,
+}
+
+/// `selfcal calibrate`: the offline pipeline over a recording. Exits 0 when
+/// every result converged and 4 when a result was written with another
+/// status, so scripts cannot mistake an honest "don't know" for an answer.
+fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
+    use std::io::IsTerminal;
+    let rec = Recording::open(&a.recording)?;
+    let tty = std::io::stderr().is_terminal();
+    let progress = |f: f64| {
+        if tty {
+            eprint!("\rtracking {:>3.0} %", 100.0 * f);
+        }
+    };
+    let t0 = std::time::Instant::now();
+    let results = selfcal::calibrate::calibrate(&rec, &selfcal::calibrate::CalibrationConfig::default(), a.method, &progress)?;
+    if tty {
+        eprintln!();
+    }
+    let json = if results.len() == 1 {
+        serde_json::to_string_pretty(&results[0])?
+    } else {
+        serde_json::to_string_pretty(&results)?
+    };
+    std::fs::write(&a.out, json + "\n").with_context(|| format!("writing {}", a.out.display()))?;
+    for r in &results {
+        let (e, s) = (&r.extrinsic, &r.std);
+        println!("{} → {}  [{:?}]  status: {:?}", r.reference, r.target, r.details.method, r.status);
+        println!(
+            "  x {:>9.4} ± {:.4} m    y {:>9.4} ± {:.4} m    z {:>9.4} ± {:.4} m",
+            e.x, s.x, e.y, s.y, e.z, s.z
+        );
+        println!(
+            "  roll {:>7.3} ± {:.3}°   pitch {:>7.3} ± {:.3}°   yaw {:>8.3} ± {:.3}°",
+            e.roll_deg, s.roll_deg, e.pitch_deg, s.pitch_deg, e.yaw_deg, s.yaw_deg
+        );
+        let o = &r.details.observable;
+        println!(
+            "  observable: x {} y {} yaw {} | z/roll/pitch {}   refinement: {}",
+            o.x, o.y, o.yaw, o.z, r.details.refinement
+        );
+        if let Some(x) = &r.details.excitation {
+            println!(
+                "  excitation: yaw spread {:.1}°, {} left / {} right turns, λmin {:.3e}, κ {:.1}",
+                x.yaw_spread_deg, x.left_turns, x.right_turns, x.lambda_min, x.condition
+            );
+        }
+        println!(
+            "  pairs {} ({} rejected by the rotation gate, {} unregistered)",
+            r.details.pairs.pairs, r.details.pairs.rotation_rejected, r.details.pairs.unregistered
+        );
+    }
+    println!("wrote {} in {:.1} s", a.out.display(), t0.elapsed().as_secs_f64());
+    let all = results.iter().all(|r| r.status == selfcal::calibrate::Status::Converged);
+    Ok(if all {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(exit::NOT_CONVERGED)
+    })
+}
+
+#[derive(Args)]
+struct EvalArgs {
+    /// Recording directory (with ground_truth.toml).
+    recording: PathBuf,
+    /// Result JSON written by `calibrate`.
+    result: PathBuf,
+    /// Control points for the projection error.
+    #[arg(long, default_value_t = 40_000)]
+    control_points: usize,
+}
+
+/// `selfcal eval`: per-DoF, planar and backward–forward projection errors.
+fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
+    let rec = Recording::open(&a.recording)?;
+    let gt = rec
+        .ground_truth()?
+        .ok_or_else(|| selfcal::error::Error::Input(format!("{} has no ground_truth.toml", a.recording.display())))?;
+    let text = std::fs::read_to_string(&a.result).with_context(|| format!("reading {}", a.result.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| selfcal::error::Error::format(&a.result, e.to_string()))?;
+    let items: Vec<serde_json::Value> = match v {
+        serde_json::Value::Array(a) => a,
+        o => vec![o],
+    };
+    let ri = rec.meta.sensor_index(&rec.meta.reference).unwrap_or(0);
+    let control = selfcal::eval::control_points(&rec, ri, a.control_points)?;
+    for it in items {
+        let get = |k: &str| {
+            it.get(k)
+                .cloned()
+                .ok_or_else(|| selfcal::error::Error::format(&a.result, format!("missing {k:?}")))
+        };
+        let target: String = serde_json::from_value(get("target")?).map_err(|e| selfcal::error::Error::format(&a.result, e.to_string()))?;
+        let reference: String =
+            serde_json::from_value(get("reference")?).map_err(|e| selfcal::error::Error::format(&a.result, e.to_string()))?;
+        let est: PoseDeg =
+            serde_json::from_value(get("extrinsic")?).map_err(|e| selfcal::error::Error::format(&a.result, e.to_string()))?;
+        let status = get("status")?;
+        // Truth at the end of the drive: a mid-drive change is what the result should have found.
+        let last = rec.scans[ri].last().map_or(0, |s| s.stamp_ns);
+        let (Some(gr), Some(gtt)) = (gt.extrinsic_at(&reference, last), gt.extrinsic_at(&target, last)) else {
+            bail!(selfcal::error::Error::Input(format!(
+                "ground truth lacks {reference:?} or {target:?}"
+            )));
+        };
+        let truth = gr.to_iso().inverse() * gtt.to_iso();
+        let e = selfcal::eval::calibration_errors(&est.to_iso(), &truth, &control);
+        println!("{reference} → {target} (status {status}):");
+        println!(
+            "  error x {:+.4} m  y {:+.4} m  z {:+.4} m  roll {:+.4}°  pitch {:+.4}°  yaw {:+.4}°",
+            e.delta.x, e.delta.y, e.delta.z, e.delta.roll_deg, e.delta.pitch_deg, e.delta.yaw_deg
+        );
+        println!(
+            "  planar {:.4} m; backward-forward projection {:.4} m over {} control points, {:.4} m at 100 m",
+            e.planar_m, e.projection_m, e.control_points, e.projection_100m_m
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }

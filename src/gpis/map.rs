@@ -183,6 +183,30 @@ impl GpisMap {
         Vector2::new((k.0 as f64 + 0.5) * self.cfg.cell_m, (k.1 as f64 + 0.5) * self.cfg.cell_m)
     }
 
+    /// A map holding exactly `surface` (already fused points, map frame),
+    /// with a pool sized to them: how a monitor rebuilds a sensor's field
+    /// from the small surface snapshot a track sends it.
+    pub fn from_surface(cfg: MapConfig, surface: &[SurfacePoint]) -> Self {
+        let mut m = GpisMap::new(MapConfig {
+            max_cells: surface.len() + 16,
+            keep_radius_m: f64::INFINITY,
+            ..cfg
+        });
+        for sp in surface {
+            let key = m.key(&sp.p);
+            let ci = match m.index.get(&key) {
+                Some(&ci) => ci,
+                None => match m.alloc(key, &sp.p) {
+                    Some(ci) => ci,
+                    None => continue,
+                },
+            };
+            let _ = m.cells[ci as usize].pts.push(*sp);
+        }
+        m.retrain();
+        m
+    }
+
     /// Forgets everything (after the track was lost): the pool is kept.
     pub fn clear(&mut self) {
         let all: Vec<u32> = self.index.values().copied().collect();

@@ -54,7 +54,13 @@ pub struct PairConfig {
 
 impl Default for PairConfig {
     fn default() -> Self {
-        PairConfig { interval_s: 1.0, step_s: 0.5, rotation_gate_deg: 0.5, min_translation_m: 0.5, min_sigma_m: 0.01 }
+        PairConfig {
+            interval_s: 1.0,
+            step_s: 0.5,
+            rotation_gate_deg: 0.5,
+            min_translation_m: 0.5,
+            min_sigma_m: 0.01,
+        }
     }
 }
 
@@ -102,15 +108,24 @@ fn relative(a: &(Se2, Matrix3<f64>), b: &(Se2, Matrix3<f64>), floor: f64) -> (Se
 pub fn motion_pairs(reference: &[TrajSample], target: &[TrajSample], cfg: &PairConfig) -> (Vec<MotionPair>, PairStats) {
     let mut out = Vec::new();
     let mut st = PairStats::default();
-    let (Some(r0), Some(t0)) = (reference.first(), target.first()) else { return (out, st) };
-    let (Some(r1), Some(t1)) = (reference.last(), target.last()) else { return (out, st) };
+    let (Some(r0), Some(t0)) = (reference.first(), target.first()) else {
+        return (out, st);
+    };
+    let (Some(r1), Some(t1)) = (reference.last(), target.last()) else {
+        return (out, st);
+    };
     let start = r0.stamp_ns.max(t0.stamp_ns);
     let end = r1.stamp_ns.min(t1.stamp_ns);
     let dt = (cfg.interval_s * 1e9) as u64;
     let step = ((cfg.step_s * 1e9) as u64).max(1);
     let mut t = start;
     while t + dt <= end {
-        let ends = (interp(reference, t), interp(reference, t + dt), interp(target, t), interp(target, t + dt));
+        let ends = (
+            interp(reference, t),
+            interp(reference, t + dt),
+            interp(target, t),
+            interp(target, t + dt),
+        );
         t += step;
         let (Some(ra), Some(rb), Some(ta), Some(tb)) = ends else {
             st.unregistered += 1;
@@ -126,7 +141,14 @@ pub fn motion_pairs(reference: &[TrajSample], target: &[TrajSample], cfg: &PairC
             st.rotation_rejected += 1;
             continue;
         }
-        out.push(MotionPair { t0_ns: t - step, a, b, cov_ta, cov_tb, var_ra: var_ra.max(1e-10) });
+        out.push(MotionPair {
+            t0_ns: t - step,
+            a,
+            b,
+            cov_ta,
+            cov_tb,
+            var_ra: var_ra.max(1e-10),
+        });
     }
     st.pairs = out.len();
     (out, st)
@@ -145,20 +167,30 @@ mod tests {
             (0..200)
                 .map(|i| {
                     let t = off + i as f64 * 0.1;
-                    TrajSample { stamp_ns: (1e9 + t * 1e9) as u64, pose: f(t), cov: Matrix3::identity() * 1e-6, ok: true }
+                    TrajSample {
+                        stamp_ns: (1e9 + t * 1e9) as u64,
+                        pose: f(t),
+                        cov: Matrix3::identity() * 1e-6,
+                        ok: true,
+                    }
                 })
                 .collect()
         };
         let r = mk(0.0, &ref_at);
         // The target's pose in its own odometry frame: X⁻¹ · R(0)⁻¹ · R(t) · X.
-        let tgt = mk(0.037, &|t| x.inverse().compose(&ref_at(0.037).inverse()).compose(&ref_at(t)).compose(&x));
+        let tgt = mk(0.037, &|t| {
+            x.inverse().compose(&ref_at(0.037).inverse()).compose(&ref_at(t)).compose(&x)
+        });
         let (pairs, st) = motion_pairs(&r, &tgt, &PairConfig::default());
         assert!(pairs.len() > 30, "{st:?}");
         for p in &pairs {
             let lhs = p.a.compose(&x);
             let rhs = x.compose(&p.b);
             // Arc interpolation of a circle is exact.
-            assert!((lhs.t() - rhs.t()).norm() < 1e-6 && wrap_angle(lhs.theta - rhs.theta).abs() < 1e-4, "{lhs:?} vs {rhs:?}");
+            assert!(
+                (lhs.t() - rhs.t()).norm() < 1e-6 && wrap_angle(lhs.theta - rhs.theta).abs() < 1e-4,
+                "{lhs:?} vs {rhs:?}"
+            );
         }
     }
 }

@@ -161,7 +161,11 @@ pub fn solve(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option
             };
             h += j.transpose() * w * j * hw;
             g += j.transpose() * w * r * hw;
-            cost += if d <= cfg.huber { d2 } else { 2.0 * cfg.huber * d - cfg.huber * cfg.huber };
+            cost += if d <= cfg.huber {
+                d2
+            } else {
+                2.0 * cfg.huber * d - cfg.huber * cfg.huber
+            };
             chi2 += hw * d2;
         }
         (h, g, cost, chi2, inl)
@@ -203,7 +207,10 @@ pub fn solve(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option
     let scale = chi2_dof.max(1.0);
     let cov = (h + prior).try_inverse()? * scale;
     let hd = h + Matrix3::identity() * 1e-12;
-    let sig_data = hd.try_inverse().map(|c| c.diagonal().map(|v| (v.max(0.0) * scale).sqrt())).unwrap_or(Vector3::repeat(f64::INFINITY));
+    let sig_data = hd
+        .try_inverse()
+        .map(|c| c.diagonal().map(|v| (v.max(0.0) * scale).sqrt()))
+        .unwrap_or(Vector3::repeat(f64::INFINITY));
     let l = cfg.lever_m;
     let d = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 1.0 / l));
     let eig = (d * h * d).symmetric_eigen();
@@ -219,9 +226,20 @@ pub fn solve(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option
         lambda_min: lmin.max(0.0),
         condition: if lmin > 0.0 { lmax / lmin } else { f64::INFINITY },
         sigma,
-        observable: [sigma[0] < cfg.observable_sigma_m, sigma[1] < cfg.observable_sigma_m, sigma[2] < cfg.observable_sigma_deg],
+        observable: [
+            sigma[0] < cfg.observable_sigma_m,
+            sigma[1] < cfg.observable_sigma_m,
+            sigma[2] < cfg.observable_sigma_deg,
+        ],
     };
-    Some(HandEyeSolution { x, cov, excitation, chi2_dof, pairs: pairs.len(), inliers: inl })
+    Some(HandEyeSolution {
+        x,
+        cov,
+        excitation,
+        chi2_dof,
+        pairs: pairs.len(),
+        inliers: inl,
+    })
 }
 
 #[cfg(test)]
@@ -238,7 +256,14 @@ mod tests {
                 let mut b = x.inverse().compose(&a).compose(x);
                 b = Se2::new(b.x + noise * rng.normal(), b.y + noise * rng.normal(), b.theta);
                 let c = Matrix2::identity() * (noise * noise).max(1e-8);
-                MotionPair { t0_ns: k, a, b, cov_ta: c, cov_tb: c, var_ra: 1e-8 }
+                MotionPair {
+                    t0_ns: k,
+                    a,
+                    b,
+                    cov_ta: c,
+                    cov_tb: c,
+                    var_ra: 1e-8,
+                }
             })
             .collect()
     }

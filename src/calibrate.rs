@@ -1,0 +1,439 @@
+//! The offline calibration pipeline, `selfcal calibrate`: the same
+//! `SensorTrack`s the daemon runs, then, per target sensor, motion pairs →
+//! hand-eye with excitation → vertical from the ground → (when excited)
+//! map-level refinement → an honest status.
+
+use crate::error::{Error, Result};
+use crate::geometry::{iso_from_xyzrpy, se2_of_iso, tilt_rotation, PoseDeg, Se2};
+use crate::gpis::cell::SurfacePoint;
+use crate::handeye::{motion_pairs, solve, Excitation, HandEyeConfig, PairConfig, PairStats, TrajSample};
+use crate::preprocess::ground::GroundEstimate;
+use crate::recording::Recording;
+use crate::refine::{refine, RefineConfig, Snapshot};
+use crate::track::{PoseSource, SensorTrack, TrackConfig};
+use crate::vertical::{summarize, GroundSummary};
+use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
+use serde::Serialize;
+
+/// Which estimator produces the planar part.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Method {
+    /// Hand-eye, then map-level ICP + GPIS-field refinement.
+    Full,
+    /// Hand-eye on the motion only.
+    Handeye,
+    /// Baseline: accumulate each sensor's raw BEV points with its odometry, ICP the two clouds.
+    BevIcp,
+}
+
+/// The calibration status of `recording-format.md`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    /// Every DoF determined, residuals consistent.
+    Converged,
+    /// The motion did not determine some DoF (see `observable`).
+    InsufficientExcitation,
+    /// Odometry or ground could not be established (too little structure).
+    DegenerateScene,
+    /// The estimate is inconsistent with the data.
+    Diverged,
+}
+
+/// All calibration settings.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CalibrationConfig {
+    /// Per-sensor pipeline.
+    pub track: TrackConfig,
+    /// Motion pairs.
+    pub pairs: PairConfig,
+    /// Hand-eye.
+    pub handeye: HandEyeConfig,
+    /// Refinement.
+    pub refine: RefineConfig,
+    /// Seconds between surface snapshots for the refinement.
+    pub snapshot_interval_s: f64,
+}
+
+/// Per-DoF flags.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Observability {
+    /// x determined.
+    pub x: bool,
+    /// y determined.
+    pub y: bool,
+    /// z determined (the ground was seen by both sensors).
+    pub z: bool,
+    /// roll determined.
+    pub roll: bool,
+    /// pitch determined.
+    pub pitch: bool,
+    /// yaw determined.
+    pub yaw: bool,
+}
+
+/// Diagnostics that come with a result.
+#[derive(Debug, Clone, Serialize)]
+pub struct Details {
+    /// Estimator used.
+    pub method: Method,
+    /// Per-DoF observability.
+    pub observable: Observability,
+    /// Hand-eye excitation metrics.
+    pub excitation: Option<Excitation>,
+    /// Motion-pair counters.
+    pub pairs: PairStats,
+    /// Hand-eye χ²/dof.
+    pub handeye_chi2_dof: Option<f64>,
+    /// Whether the map-level refinement was run and accepted.
+    pub refinement: &'static str,
+    /// Snapshots the refinement used.
+    pub snapshots: usize,
+    /// Reference sensor's ground over the drive.
+    pub ground_reference: Option<GroundSummary>,
+    /// Target sensor's ground over the drive.
+    pub ground_target: Option<GroundSummary>,
+    /// Scans whose registration failed, per sensor (reference, target).
+    pub predicted_scans: (u64, u64),
+}
+
+/// The result file of `recording-format.md`, plus `details`.
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrationResult {
+    /// Reference sensor.
+    pub reference: String,
+    /// Target sensor.
+    pub target: String,
+    /// T_ref_target.
+    pub extrinsic: PoseDeg,
+    /// 1-σ per DoF.
+    pub std: PoseDeg,
+    /// Status.
+    pub status: Status,
+    /// Diagnostics.
+    pub details: Details,
+}
+
+/// What one sensor's pass over the recording leaves.
+struct SensorRun {
+    traj: Vec<TrajSample>,
+    grounds: Vec<GroundEstimate>,
+    snapshots: Vec<(u64, Se2, Vec<SurfacePoint>)>,
+    cloud: Vec<nalgebra::Vector2<f64>>,
+    predicted: u64,
+}
+
+fn run_sensor(
+    rec: &Recording,
+    si: usize,
+    cfg: &CalibrationConfig,
+    want_cloud: bool,
+    progress: &(dyn Fn(usize) + Sync),
+) -> Result<SensorRun> {
+    let s = &rec.meta.sensors[si];
+    let mut track = SensorTrack::new(&s.name, &s.nominal, cfg.track);
+    let mut pts = Vec::new();
+    let mut run = SensorRun {
+        traj: Vec::new(),
+        grounds: Vec::new(),
+        snapshots: Vec::new(),
+        cloud: Vec::new(),
+        predicted: 0,
+    };
+    let mut next_snap = None;
+    let snap_ns = (cfg.snapshot_interval_s.max(1.0) * 1e9) as u64;
+    let mut voxels = std::collections::HashSet::new();
+    for (k, sc) in rec.scans[si].iter().enumerate() {
+        rec.read_scan_into(si, sc, &mut pts)?;
+        let Ok(u) = track.process(sc.stamp_ns, &pts) else { continue };
+        let ok = u.source != PoseSource::Predicted;
+        run.traj.push(TrajSample {
+            stamp_ns: u.stamp_ns,
+            pose: u.pose,
+            cov: u.cov,
+            ok,
+        });
+        if let Some(g) = u.ground {
+            run.grounds.push(g);
+        }
+        let due = *next_snap.get_or_insert(sc.stamp_ns + snap_ns);
+        if ok && sc.stamp_ns >= due {
+            run.snapshots.push((u.stamp_ns, u.pose, track.map().surface_points(0.1, 2)));
+            next_snap = Some(due + snap_ns);
+        }
+        if want_cloud && ok {
+            // The bev-icp baseline's raw accumulated cloud, thinned by a 0.2 m voxel set.
+            for b in track.last_bev() {
+                let q = u.pose.apply(&b.p);
+                if voxels.insert(((q.x * 5.0).floor() as i64, (q.y * 5.0).floor() as i64)) {
+                    run.cloud.push(q);
+                }
+            }
+        }
+        progress(k);
+    }
+    run.predicted = track.counters().predicted;
+    if run.traj.len() < 2 {
+        return Err(Error::Input(format!("sensor {:?}: fewer than two usable scans", s.name)));
+    }
+    Ok(run)
+}
+
+/// Interpolated planar pose at `t`, from a trajectory.
+fn pose_at(traj: &[TrajSample], t: u64) -> Option<Se2> {
+    let i = traj.partition_point(|s| s.stamp_ns <= t);
+    if i == 0 || i >= traj.len() {
+        return None;
+    }
+    let (a, b) = (&traj[i - 1], &traj[i]);
+    Some(
+        a.pose
+            .interpolate(&b.pose, (t - a.stamp_ns) as f64 / (b.stamp_ns - a.stamp_ns) as f64),
+    )
+}
+
+/// The levelling rotation of a ground summary as an isometry (levelled ← sensor).
+fn level_iso(g: &GroundSummary) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::identity(),
+        UnitQuaternion::from_rotation_matrix(&tilt_rotation(g.roll, g.pitch)),
+    )
+}
+
+/// Planar X between levelled frames + vertical → T_ref_target.
+fn compose(x: &Se2, gr: &GroundSummary, gt: &GroundSummary) -> Isometry3<f64> {
+    let planar = iso_from_xyzrpy(x.x, x.y, gt.height - gr.height, 0.0, 0.0, x.theta);
+    level_iso(gr).inverse() * planar * level_iso(gt)
+}
+
+/// The planar X between levelled frames implied by a 6-DoF T_ref_target.
+fn planar_of(t: &Isometry3<f64>, gr: &GroundSummary, gt: &GroundSummary) -> Se2 {
+    se2_of_iso(&(level_iso(gr) * t * level_iso(gt).inverse()))
+}
+
+/// Calibrates every sensor against the reference.
+pub fn calibrate(
+    rec: &Recording,
+    cfg: &CalibrationConfig,
+    method: Method,
+    progress: &(dyn Fn(f64) + Sync),
+) -> Result<Vec<CalibrationResult>> {
+    let ri = rec
+        .meta
+        .sensor_index(&rec.meta.reference)
+        .ok_or_else(|| Error::Input("reference sensor missing".into()))?;
+    if rec.meta.sensors.len() < 2 {
+        return Err(Error::Input("a calibration needs at least two sensors".into()));
+    }
+    for (i, s) in rec.scans.iter().enumerate() {
+        if s.len() < 2 {
+            return Err(Error::Input(format!(
+                "sensor {:?} has {} scans: nothing to calibrate",
+                rec.meta.sensors[i].name,
+                s.len()
+            )));
+        }
+    }
+    let total: usize = rec.scans.iter().map(|s| s.len()).sum();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let tick = |_k: usize| {
+        let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if d % 50 == 0 {
+            progress(d as f64 / total as f64);
+        }
+    };
+    let want_cloud = method == Method::BevIcp;
+    // Sensors are independent until the pair stage: one thread each (bounded by 2 at a time).
+    let runs: Vec<Result<SensorRun>> = std::thread::scope(|sc| {
+        let hs: Vec<_> = (0..rec.meta.sensors.len())
+            .map(|si| sc.spawn(move || run_sensor(rec, si, cfg, want_cloud, &tick)))
+            .collect();
+        hs.into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(Error::Input("a sensor thread panicked".into()))))
+            .collect()
+    });
+    let runs: Vec<SensorRun> = runs.into_iter().collect::<Result<_>>()?;
+    let r = &runs[ri];
+    let mut out = Vec::new();
+    for (ti, t) in runs.iter().enumerate() {
+        if ti == ri {
+            continue;
+        }
+        out.push(calibrate_pair(rec, ri, ti, r, t, cfg, method)?);
+    }
+    Ok(out)
+}
+
+fn calibrate_pair(
+    rec: &Recording,
+    ri: usize,
+    ti: usize,
+    r: &SensorRun,
+    t: &SensorRun,
+    cfg: &CalibrationConfig,
+    method: Method,
+) -> Result<CalibrationResult> {
+    let (rs, ts) = (&rec.meta.sensors[ri], &rec.meta.sensors[ti]);
+    let overlap =
+        r.traj.last().unwrap().stamp_ns.min(t.traj.last().unwrap().stamp_ns) as i128 - r.traj[0].stamp_ns.max(t.traj[0].stamp_ns) as i128;
+    if overlap <= (cfg.pairs.interval_s * 1e9) as i128 {
+        return Err(Error::Input(format!(
+            "sensors {:?} and {:?} do not overlap in time",
+            rs.name, ts.name
+        )));
+    }
+    let nominal = rs.nominal.to_iso().inverse() * ts.nominal.to_iso();
+    let (gr, gt) = (summarize(&r.grounds), summarize(&t.grounds));
+    // Without a ground estimate, keep the nominal's vertical part.
+    let nominal_ground = |p: &PoseDeg| GroundSummary {
+        height: p.z,
+        roll: p.roll_deg.to_radians(),
+        pitch: p.pitch_deg.to_radians(),
+        std_height: 0.5,
+        std_roll: 0.05,
+        std_pitch: 0.05,
+        n: 0,
+    };
+    let gr_ = gr.unwrap_or_else(|| nominal_ground(&rs.nominal));
+    let gt_ = gt.unwrap_or_else(|| nominal_ground(&ts.nominal));
+    let x_nominal = planar_of(&nominal, &gr_, &gt_);
+
+    let (pairs, pstats) = motion_pairs(&r.traj, &t.traj, &cfg.pairs);
+    let he = solve(&pairs, &x_nominal, &cfg.handeye);
+    let mut refinement = "not run";
+    let mut snapshots = 0;
+    let (x, cov) = match (method, &he) {
+        (Method::BevIcp, _) => bev_icp(r, t, &x_nominal).unwrap_or((x_nominal, Matrix3::identity())),
+        (_, None) => (x_nominal, Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.1))),
+        (Method::Handeye, Some(h)) => (h.x, h.cov),
+        (Method::Full, Some(h)) => {
+            let excited = h.excitation.observable.iter().all(|o| *o);
+            let mut res = (h.x, h.cov);
+            if excited {
+                let snaps: Vec<Snapshot> = t
+                    .snapshots
+                    .iter()
+                    .filter_map(|(st, pt, surf)| {
+                        let (_, _, rsurf) = r.snapshots.iter().min_by_key(|(rst, _, _)| rst.abs_diff(*st))?;
+                        Some(Snapshot {
+                            stamp_ns: *st,
+                            p_ref: pose_at(&r.traj, *st)?,
+                            p_target: *pt,
+                            ref_surface: rsurf.clone(),
+                            target_surface: surf.clone(),
+                        })
+                    })
+                    .collect();
+                refinement = "rejected";
+                if let Some((xr, cr, n)) = refine(&snaps, &h.x, &cfg.track.map, &cfg.refine) {
+                    snapshots = n;
+                    let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
+                    let s = h.cov + cr;
+                    let d2 = s.try_inverse().map(|si| (d.transpose() * si * d)[0]).unwrap_or(f64::INFINITY);
+                    // Accept only what stays consistent with the motion: a map
+                    // alignment that jumps to another minimum is refused.
+                    if d2 <= cfg.refine.chi2_accept {
+                        res = (xr, cr);
+                        refinement = "accepted";
+                    }
+                }
+            }
+            res
+        }
+    };
+    let t_rt = compose(&x, &gr_, &gt_);
+    let ex = he.map(|h| h.excitation);
+    let obs = ex.map_or([false; 3], |e| e.observable);
+    let ground_ok = gr.is_some() && gt.is_some();
+    let observable = Observability {
+        x: obs[0],
+        y: obs[1],
+        z: ground_ok,
+        roll: ground_ok,
+        pitch: ground_ok,
+        yaw: obs[2],
+    };
+    let status = if pairs.len() < cfg.handeye.min_pairs || (r.predicted + t.predicted) as usize * 5 > r.traj.len() + t.traj.len() {
+        Status::DegenerateScene
+    } else if he.is_some_and(|h| h.chi2_dof > 25.0) {
+        Status::Diverged
+    } else if !(observable.x && observable.y && observable.yaw && ground_ok) {
+        Status::InsufficientExcitation
+    } else {
+        Status::Converged
+    };
+    let rad = |v: f64| v.max(0.0).sqrt().to_degrees();
+    let std = PoseDeg {
+        x: cov[(0, 0)].max(0.0).sqrt(),
+        y: cov[(1, 1)].max(0.0).sqrt(),
+        z: gr_.std_height.hypot(gt_.std_height),
+        roll_deg: gr_.std_roll.hypot(gt_.std_roll).to_degrees(),
+        pitch_deg: gr_.std_pitch.hypot(gt_.std_pitch).to_degrees(),
+        yaw_deg: rad(cov[(2, 2)]),
+    };
+    Ok(CalibrationResult {
+        reference: rs.name.clone(),
+        target: ts.name.clone(),
+        extrinsic: PoseDeg::from_iso(&t_rt),
+        std,
+        status,
+        details: Details {
+            method,
+            observable,
+            excitation: ex,
+            pairs: pstats,
+            handeye_chi2_dof: he.map(|h| h.chi2_dof),
+            refinement,
+            snapshots,
+            ground_reference: gr,
+            ground_target: gt,
+            predicted_scans: (r.predicted, t.predicted),
+        },
+    })
+}
+
+/// The classic baseline: ICP of the target's accumulated raw BEV cloud
+/// (moved by the nominal X) against the reference's, normals by PCA.
+fn bev_icp(r: &SensorRun, t: &SensorRun, x0: &Se2) -> Option<(Se2, Matrix3<f64>)> {
+    let t0 = t.traj.first()?.stamp_ns;
+    let p_r = pose_at(&r.traj, t0)?;
+    let p_t = t.traj.first()?.pose;
+    let c0 = p_r.compose(x0).compose(&p_t.inverse());
+    let normals = pca_normals(&r.cloud);
+    let (pts, nrm): (Vec<_>, Vec<_>) = r.cloud.iter().zip(&normals).filter_map(|(p, n)| n.map(|n| (*p, n))).unzip();
+    let target = crate::icp::Target::new(pts, nrm);
+    let src: Vec<_> = t.cloud.iter().map(|p| c0.apply(p)).collect();
+    let res = target.align(&src, None, Se2::IDENTITY, &[1.0, 0.5, 0.25, 0.1], 15, 0.1)?;
+    let c = res.pose.compose(&c0);
+    let x = p_r.inverse().compose(&c).compose(&p_t);
+    let cov = res.info.try_inverse().unwrap_or(Matrix3::identity()) * (res.rmse * res.rmse).max(1e-6);
+    Some((x, cov))
+}
+
+fn pca_normals(cloud: &[nalgebra::Vector2<f64>]) -> Vec<Option<nalgebra::Vector2<f64>>> {
+    use kiddo::{ImmutableKdTree, SquaredEuclidean};
+    let arr: Vec<[f64; 2]> = cloud.iter().map(|p| [p.x, p.y]).collect();
+    let Ok(tree) = ImmutableKdTree::<f64, 2>::new_from_slice(&arr) else {
+        return vec![None; cloud.len()];
+    };
+    cloud
+        .iter()
+        .map(|p| {
+            let nn = tree
+                .query(&[p.x, p.y])
+                .nearest_n::<SquaredEuclidean<f64>>(std::num::NonZero::new(8).unwrap())
+                .execute();
+            let qs: Vec<nalgebra::Vector2<f64>> = nn.iter().filter(|n| n.distance < 0.25).map(|n| cloud[n.item as usize]).collect();
+            if qs.len() < 4 {
+                return None;
+            }
+            let m = qs.iter().sum::<nalgebra::Vector2<f64>>() / qs.len() as f64;
+            let c = qs.iter().map(|q| (q - m) * (q - m).transpose()).sum::<nalgebra::Matrix2<f64>>();
+            let e = c.symmetric_eigen();
+            let i = if e.eigenvalues[0] < e.eigenvalues[1] { 0 } else { 1 };
+            Some(e.eigenvectors.column(i).into_owned())
+        })
+        .collect()
+}

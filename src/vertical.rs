@@ -1,0 +1,75 @@
+//! z, roll and pitch of T_ref_target from the two sensors' ground planes
+//! (planar motion cannot observe them, gpis-digest §7): a robust average of
+//! each sensor's height and tilt over the ground, over the drive.
+
+use crate::preprocess::ground::GroundEstimate;
+
+/// A sensor's ground attitude over a drive.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct GroundSummary {
+    /// Median height over the ground (m).
+    pub height: f64,
+    /// Median roll (rad).
+    pub roll: f64,
+    /// Median pitch (rad).
+    pub pitch: f64,
+    /// σ of the height (m).
+    pub std_height: f64,
+    /// σ of the roll (rad).
+    pub std_roll: f64,
+    /// σ of the pitch (rad).
+    pub std_pitch: f64,
+    /// Estimates used.
+    pub n: usize,
+}
+
+/// Estimates fewer than this: the sensor saw too little ground.
+pub const MIN_GROUND_ESTIMATES: usize = 20;
+
+/// Median and MAD-based σ of each component. Consecutive scans see nearly
+/// the same ground, so the σ uses an effective count of n/10 (1 s at 10 Hz).
+pub fn summarize(est: &[GroundEstimate]) -> Option<GroundSummary> {
+    if est.len() < MIN_GROUND_ESTIMATES {
+        return None;
+    }
+    let stat = |f: fn(&GroundEstimate) -> f64| {
+        let mut v: Vec<f64> = est.iter().map(f).collect();
+        v.sort_unstable_by(f64::total_cmp);
+        let med = v[v.len() / 2];
+        let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
+        dev.sort_unstable_by(f64::total_cmp);
+        let mad = 1.4826 * dev[dev.len() / 2];
+        (med, mad / ((est.len() as f64 / 10.0).max(1.0)).sqrt())
+    };
+    let (height, std_height) = stat(|g| g.height);
+    let (roll, std_roll) = stat(|g| g.roll);
+    let (pitch, std_pitch) = stat(|g| g.pitch);
+    Some(GroundSummary {
+        height,
+        roll,
+        pitch,
+        std_height,
+        std_roll,
+        std_pitch,
+        n: est.len(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median_ignores_outliers() {
+        let mut v: Vec<GroundEstimate> = (0..100)
+            .map(|i| GroundEstimate::prior(1.9 + 0.001 * (i % 7) as f64, 0.01, -0.02))
+            .collect();
+        for g in v.iter_mut().take(20) {
+            g.height = 0.4;
+            g.pitch = -0.07;
+        }
+        let s = summarize(&v).unwrap();
+        assert!((s.height - 1.903).abs() < 0.005 && (s.pitch + 0.02).abs() < 1e-9, "{s:?}");
+        assert!(summarize(&v[..5]).is_none());
+    }
+}
