@@ -329,14 +329,24 @@ fn calibrate_pair(
                 refinement = "rejected";
                 if let Some((xr, cr, n)) = refine(&snaps, &h.x, &cfg.track.map, &cfg.refine) {
                     snapshots = n;
+                    // The maps were built seconds apart: odometry drift over
+                    // that time is error no snapshot's information shows.
+                    let sd = cfg.refine.drift_sigma_m;
+                    let cr = cr + Matrix3::from_diagonal(&Vector3::new(sd * sd, sd * sd, (sd / 30.0).powi(2)));
                     let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
                     let s = h.cov + cr;
                     let d2 = s.try_inverse().map(|si| (d.transpose() * si * d)[0]).unwrap_or(f64::INFINITY);
                     // Accept only what stays consistent with the motion: a map
                     // alignment that jumps to another minimum is refused.
                     if d2 <= cfg.refine.chi2_accept {
-                        res = (xr, cr);
-                        refinement = "accepted";
+                        // Fuse, do not replace: each estimate with its information.
+                        let (hi, ri) = (h.cov.try_inverse(), cr.try_inverse());
+                        if let (Some(hi), Some(ri)) = (hi, ri) {
+                            if let Some((xf, info)) = crate::refine::fuse(&[h.x, xr], &[hi, ri]) {
+                                res = (xf, info.try_inverse().unwrap_or(h.cov));
+                                refinement = "accepted";
+                            }
+                        }
                     }
                 }
             }
@@ -405,7 +415,7 @@ fn bev_icp(r: &SensorRun, t: &SensorRun, x0: &Se2) -> Option<(Se2, Matrix3<f64>)
     let (pts, nrm): (Vec<_>, Vec<_>) = r.cloud.iter().zip(&normals).filter_map(|(p, n)| n.map(|n| (*p, n))).unzip();
     let target = crate::icp::Target::new(pts, nrm);
     let src: Vec<_> = t.cloud.iter().map(|p| c0.apply(p)).collect();
-    let res = target.align(&src, None, Se2::IDENTITY, &[1.0, 0.5, 0.25, 0.1], 15, 0.1)?;
+    let res = target.align(&src, None, Se2::IDENTITY, &[2.0, 1.0, 0.5, 0.25, 0.1], 20, 0.1)?;
     let c = res.pose.compose(&c0);
     let x = p_r.inverse().compose(&c).compose(&p_t);
     let cov = res.info.try_inverse().unwrap_or(Matrix3::identity()) * (res.rmse * res.rmse).max(1e-6);

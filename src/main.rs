@@ -126,6 +126,12 @@ struct SimulateArgs {
     /// Moving cars.
     #[arg(long, default_value_t = 4)]
     movers: usize,
+    /// Ground slope (dz/dx).
+    #[arg(long, default_value_t = 0.01)]
+    slope: f64,
+    /// Ground undulation amplitude (m), wavelength 120 m.
+    #[arg(long, default_value_t = 0.15)]
+    undulation: f64,
     /// Beams per sensor.
     #[arg(long, default_value_t = 32)]
     beams: usize,
@@ -162,6 +168,8 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
     };
     o.scene.density = a.density;
     o.scene.movers = a.movers;
+    o.scene.slope = a.slope;
+    o.scene.undulation = a.undulation;
     if let Some(err) = a.nominal_error {
         let s = &mut o.sensors[1];
         s.nominal = sim::compose_deg(&s.truth, &err);

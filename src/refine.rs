@@ -31,6 +31,9 @@ pub struct RefineConfig {
     /// χ²(3) bound for accepting a refinement against the hand-eye
     /// estimate (16.27 = 99.9 %).
     pub chi2_accept: f64,
+    /// σ added to the refinement's translation for the odometry drift
+    /// between the moments the two sensors mapped the same surfaces (m).
+    pub drift_sigma_m: f64,
 }
 
 impl Default for RefineConfig {
@@ -41,6 +44,7 @@ impl Default for RefineConfig {
             radius_m: 60.0,
             min_points: 100,
             chi2_accept: 16.27,
+            drift_sigma_m: 0.02,
         }
     }
 }

@@ -135,6 +135,8 @@ pub struct SensorTrack {
     lost: u32,
     /// Scans without a ground estimate before the first one.
     no_ground: u32,
+    /// Consecutive ground estimates rejected by the established median.
+    ground_rejections: u32,
     /// Recent accepted ground estimates.
     ground_window: heapless::HistoryBuf<GroundEstimate, GROUND_WINDOW>,
 }
@@ -170,6 +172,7 @@ impl SensorTrack {
             ground_window: heapless::HistoryBuf::new(),
             lost: 0,
             no_ground: 0,
+            ground_rejections: 0,
             cfg,
         }
     }
@@ -253,7 +256,14 @@ impl SensorTrack {
             }
         }
         if let Some(g) = ground {
-            let established = self.ground_window.len() >= 5;
+            // Acquire on a full window (its median outvotes 7 bad fits);
+            // a long run of rejections means the median locked onto the
+            // wrong plane: start over rather than refuse the ground forever.
+            if self.ground_rejections > 3 * GROUND_WINDOW as u32 {
+                self.ground_window.clear();
+                self.ground_rejections = 0;
+            }
+            let established = self.ground_window.len() >= GROUND_WINDOW;
             let consistent = (g.height - self.level.height).abs() < 0.15
                 && (g.roll - self.level.roll).abs() < 1f64.to_radians()
                 && (g.pitch - self.level.pitch).abs() < 1f64.to_radians();
@@ -270,12 +280,14 @@ impl SensorTrack {
                     pitch: med(|g| g.pitch),
                     ..g
                 };
-                if self.level0.is_none() && self.ground_window.len() >= 5 {
+                if self.level0.is_none() && self.ground_window.len() >= GROUND_WINDOW {
                     self.level0 = Some(self.level);
                 }
                 self.prior = self.level;
+                self.ground_rejections = 0;
             } else {
                 self.counters.ground_outliers += 1;
+                self.ground_rejections += 1;
                 ground = None;
             }
         }
