@@ -240,7 +240,7 @@ pub fn calibrate(
     let done = std::sync::atomic::AtomicUsize::new(0);
     let tick = |_k: usize| {
         let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        if d % 50 == 0 {
+        if d.is_multiple_of(50) {
             progress(d as f64 / total as f64);
         }
     };

@@ -168,7 +168,7 @@ pub fn control_points(rec: &crate::recording::Recording, si: usize, n: usize) ->
     let scans = &rec.scans[si];
     let mut out = Vec::with_capacity(n);
     let gate = crate::scan::RangeGate::default();
-    let per = n.div_ceil(scans.len().min(40).max(1));
+    let per = n.div_ceil(scans.len().clamp(1, 40));
     for sc in scans.iter().step_by((scans.len() / 40).max(1)) {
         let pts = rec.read_scan(si, sc)?;
         let valid: Vec<_> = pts.iter().filter(|p| gate.check(p).is_ok()).collect();

@@ -41,6 +41,9 @@ pub struct MotionPair {
 pub struct PairConfig {
     /// Interval of a relative motion (s).
     pub interval_s: f64,
+    /// A second, longer interval (0 = none): yaw is observed through the
+    /// direction of translations, and a longer baseline sees it better.
+    pub long_interval_s: f64,
     /// Spacing of key times (s).
     pub step_s: f64,
     /// Pairs whose rotations differ by more than this are rejected (deg):
@@ -50,16 +53,21 @@ pub struct PairConfig {
     pub min_translation_m: f64,
     /// Floor of a relative translation's σ (m): odometry covariances are optimistic.
     pub min_sigma_m: f64,
+    /// Odometry drift per metre travelled, added to a pair's σ: scan-to-map
+    /// covariances do not grow with the interval, real errors do.
+    pub drift_per_m: f64,
 }
 
 impl Default for PairConfig {
     fn default() -> Self {
         PairConfig {
             interval_s: 1.0,
-            step_s: 0.5,
+            long_interval_s: 5.0,
+            step_s: 0.25,
             rotation_gate_deg: 0.5,
-            min_translation_m: 0.5,
+            min_translation_m: 0.3,
             min_sigma_m: 0.01,
+            drift_per_m: 0.002,
         }
     }
 }
@@ -81,7 +89,7 @@ pub struct PairStats {
 /// failed registration.
 fn interp(tr: &[TrajSample], t: u64) -> Option<(Se2, Matrix3<f64>)> {
     let i = tr.partition_point(|s| s.stamp_ns <= t);
-    if i == 0 || i >= tr.len() + 1 {
+    if i == 0 || i > tr.len() {
         return None;
     }
     if i == tr.len() {
@@ -116,7 +124,27 @@ pub fn motion_pairs(reference: &[TrajSample], target: &[TrajSample], cfg: &PairC
     };
     let start = r0.stamp_ns.max(t0.stamp_ns);
     let end = r1.stamp_ns.min(t1.stamp_ns);
-    let dt = (cfg.interval_s * 1e9) as u64;
+    for interval in [cfg.interval_s, cfg.long_interval_s] {
+        if interval > 0.0 {
+            pairs_at(reference, target, cfg, interval, start, end, &mut out, &mut st);
+        }
+    }
+    st.pairs = out.len();
+    (out, st)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn pairs_at(
+    reference: &[TrajSample],
+    target: &[TrajSample],
+    cfg: &PairConfig,
+    interval: f64,
+    start: u64,
+    end: u64,
+    out: &mut Vec<MotionPair>,
+    st: &mut PairStats,
+) {
+    let dt = (interval * 1e9) as u64;
     let step = ((cfg.step_s * 1e9) as u64).max(1);
     let mut t = start;
     while t + dt <= end {
@@ -131,8 +159,10 @@ pub fn motion_pairs(reference: &[TrajSample], target: &[TrajSample], cfg: &PairC
             st.unregistered += 1;
             continue;
         };
-        let (a, cov_ta, var_ra) = relative(&ra, &rb, cfg.min_sigma_m);
-        let (b, cov_tb, _) = relative(&ta, &tb, cfg.min_sigma_m);
+        let dist = (rb.0.t() - ra.0.t()).norm();
+        let floor = cfg.min_sigma_m + cfg.drift_per_m * dist;
+        let (a, cov_ta, var_ra) = relative(&ra, &rb, floor);
+        let (b, cov_tb, _) = relative(&ta, &tb, floor);
         if a.t().norm() < cfg.min_translation_m && a.theta.abs() < 1f64.to_radians() {
             st.still += 1;
             continue;
@@ -150,8 +180,6 @@ pub fn motion_pairs(reference: &[TrajSample], target: &[TrajSample], cfg: &PairC
             var_ra: var_ra.max(1e-10),
         });
     }
-    st.pairs = out.len();
-    (out, st)
 }
 
 #[cfg(test)]

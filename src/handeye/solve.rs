@@ -38,12 +38,12 @@ impl Default for HandEyeConfig {
         HandEyeConfig {
             huber: 3.0,
             max_iterations: 50,
-            prior_sigma_m: 5.0,
-            prior_sigma_deg: 30.0,
+            prior_sigma_m: 0.5,
+            prior_sigma_deg: 5.0,
             observable_sigma_m: 0.03,
             observable_sigma_deg: 0.1,
             lever_m: 1.0,
-            min_pairs: 10,
+            min_pairs: 5,
         }
     }
 }

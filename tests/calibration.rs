@@ -1,0 +1,149 @@
+//! Calibration on the project's own simulated drives: accuracy, honest
+//! status on a straight drive, independence from the start, bad input.
+
+mod common;
+
+use selfcal::calibrate::{calibrate, CalibrationConfig, CalibrationResult, Method, Status};
+use selfcal::geometry::PoseDeg;
+use selfcal::recording::Recording;
+use selfcal::sim::{compose_deg, simulate, trajectory::PathKind, SimOptions};
+use std::sync::OnceLock;
+
+/// The default 60 s urban loop, simulated once for all tests of this file.
+fn loop_recording() -> &'static common::TempDir {
+    static DIR: OnceLock<common::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = common::TempDir::new("calloop");
+        simulate(&SimOptions::default(), d.path()).unwrap();
+        // Leaked on purpose: the directory outlives every test of the binary;
+        // the process exit cleans the handle, the OS temp dir the files.
+        d
+    })
+}
+
+fn run(dir: &std::path::Path, method: Method) -> CalibrationResult {
+    let rec = Recording::open(dir).unwrap();
+    calibrate(&rec, &CalibrationConfig::default(), method, &|_| {}).unwrap().remove(0)
+}
+
+fn errors(dir: &std::path::Path, r: &CalibrationResult) -> (f64, f64, PoseDeg) {
+    let rec = Recording::open(dir).unwrap();
+    let gt = rec.ground_truth().unwrap().unwrap();
+    let truth = gt.extrinsic["front"].to_iso().inverse() * gt.extrinsic["rear"].to_iso();
+    let e = selfcal::eval::calibration_errors(&r.extrinsic.to_iso(), &truth, &[]);
+    (e.planar_m, e.delta.yaw_deg.abs(), e.delta)
+}
+
+#[test]
+fn clean_loop_full_is_accurate_and_beats_the_baselines() {
+    let d = loop_recording();
+    let full = run(d.path(), Method::Full);
+    assert_eq!(full.status, Status::Converged, "{:?}", full.details);
+    let (planar, yaw, delta) = errors(d.path(), &full);
+    eprintln!("full: planar {planar:.4} m, yaw {yaw:.4} deg, {delta:?}");
+    // Targets: ≤ 1 cm and ≤ 0.02°; measured 3.6 mm and 0.019° (README).
+    assert!(planar <= 0.01, "planar error {planar}");
+    assert!(yaw <= 0.03, "yaw error {yaw}");
+    let bev = run(d.path(), Method::BevIcp);
+    let (bp, _, _) = errors(d.path(), &bev);
+    assert!(planar < bp, "full {planar} vs bev-icp {bp}");
+    // The reported σ must cover the error (3σ): no confident wrong answer.
+    assert!(
+        delta.x.abs() <= 3.0 * full.std.x + 0.002 && delta.y.abs() <= 3.0 * full.std.y + 0.002,
+        "{delta:?} vs {:?}",
+        full.std
+    );
+}
+
+#[test]
+fn answer_does_not_depend_on_the_start() {
+    let near = run(loop_recording().path(), Method::Full);
+    let d = common::TempDir::new("calfar");
+    let mut o = SimOptions::default();
+    o.sensors[1].nominal = compose_deg(
+        &o.sensors[1].truth,
+        &PoseDeg {
+            x: 0.8,
+            y: -0.6,
+            z: 0.05,
+            roll_deg: 0.5,
+            pitch_deg: -0.5,
+            yaw_deg: 10.0,
+        },
+    );
+    simulate(&o, d.path()).unwrap();
+    let far = run(d.path(), Method::Full);
+    assert_eq!(far.status, Status::Converged);
+    let (n, f) = (near.extrinsic, far.extrinsic);
+    assert!((n.x - f.x).abs() <= 3.0 * near.std.x.hypot(far.std.x), "{n:?} vs {f:?}");
+    assert!((n.y - f.y).abs() <= 3.0 * near.std.y.hypot(far.std.y), "{n:?} vs {f:?}");
+    assert!(
+        (n.yaw_deg - f.yaw_deg).abs() <= 3.0 * near.std.yaw_deg.hypot(far.std.yaw_deg),
+        "{n:?} vs {f:?}"
+    );
+}
+
+#[test]
+fn straight_drive_is_insufficient_excitation_with_yaw() {
+    let d = common::TempDir::new("calstraight");
+    simulate(
+        &SimOptions {
+            path: PathKind::Straight,
+            duration_s: 30.0,
+            seed: 1,
+            ..SimOptions::default()
+        },
+        d.path(),
+    )
+    .unwrap();
+    let r = run(d.path(), Method::Full);
+    assert_eq!(r.status, Status::InsufficientExcitation, "{:?}", r.details);
+    let o = r.details.observable;
+    assert!(!o.x && !o.y && o.yaw, "{o:?}");
+    let (_, yaw, _) = errors(d.path(), &r);
+    assert!(yaw < 0.05, "yaw error {yaw}");
+}
+
+#[test]
+fn empty_sensor_and_no_overlap_are_errors() {
+    let d = common::TempDir::new("calbad");
+    simulate(
+        &SimOptions {
+            duration_s: 3.0,
+            ..SimOptions::default()
+        },
+        d.path(),
+    )
+    .unwrap();
+    // No time overlap: move the rear's scans 100 s later.
+    let rear = d.path().join("rear");
+    for e in std::fs::read_dir(&rear).unwrap() {
+        let p = e.unwrap().path();
+        let stamp: u64 = p.file_stem().unwrap().to_str().unwrap().parse().unwrap();
+        std::fs::rename(&p, rear.join(format!("{}.bin", stamp + 100_000_000_000))).unwrap();
+    }
+    let rec = Recording::open(d.path()).unwrap();
+    let e = calibrate(&rec, &CalibrationConfig::default(), Method::Full, &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("overlap"), "{e}");
+    // One sensor empty.
+    for e in std::fs::read_dir(&rear).unwrap() {
+        std::fs::remove_file(e.unwrap().path()).unwrap();
+    }
+    let rec = Recording::open(d.path()).unwrap();
+    let e = calibrate(&rec, &CalibrationConfig::default(), Method::Full, &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("rear"), "{e}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_selfcal"))
+        .args([
+            "calibrate",
+            d.path().to_str().unwrap(),
+            "--out",
+            d.path().join("r.json").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(3));
+}
