@@ -42,7 +42,7 @@ pub enum Status {
 }
 
 /// All calibration settings.
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Deserialize, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CalibrationConfig {
     /// Per-sensor pipeline.
@@ -55,6 +55,18 @@ pub struct CalibrationConfig {
     pub refine: RefineConfig,
     /// Seconds between surface snapshots for the refinement.
     pub snapshot_interval_s: f64,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        CalibrationConfig {
+            track: TrackConfig::default(),
+            pairs: PairConfig::default(),
+            handeye: HandEyeConfig::default(),
+            refine: RefineConfig::default(),
+            snapshot_interval_s: 5.0,
+        }
+    }
 }
 
 /// Per-DoF flags.
@@ -143,7 +155,7 @@ fn run_sensor(
         predicted: 0,
     };
     let mut next_snap = None;
-    let snap_ns = (cfg.snapshot_interval_s.max(1.0) * 1e9) as u64;
+    let snap_ns = (cfg.snapshot_interval_s.max(0.5) * 1e9) as u64;
     let mut voxels = std::collections::HashSet::new();
     for (k, sc) in rec.scans[si].iter().enumerate() {
         rec.read_scan_into(si, sc, &mut pts)?;
@@ -365,9 +377,18 @@ fn calibrate_pair(
         pitch: ground_ok,
         yaw: obs[2],
     };
+    // The baseline has no uncertainty of its own worth the name: hold it
+    // against the motion, and call a disagreement what it is.
+    let baseline_off = method == Method::BevIcp
+        && he.is_some_and(|h| {
+            let d = Vector3::new(x.x - h.x.x, x.y - h.x.y, crate::geometry::wrap_angle(x.theta - h.x.theta));
+            (h.cov + cov)
+                .try_inverse()
+                .is_none_or(|si| (d.transpose() * si * d)[0] > cfg.refine.chi2_accept)
+        });
     let status = if pairs.len() < cfg.handeye.min_pairs || (r.predicted + t.predicted) as usize * 5 > r.traj.len() + t.traj.len() {
         Status::DegenerateScene
-    } else if he.is_some_and(|h| h.chi2_dof > 25.0) {
+    } else if baseline_off || he.is_some_and(|h| h.chi2_dof > 25.0) {
         Status::Diverged
     } else if !(observable.x && observable.y && observable.yaw && ground_ok) {
         Status::InsufficientExcitation

@@ -1,5 +1,6 @@
 //! selfcal: always-on extrinsic calibration of non-overlapping LiDARs.
 pub mod calibrate;
+pub mod config;
 pub mod error;
 pub mod eval;
 pub mod geometry;

@@ -45,6 +45,8 @@ enum Cmd {
     Calibrate(CalibrateArgs),
     /// Compare a calibration result with the recording's ground truth.
     Eval(EvalArgs),
+    /// Print the effective configuration (defaults, or a file after validation).
+    Config(ConfigArgs),
 }
 
 fn main() -> ExitCode {
@@ -60,6 +62,7 @@ fn main() -> ExitCode {
         Cmd::Bench(a) => cmd_bench(a),
         Cmd::Calibrate(a) => cmd_calibrate(a),
         Cmd::Eval(a) => cmd_eval(a),
+        Cmd::Config(a) => cmd_config(a),
     };
     match res {
         Ok(code) => code,
@@ -273,6 +276,9 @@ struct OdometryArgs {
     /// Also print relative errors against `<recording>/<sensor>.tum`.
     #[arg(long)]
     eval: bool,
+    /// Configuration file (default: built-in defaults, as config/selfcal.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
 }
 
 /// `selfcal odometry`: one sensor's GPIS odometry, as the daemon runs it.
@@ -283,7 +289,8 @@ fn cmd_odometry(a: OdometryArgs) -> Result<ExitCode> {
         .meta
         .sensor_index(&name)
         .ok_or_else(|| selfcal::error::Error::Input(format!("no sensor {name:?} in {}", a.recording.display())))?;
-    let mut track = SensorTrack::new(&name, &rec.meta.sensors[si].nominal, TrackConfig::default());
+    let cfg = load_config(&a.config)?;
+    let mut track = SensorTrack::new(&name, &rec.meta.sensors[si].nominal, cfg.calibration.track);
     let mut poses = Vec::new();
     let mut pts = Vec::new();
     let t0 = std::time::Instant::now();
@@ -419,6 +426,9 @@ struct CalibrateArgs {
     /// Estimator for the planar part.
     #[arg(long, value_enum, default_value_t = selfcal::calibrate::Method::Full)]
     method: selfcal::calibrate::Method,
+    /// Configuration file (default: built-in defaults, as config/selfcal.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
 }
 
 /// `selfcal calibrate`: the offline pipeline over a recording. Exits 0 when
@@ -434,7 +444,8 @@ fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         }
     };
     let t0 = std::time::Instant::now();
-    let results = selfcal::calibrate::calibrate(&rec, &selfcal::calibrate::CalibrationConfig::default(), a.method, &progress)?;
+    let cfg = load_config(&a.config)?;
+    let results = selfcal::calibrate::calibrate(&rec, &cfg.calibration, a.method, &progress)?;
     if tty {
         eprintln!();
     }
@@ -537,4 +548,28 @@ fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Args)]
+struct ConfigArgs {
+    /// A config file to validate (default: print the built-in defaults).
+    path: Option<PathBuf>,
+}
+
+/// `selfcal config`: what the daemon and the offline commands will use.
+fn cmd_config(a: ConfigArgs) -> Result<ExitCode> {
+    let c = match &a.path {
+        Some(p) => selfcal::config::Config::load(p)?,
+        None => selfcal::config::Config::default(),
+    };
+    print!("{}", toml::to_string(&c)?);
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The configuration of `--config`, or the defaults.
+fn load_config(p: &Option<PathBuf>) -> Result<selfcal::config::Config> {
+    Ok(match p {
+        Some(p) => selfcal::config::Config::load(p)?,
+        None => selfcal::config::Config::default(),
+    })
 }

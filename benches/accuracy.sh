@@ -1,0 +1,31 @@
+#!/usr/bin/env bash
+# Accuracy matrix behind the README's odometry and calibration tables:
+# simulates the drives (seeded, deterministic), runs odometry and the three
+# calibration methods on each, prints the errors. Run from the checkout:
+#   cargo build --release && bash benches/accuracy.sh [WORKDIR]
+set -euo pipefail
+B="$(dirname "$0")/../target/release/selfcal"
+W="${1:-/tmp/selfcal-accuracy}"
+mkdir -p "$W"
+sim() { [ -d "$W/$1" ] || "$B" simulate --out "$W/$1" "${@:2}" >/dev/null; }
+sim clean
+sim noisy --noise 0.05 --dropout 0.05 --seed 2
+sim noisy10 --noise 0.1 --seed 6
+sim f8 --path figure-eight --seed 3
+sim sparse --density 0.3 --seed 4
+sim straight --path straight --duration 30
+sim far --nominal-error 0.8,-0.6,0.05,0.5,-0.5,10
+sim flat --slope 0 --undulation 0
+echo "== odometry (relative errors vs <sensor>.tum)"
+for r in clean noisy f8 sparse; do
+  for s in front rear; do
+    echo "$r $s: $("$B" odometry "$W/$r" --sensor "$s" --out "$W/$r.$s.tum" --eval | tail -1)"
+  done
+done
+echo "== calibration (rear against front)"
+for r in clean noisy noisy10 far flat straight sparse f8; do
+  for m in full handeye bev-icp; do
+    st=$("$B" calibrate "$W/$r" --out "$W/$r.$m.json" --method "$m" | head -1 | sed 's/.*status: //') || true
+    echo "$r $m | $st | $("$B" eval "$W/$r" "$W/$r.$m.json" | sed -n 2,3p | tr -s ' ' | tr '\n' ' ')"
+  done
+done
