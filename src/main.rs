@@ -11,6 +11,19 @@ use selfcal::track::{SensorTrack, TrackConfig};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+/// `println!` that treats a closed stdout (`selfcal … | head`) as the end
+/// of the job, as Unix tools do, instead of panicking.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        if let Err(e) = writeln!(std::io::stdout(), $($arg)*) {
+            if e.kind() == std::io::ErrorKind::BrokenPipe {
+                std::process::exit(0);
+            }
+        }
+    }};
+}
+
 /// Exit codes: scripts and systemd tell failures apart by them.
 mod exit {
     /// A runtime failure (I/O, a thread died).
@@ -194,7 +207,7 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
     }
     let t0 = std::time::Instant::now();
     let rep = sim::simulate(&o, &a.out)?;
-    println!(
+    out!(
         "wrote {} ({} scans per sensor, {} points, {:.0} m path) in {:.1} s",
         a.out.display(),
         rep.scans,
@@ -259,7 +272,7 @@ fn cmd_import(a: ImportArgs) -> Result<ExitCode> {
         start_ns: sim::START_NS,
     });
     let rep = import::import(kind, &a.src, &a.out, split, a.sensor_pose, period_ns)?;
-    println!("wrote {}: {} scans per sensor, {} points", a.out.display(), rep.scans, rep.points);
+    out!("wrote {}: {} scans per sensor, {} points", a.out.display(), rep.scans, rep.points);
     Ok(ExitCode::SUCCESS)
 }
 
@@ -304,7 +317,7 @@ fn cmd_odometry(a: OdometryArgs) -> Result<ExitCode> {
     let el = t0.elapsed().as_secs_f64();
     tum::write(&a.out, &poses)?;
     let c = track.counters();
-    println!(
+    out!(
         "{}: {} scans ({} dropped, {} predicted, {} recovered), {} invalid points, {:.2} ms/scan, map {} cells",
         name,
         c.scans,
@@ -319,7 +332,7 @@ fn cmd_odometry(a: OdometryArgs) -> Result<ExitCode> {
         let gt_path = a.recording.join(format!("{name}.tum"));
         let gt = tum::read(&gt_path).with_context(|| "--eval needs the true trajectory")?;
         let e = selfcal::eval::odometry_errors(&poses, &gt);
-        println!(
+        out!(
             "relative error: {:.3} % translation, {:.3} deg/100 m rotation (10-100 m, {} segments); over 1 s: yaw {:.4} deg RMS, translation {:.4} m RMS",
             e.trans_pct, e.rot_deg_per_100m, e.segments, e.yaw_rms_1s_deg, e.trans_rms_1s_m
         );
@@ -361,7 +374,7 @@ fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
     let mut pts = Vec::new();
     let mut times = Vec::with_capacity(n);
     let mut rss = Vec::new();
-    println!(
+    out!(
         "simulated drive: {:.1} min, {:.1} km, one 32-beam sensor",
         a.minutes,
         world.path.length() / 1000.0
@@ -376,7 +389,7 @@ fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
             let r = rss_kb().unwrap_or(0);
             let st = track.map_stats();
             rss.push(r);
-            println!(
+            out!(
                 "minute {:>3}: RSS {:>7} kB, map {} cells ({} slots, ~{} kB) / {} GPs / {} points, {} evicted",
                 rss.len(),
                 r,
@@ -391,7 +404,7 @@ fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
     }
     times.sort_by(f64::total_cmp);
     let pct = |q: f64| times[((times.len() - 1) as f64 * q) as usize];
-    println!(
+    out!(
         "per scan (preprocess + odometry + amortised map): p50 {:.2} ms, p90 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
         pct(0.5),
         pct(0.9),
@@ -400,7 +413,7 @@ fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
     );
     if rss.len() >= 2 {
         let (first, last) = (rss[0] as f64, *rss.last().unwrap() as f64);
-        println!(
+        out!(
             "RSS minute 1 → minute {}: {:.0} → {:.0} kB ({:+.1} %)",
             rss.len(),
             first,
@@ -409,7 +422,7 @@ fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
         );
     }
     let c = track.counters();
-    println!(
+    out!(
         "scans {} (dropped {}, predicted {}, recovered {}, map resets {})",
         c.scans, c.dropped_scans, c.predicted, c.recoveries, c.map_resets
     );
@@ -457,32 +470,32 @@ fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     std::fs::write(&a.out, json + "\n").with_context(|| format!("writing {}", a.out.display()))?;
     for r in &results {
         let (e, s) = (&r.extrinsic, &r.std);
-        println!("{} → {}  [{:?}]  status: {:?}", r.reference, r.target, r.details.method, r.status);
-        println!(
+        out!("{} → {}  [{:?}]  status: {:?}", r.reference, r.target, r.details.method, r.status);
+        out!(
             "  x {:>9.4} ± {:.4} m    y {:>9.4} ± {:.4} m    z {:>9.4} ± {:.4} m",
             e.x, s.x, e.y, s.y, e.z, s.z
         );
-        println!(
+        out!(
             "  roll {:>7.3} ± {:.3}°   pitch {:>7.3} ± {:.3}°   yaw {:>8.3} ± {:.3}°",
             e.roll_deg, s.roll_deg, e.pitch_deg, s.pitch_deg, e.yaw_deg, s.yaw_deg
         );
         let o = &r.details.observable;
-        println!(
+        out!(
             "  observable: x {} y {} yaw {} | z/roll/pitch {}   refinement: {}",
             o.x, o.y, o.yaw, o.z, r.details.refinement
         );
         if let Some(x) = &r.details.excitation {
-            println!(
+            out!(
                 "  excitation: yaw spread {:.1}°, {} left / {} right turns, λmin {:.3e}, κ {:.1}",
                 x.yaw_spread_deg, x.left_turns, x.right_turns, x.lambda_min, x.condition
             );
         }
-        println!(
+        out!(
             "  pairs {} ({} rejected by the rotation gate, {} unregistered)",
             r.details.pairs.pairs, r.details.pairs.rotation_rejected, r.details.pairs.unregistered
         );
     }
-    println!("wrote {} in {:.1} s", a.out.display(), t0.elapsed().as_secs_f64());
+    out!("wrote {} in {:.1} s", a.out.display(), t0.elapsed().as_secs_f64());
     let all = results.iter().all(|r| r.status == selfcal::calibrate::Status::Converged);
     Ok(if all {
         ExitCode::SUCCESS
@@ -537,12 +550,12 @@ fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
         };
         let truth = gr.to_iso().inverse() * gtt.to_iso();
         let e = selfcal::eval::calibration_errors(&est.to_iso(), &truth, &control);
-        println!("{reference} → {target} (status {status}):");
-        println!(
+        out!("{reference} → {target} (status {status}):");
+        out!(
             "  error x {:+.4} m  y {:+.4} m  z {:+.4} m  roll {:+.4}°  pitch {:+.4}°  yaw {:+.4}°",
             e.delta.x, e.delta.y, e.delta.z, e.delta.roll_deg, e.delta.pitch_deg, e.delta.yaw_deg
         );
-        println!(
+        out!(
             "  planar {:.4} m; backward-forward projection {:.4} m over {} control points, {:.4} m at 100 m",
             e.planar_m, e.projection_m, e.control_points, e.projection_100m_m
         );
@@ -562,7 +575,7 @@ fn cmd_config(a: ConfigArgs) -> Result<ExitCode> {
         Some(p) => selfcal::config::Config::load(p)?,
         None => selfcal::config::Config::default(),
     };
-    print!("{}", toml::to_string(&c)?);
+    out!("{}", toml::to_string(&c)?.trim_end());
     Ok(ExitCode::SUCCESS)
 }
 
