@@ -424,7 +424,11 @@ fn cmd_bench(a: BenchArgs) -> Result<ExitCode> {
     let c = track.counters();
     out!(
         "scans {} (dropped {}, predicted {}, recovered {}, map resets {})",
-        c.scans, c.dropped_scans, c.predicted, c.recoveries, c.map_resets
+        c.scans,
+        c.dropped_scans,
+        c.predicted,
+        c.recoveries,
+        c.map_resets
     );
     Ok(ExitCode::SUCCESS)
 }
@@ -473,26 +477,46 @@ fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         out!("{} → {}  [{:?}]  status: {:?}", r.reference, r.target, r.details.method, r.status);
         out!(
             "  x {:>9.4} ± {:.4} m    y {:>9.4} ± {:.4} m    z {:>9.4} ± {:.4} m",
-            e.x, s.x, e.y, s.y, e.z, s.z
+            e.x,
+            s.x,
+            e.y,
+            s.y,
+            e.z,
+            s.z
         );
         out!(
             "  roll {:>7.3} ± {:.3}°   pitch {:>7.3} ± {:.3}°   yaw {:>8.3} ± {:.3}°",
-            e.roll_deg, s.roll_deg, e.pitch_deg, s.pitch_deg, e.yaw_deg, s.yaw_deg
+            e.roll_deg,
+            s.roll_deg,
+            e.pitch_deg,
+            s.pitch_deg,
+            e.yaw_deg,
+            s.yaw_deg
         );
         let o = &r.details.observable;
         out!(
             "  observable: x {} y {} yaw {} | z/roll/pitch {}   refinement: {}",
-            o.x, o.y, o.yaw, o.z, r.details.refinement
+            o.x,
+            o.y,
+            o.yaw,
+            o.z,
+            r.details.refinement
         );
         if let Some(x) = &r.details.excitation {
             out!(
                 "  excitation: yaw spread {:.1}°, {} left / {} right turns, λmin {:.3e}, κ {:.1}",
-                x.yaw_spread_deg, x.left_turns, x.right_turns, x.lambda_min, x.condition
+                x.yaw_spread_deg,
+                x.left_turns,
+                x.right_turns,
+                x.lambda_min,
+                x.condition
             );
         }
         out!(
             "  pairs {} ({} rejected by the rotation gate, {} unregistered)",
-            r.details.pairs.pairs, r.details.pairs.rotation_rejected, r.details.pairs.unregistered
+            r.details.pairs.pairs,
+            r.details.pairs.rotation_rejected,
+            r.details.pairs.unregistered
         );
     }
     out!("wrote {} in {:.1} s", a.out.display(), t0.elapsed().as_secs_f64());
@@ -553,11 +577,19 @@ fn cmd_eval(a: EvalArgs) -> Result<ExitCode> {
         out!("{reference} → {target} (status {status}):");
         out!(
             "  error x {:+.4} m  y {:+.4} m  z {:+.4} m  roll {:+.4}°  pitch {:+.4}°  yaw {:+.4}°",
-            e.delta.x, e.delta.y, e.delta.z, e.delta.roll_deg, e.delta.pitch_deg, e.delta.yaw_deg
+            e.delta.x,
+            e.delta.y,
+            e.delta.z,
+            e.delta.roll_deg,
+            e.delta.pitch_deg,
+            e.delta.yaw_deg
         );
         out!(
             "  planar {:.4} m; backward-forward projection {:.4} m over {} control points, {:.4} m at 100 m",
-            e.planar_m, e.projection_m, e.control_points, e.projection_100m_m
+            e.planar_m,
+            e.projection_m,
+            e.control_points,
+            e.projection_100m_m
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -24,6 +24,10 @@ pub struct TrackConfig {
     pub odometry: OdometryConfig,
     /// Time between map updates (s); the paper updates at 1 Hz.
     pub map_update_interval_s: f64,
+    /// A registration with fewer inliers than this updates the map early...
+    pub min_map_inliers: usize,
+    /// ...but not more often than this (s).
+    pub map_update_min_interval_s: f64,
 }
 
 impl Default for TrackConfig {
@@ -33,6 +37,8 @@ impl Default for TrackConfig {
             map: MapConfig::default(),
             odometry: OdometryConfig::default(),
             map_update_interval_s: 1.0,
+            min_map_inliers: 300,
+            map_update_min_interval_s: 0.2,
         }
     }
 }
@@ -302,9 +308,12 @@ impl SensorTrack {
             self.counters.map_resets += 1;
         }
         // 5. Map update, amortised.
-        let due = self
-            .last_map_stamp
-            .is_none_or(|l| (stamp_ns - l) as f64 * 1e-9 >= self.cfg.map_update_interval_s - 1e-6);
+        // Amortised at the configured rate; sooner when the field covers too
+        // little of the scan (a sparse scene, new structure entering at the
+        // sides): waiting a second there is how a track gets lost.
+        let since = self.last_map_stamp.map_or(f64::INFINITY, |l| (stamp_ns - l) as f64 * 1e-9);
+        let starved = (reg_info.0 as usize) < self.cfg.min_map_inliers && since >= self.cfg.map_update_min_interval_s;
+        let due = since >= self.cfg.map_update_interval_s - 1e-6 || starved;
         if due && (source != PoseSource::Predicted || self.map.is_empty()) {
             self.map.integrate(&pre.bev, &pose);
             let sp = self.map.surface_points(0.1, 1);
