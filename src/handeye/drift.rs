@@ -11,6 +11,7 @@ use nalgebra::{Matrix3, Vector3};
 
 /// Φ⁻¹(p): the standard normal quantile (Acklam's rational approximation,
 /// relative error < 1.2e-9).
+#[allow(clippy::excessive_precision)] // the published coefficients, as published
 pub fn normal_quantile(p: f64) -> f64 {
     const A: [f64; 6] = [
         -3.969683028665376e1,
