@@ -67,6 +67,8 @@ pub struct GroundConfig {
     pub max_range_m: f64,
     /// Largest tilt of the ground away from the prior (deg).
     pub max_tilt_deg: f64,
+    /// Fit a curvature term with the plane (see `fit`).
+    pub curvature: bool,
     /// RANSAC inlier threshold (m).
     pub ransac_threshold_m: f64,
     /// RANSAC iterations.
@@ -92,6 +94,7 @@ impl Default for GroundConfig {
             acquire_gate_m: 1.5,
             gate_per_m: 0.04,
             max_tilt_deg: 2.5,
+            curvature: true,
             max_range_m: 60.0,
             ransac_threshold_m: 0.1,
             ransac_iterations: 100,
@@ -171,19 +174,30 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
             best = Some((nrm, d, score, inl));
         }
     }
-    let (mut nrm, mut d, _, inliers) = best?;
+    let (mut nrm, d, _, inliers) = best?;
     if inliers < cfg.min_inliers as i64 {
         return None;
     }
-    // Least-squares refit z = a x + b y + c, twice, tightening the gate.
-    let mut sol = (0.0, 0.0, 0.0, Matrix3::zeros(), 0usize, 0.0);
+    // Least-squares refit, twice, tightening the gate, of
+    //   z = a x + b y + c + ½ κ (x² + y²):
+    // a sensor that sees the ground only far away (27–60 m for a CH32) sees
+    // the road bend; the curvature term absorbs it, and (a, b, c) is then
+    // the tangent plane under the sensor, which is what the mount is
+    // relative to. With κ fixed at 0 a 3 km vertical curve biases the pitch
+    // by ~0.1°.
+    let np = if cfg.curvature { 4 } else { 3 };
+    let mut model = nalgebra::Vector4::new(-nrm.x / nrm.z, -nrm.y / nrm.z, -d / nrm.z, 0.0);
+    let predict = |m: &nalgebra::Vector4<f64>, p: &Vector3<f64>| m[0] * p.x + m[1] * p.y + m[2] + 0.5 * m[3] * (p.x * p.x + p.y * p.y);
+    let mut cov = Matrix3::zeros();
+    let mut used = 0usize;
     for gate in [cfg.ransac_threshold_m, cfg.ransac_threshold_m * 0.6] {
-        let mut ata = Matrix3::zeros();
-        let mut atb = Vector3::zeros();
-        let mut used = 0usize;
+        let mut ata = nalgebra::Matrix4::zeros();
+        let mut atb = nalgebra::Vector4::zeros();
+        used = 0;
         for p in &pts {
-            if (nrm.dot(p) + d).abs() < gate {
-                let row = Vector3::new(p.x, p.y, 1.0);
+            if (p.z - predict(&model, p)).abs() < gate {
+                let k = if cfg.curvature { 0.5 * (p.x * p.x + p.y * p.y) } else { 0.0 };
+                let row = nalgebra::Vector4::new(p.x, p.y, 1.0, k);
                 ata += row * row.transpose();
                 atb += row * p.z;
                 used += 1;
@@ -192,27 +206,29 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         if used < cfg.min_inliers as usize {
             return None;
         }
+        if !cfg.curvature {
+            ata[(3, 3)] = 1.0; // κ ≡ 0
+        }
         let inv = ata.try_inverse()?;
-        let x = inv * atb;
+        let m = inv * atb;
         let mut ss = 0.0;
         for p in &pts {
-            if (nrm.dot(p) + d).abs() < gate {
-                let r = p.z - (x.x * p.x + x.y * p.y + x.z);
-                ss += r * r;
+            if (p.z - predict(&model, p)).abs() < gate {
+                ss += (p.z - predict(&m, p)).powi(2);
             }
         }
-        let sigma2 = ss / (used as f64 - 3.0).max(1.0);
-        let v = Vector3::new(-x.x, -x.y, 1.0);
-        let nl = v.norm();
-        nrm = v / nl;
-        d = -x.z / nl;
-        sol = (x.x, x.y, x.z, inv * sigma2, used, nl);
+        let sigma2 = ss / (used as f64 - np as f64).max(1.0);
+        model = m;
+        cov = inv.fixed_view::<3, 3>(0, 0) * sigma2;
     }
-    let (_, _, c, cov, used, nl) = sol;
-    // The same test on the inliers: a plane explained by one ring is not ground.
+    let v = Vector3::new(-model[0], -model[1], 1.0);
+    let nl = v.norm();
+    nrm = v / nl;
+    let c = model[2];
+    // The same test on the inliers: a surface explained by one ring is not ground.
     let mut els: Vec<f64> = pts
         .iter()
-        .filter(|p| (nrm.dot(p) + d).abs() < cfg.ransac_threshold_m * 0.6)
+        .filter(|p| (p.z - predict(&model, p)).abs() < cfg.ransac_threshold_m * 0.6)
         .map(elevation)
         .collect();
     els.sort_unstable_by(f64::total_cmp);
