@@ -207,11 +207,6 @@ pub fn iso_of_se2(p: &Se2) -> Isometry3<f64> {
     iso_from_xyzrpy(p.x, p.y, 0.0, 0.0, 0.0, p.theta)
 }
 
-/// Unit vector (x, y, z) `Vector3` shorthand used by tests.
-pub fn v3(x: f64, y: f64, z: f64) -> Vector3<f64> {
-    Vector3::new(x, y, z)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -14,7 +14,7 @@
 use crate::geometry::Se2;
 use crate::gpis::map::GpisMap;
 use crate::preprocess::bev::BevPoint;
-use nalgebra::{Matrix3, Vector2, Vector3};
+use nalgebra::{Matrix3, Vector3};
 
 /// Odometry settings.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
@@ -203,12 +203,6 @@ pub fn register(
         }
     }
     last
-}
-
-/// Planar motion of points: `q = pose · p` for a slice (test helper and
-/// shared by the refinement).
-pub fn transform_points(pose: &Se2, pts: &[Vector2<f64>]) -> Vec<Vector2<f64>> {
-    pts.iter().map(|p| pose.apply(p)).collect()
 }
 
 #[cfg(test)]

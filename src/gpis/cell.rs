@@ -175,11 +175,6 @@ impl LocalGp {
         self.xs.is_empty()
     }
 
-    /// Bytes held (fixed: the storage is inline).
-    pub fn bytes(&self) -> usize {
-        std::mem::size_of::<Self>()
-    }
-
     fn forward(&self, v: &mut [f64]) {
         let mut off = 0;
         for i in 0..v.len() {
