@@ -179,25 +179,32 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         return None;
     }
     // Least-squares refit, twice, tightening the gate, of
-    //   z = a x + b y + c + ½ κ (x² + y²):
+    //   z = a x + b y + c + ½ (κx x² + κy y²):
     // a sensor that sees the ground only far away (27–60 m for a CH32) sees
     // the road bend; the curvature term absorbs it, and (a, b, c) is then
     // the tangent plane under the sensor, which is what the mount is
     // relative to. With κ fixed at 0 a 3 km vertical curve biases the pitch
     // by ~0.1°.
-    let np = if cfg.curvature { 4 } else { 3 };
-    let mut model = nalgebra::Vector4::new(-nrm.x / nrm.z, -nrm.y / nrm.z, -d / nrm.z, 0.0);
-    let predict = |m: &nalgebra::Vector4<f64>, p: &Vector3<f64>| m[0] * p.x + m[1] * p.y + m[2] + 0.5 * m[3] * (p.x * p.x + p.y * p.y);
+    // Curvature along and across the sensor's axis separately: a road
+    // bends along its length far more than across it.
+    let np = if cfg.curvature { 5 } else { 3 };
+    type V5 = nalgebra::SVector<f64, 5>;
+    let mut model = V5::from([-nrm.x / nrm.z, -nrm.y / nrm.z, -d / nrm.z, 0.0, 0.0]);
+    let predict = |m: &V5, p: &Vector3<f64>| m[0] * p.x + m[1] * p.y + m[2] + 0.5 * (m[3] * p.x * p.x + m[4] * p.y * p.y);
     let mut cov = Matrix3::zeros();
     let mut used = 0usize;
     for gate in [cfg.ransac_threshold_m, cfg.ransac_threshold_m * 0.6] {
-        let mut ata = nalgebra::Matrix4::zeros();
-        let mut atb = nalgebra::Vector4::zeros();
+        let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
+        let mut atb = V5::zeros();
         used = 0;
         for p in &pts {
             if (p.z - predict(&model, p)).abs() < gate {
-                let k = if cfg.curvature { 0.5 * (p.x * p.x + p.y * p.y) } else { 0.0 };
-                let row = nalgebra::Vector4::new(p.x, p.y, 1.0, k);
+                let (kx, ky) = if cfg.curvature {
+                    (0.5 * p.x * p.x, 0.5 * p.y * p.y)
+                } else {
+                    (0.0, 0.0)
+                };
+                let row = V5::from([p.x, p.y, 1.0, kx, ky]);
                 ata += row * row.transpose();
                 atb += row * p.z;
                 used += 1;
@@ -206,9 +213,11 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         if used < cfg.min_inliers as usize {
             return None;
         }
-        if !cfg.curvature {
-            ata[(3, 3)] = 1.0; // κ ≡ 0
-        }
+        // Without curvature (or with too little spread to see it) the
+        // curvature terms are pinned at zero by a unit prior.
+        let w = ata.trace() * 1e-9;
+        ata[(3, 3)] += if cfg.curvature { w } else { 1.0 };
+        ata[(4, 4)] += if cfg.curvature { w } else { 1.0 };
         let inv = ata.try_inverse()?;
         let m = inv * atb;
         let mut ss = 0.0;

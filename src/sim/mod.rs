@@ -157,14 +157,21 @@ pub struct World {
     /// The scene.
     pub scene: Scene,
     speed: f64,
+    /// Arc length at t = 0.
+    s0: f64,
 }
+
+/// Road before and after a straight drive (m).
+const STRAIGHT_MARGIN_M: f64 = 80.0;
 
 impl World {
     /// Builds the world for `o`.
     pub fn new(o: &SimOptions) -> World {
-        let len = match o.path {
-            PathKind::Straight => o.speed * o.duration_s + 10.0,
-            _ => o.speed * o.duration_s,
+        // A straight road extends a sensor range beyond both ends of the
+        // drive: a rear sensor at the start must not look into a void.
+        let (len, s0) = match o.path {
+            PathKind::Straight => (o.speed * o.duration_s + 2.0 * STRAIGHT_MARGIN_M, STRAIGHT_MARGIN_M),
+            _ => (o.speed * o.duration_s, 0.0),
         };
         let path = Path::new(o.path, len.max(20.0));
         let scene = Scene::generate(&path, &SceneParams { seed: o.seed, ..o.scene });
@@ -172,12 +179,13 @@ impl World {
             path,
             scene,
             speed: o.speed,
+            s0,
         }
     }
 
     /// The vehicle's pose at time `t` (s): on the ground, attitude from its slope.
     pub fn vehicle(&self, t: f64) -> Isometry3<f64> {
-        let (q, _) = self.path.at(self.speed * t);
+        let (q, _) = self.path.at(self.s0 + self.speed * t);
         let g = &self.scene.ground;
         let (gx, gy) = g.grad(q.x, q.y);
         let (s, c) = q.theta.sin_cos();
