@@ -7,6 +7,7 @@ pub mod geometry;
 pub mod gpis;
 pub mod handeye;
 pub mod icp;
+pub mod monitor;
 pub mod odometry;
 pub mod preprocess;
 pub mod recording;

@@ -44,6 +44,9 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
     // Targets: ≤ 1 cm and ≤ 0.02°; measured 3.6 mm and 0.019° (README).
     assert!(planar <= 0.01, "planar error {planar}");
     assert!(yaw <= 0.03, "yaw error {yaw}");
+    // Targets for the vertical part: ≤ 2 cm, ≤ 0.1°.
+    assert!(delta.z.abs() <= 0.02, "z error {}", delta.z);
+    assert!(delta.roll_deg.abs() <= 0.1 && delta.pitch_deg.abs() <= 0.1, "{delta:?}");
     let bev = run(d.path(), Method::BevIcp);
     let (bp, _, _) = errors(d.path(), &bev);
     assert!(planar < bp, "full {planar} vs bev-icp {bp}");

@@ -1,0 +1,207 @@
+//! `PairMonitor`: the always-on check of one sensor pair. It keeps a
+//! bounded recent trajectory of each sensor (fixed-capacity ring buffers),
+//! builds the window's motion pairs, re-fits X on them and tests the
+//! deployed extrinsic for drift with hysteresis. The daemon's pair thread
+//! drives it with `TrackUpdate`s; tests drive it directly.
+
+use crate::geometry::Se2;
+use crate::handeye::drift::{DriftConfig, DriftDetector, DriftTest};
+use crate::handeye::{motion_pairs, HandEyeConfig, PairConfig, PairStats, TrajSample};
+use heapless::HistoryBuf;
+
+/// Trajectory samples kept per sensor: 51 s at 10 Hz.
+pub const HISTORY: usize = 512;
+
+/// Monitor settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MonitorConfig {
+    /// Length of the sliding window (s); at most `HISTORY` samples of the faster sensor.
+    pub window_s: f64,
+    /// Time between decisions (s).
+    pub decision_period_s: f64,
+    /// Motion pairs.
+    pub pairs: PairConfig,
+    /// Hand-eye.
+    pub handeye: HandEyeConfig,
+    /// Drift test.
+    pub drift: DriftConfig,
+}
+
+impl Default for MonitorConfig {
+    fn default() -> Self {
+        MonitorConfig {
+            window_s: 30.0,
+            decision_period_s: 1.0,
+            pairs: PairConfig::default(),
+            handeye: HandEyeConfig::default(),
+            drift: DriftConfig::default(),
+        }
+    }
+}
+
+/// One decision of the monitor.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    /// When (ns, the newest sample's stamp).
+    pub stamp_ns: u64,
+    /// The test on this window.
+    pub test: DriftTest,
+    /// A drift is suspected (hysteresis passed).
+    pub suspect: bool,
+    /// The window's pairing counters.
+    pub pairs: PairStats,
+}
+
+/// The monitor of one (reference, target) pair.
+#[derive(Debug)]
+pub struct PairMonitor {
+    /// Settings.
+    pub cfg: MonitorConfig,
+    deployed: Se2,
+    reference: HistoryBuf<TrajSample, HISTORY>,
+    target: HistoryBuf<TrajSample, HISTORY>,
+    detector: DriftDetector,
+    next_decision_ns: Option<u64>,
+}
+
+impl PairMonitor {
+    /// A monitor of the deployed planar extrinsic `deployed` (levelled frames).
+    pub fn new(deployed: Se2, cfg: MonitorConfig) -> Self {
+        PairMonitor {
+            deployed,
+            reference: HistoryBuf::new(),
+            target: HistoryBuf::new(),
+            detector: DriftDetector::new(cfg.drift),
+            next_decision_ns: None,
+            cfg,
+        }
+    }
+
+    /// The extrinsic under test.
+    pub fn deployed(&self) -> Se2 {
+        self.deployed
+    }
+
+    /// Replaces the extrinsic under test (after a confirmed, applied change).
+    pub fn set_deployed(&mut self, x: Se2) {
+        self.deployed = x;
+        self.detector = DriftDetector::new(self.cfg.drift);
+    }
+
+    /// Adds a reference sample; out-of-order samples are ignored (false).
+    pub fn push_reference(&mut self, s: TrajSample) -> bool {
+        push(&mut self.reference, s)
+    }
+
+    /// Adds a target sample; out-of-order samples are ignored (false).
+    pub fn push_target(&mut self, s: TrajSample) -> bool {
+        push(&mut self.target, s)
+    }
+
+    /// Runs a decision when one is due: the window's pairs, the re-fit, the test.
+    pub fn poll(&mut self) -> Option<Decision> {
+        let now = self.reference.recent()?.stamp_ns.min(self.target.recent()?.stamp_ns);
+        let due = *self
+            .next_decision_ns
+            .get_or_insert(now + (self.cfg.window_s.min(10.0) * 1e9) as u64);
+        if now < due {
+            return None;
+        }
+        self.next_decision_ns = Some(now + (self.cfg.decision_period_s * 1e9) as u64);
+        let from = now.saturating_sub((self.cfg.window_s * 1e9) as u64);
+        let window = |h: &HistoryBuf<TrajSample, HISTORY>| -> Vec<TrajSample> {
+            h.oldest_ordered().filter(|s| s.stamp_ns >= from).copied().collect()
+        };
+        let (pairs, stats) = motion_pairs(&window(&self.reference), &window(&self.target), &self.cfg.pairs);
+        let test = self.detector.test(&pairs, &self.deployed, &self.cfg.handeye)?;
+        Some(Decision {
+            stamp_ns: now,
+            test,
+            suspect: self.detector.suspect(),
+            pairs: stats,
+        })
+    }
+}
+
+fn push(h: &mut HistoryBuf<TrajSample, HISTORY>, s: TrajSample) -> bool {
+    if h.recent().is_some_and(|r| s.stamp_ns <= r.stamp_ns) {
+        return false;
+    }
+    h.write(s);
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Matrix3;
+
+    /// Reference on a slalom; target rigidly attached by `x(t)`.
+    fn drive(mon: &mut PairMonitor, from_s: f64, to_s: f64, x: Se2, noise: &mut crate::sim::rng::Rng) -> Vec<Decision> {
+        let vehicle = |t: f64| {
+            // Integrate a slalom: 8 m/s, yaw rate 0.3·sin(0.4 t).
+            let n = (t / 0.01) as usize;
+            let mut p = Se2::IDENTITY;
+            for k in 0..n {
+                let w = 0.3 * (0.4 * k as f64 * 0.01).sin();
+                p = p.compose(&Se2::exp(8.0 * 0.01, 0.0, w * 0.01));
+            }
+            p
+        };
+        let cov = Matrix3::identity() * 1e-6;
+        let mut out = Vec::new();
+        let mut t = from_s;
+        while t < to_s {
+            let r = vehicle(t);
+            let stamp = (1e9 * (100.0 + t)) as u64;
+            mon.push_reference(TrajSample {
+                stamp_ns: stamp,
+                pose: r,
+                cov,
+                ok: true,
+            });
+            // The target's odometry frame is X at t = 0; its pose: X⁻¹ · R(t) · X.
+            let tp = x.inverse().compose(&r).compose(&x);
+            let tp = Se2::new(tp.x + 0.003 * noise.normal(), tp.y + 0.003 * noise.normal(), tp.theta);
+            mon.push_target(TrajSample {
+                stamp_ns: stamp + 30_000_000,
+                pose: tp,
+                cov,
+                ok: true,
+            });
+            out.extend(mon.poll());
+            t += 0.1;
+        }
+        out
+    }
+
+    #[test]
+    fn quiet_without_drift_and_alerts_after_a_knock() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let mut mon = PairMonitor::new(x, MonitorConfig::default());
+        let mut rng = crate::sim::rng::Rng::new(3);
+        let d = drive(&mut mon, 0.0, 60.0, x, &mut rng);
+        assert!(d.len() > 40, "{} decisions", d.len());
+        assert!(d.iter().all(|d| !d.suspect), "false alarm");
+        // The same monitor, deployed value now wrong by 5 cm / 0.5°.
+        let mut mon = PairMonitor::new(Se2::new(x.x + 0.05, x.y, x.theta - 0.5f64.to_radians()), MonitorConfig::default());
+        let d = drive(&mut mon, 0.0, 30.0, x, &mut rng);
+        let first = d.iter().position(|d| d.suspect).expect("drift not detected");
+        assert!(d[first].stamp_ns < (1e9 * 120.0) as u64, "detected late");
+    }
+
+    #[test]
+    fn out_of_order_samples_are_ignored() {
+        let mut mon = PairMonitor::new(Se2::IDENTITY, MonitorConfig::default());
+        let s = TrajSample {
+            stamp_ns: 10,
+            pose: Se2::IDENTITY,
+            cov: Matrix3::identity(),
+            ok: true,
+        };
+        assert!(mon.push_reference(s));
+        assert!(!mon.push_reference(TrajSample { stamp_ns: 5, ..s }));
+        assert!(!mon.push_reference(s));
+    }
+}
