@@ -160,6 +160,9 @@ struct SimulateArgs {
     /// Deployed-extrinsic error of the rear sensor, applied as truth·error.
     #[arg(long, value_parser = parse_pose)]
     nominal_error: Option<PoseDeg>,
+    /// Replace an existing recording at --out.
+    #[arg(long)]
+    force: bool,
     /// Change of the rear's true extrinsic at this time (s)...
     #[arg(long, requires = "change")]
     change_at: Option<f64>,
@@ -205,6 +208,9 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
             "simulate: duration > 0, speed ≥ 0, noise ≥ 0, 0 ≤ dropout < 1, beams > 0, 0 < fov ≤ 360".into()
         ));
     }
+    if a.force {
+        selfcal::recording::format::remove_recording(&a.out)?;
+    }
     let t0 = std::time::Instant::now();
     let rep = sim::simulate(&o, &a.out)?;
     out!(
@@ -246,6 +252,9 @@ struct ImportArgs {
     /// Scan period (ms) when files carry no stamps.
     #[arg(long, default_value_t = 100)]
     period_ms: u64,
+    /// Replace an existing recording at --out.
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -262,6 +271,9 @@ fn cmd_import(a: ImportArgs) -> Result<ExitCode> {
         ImportKind::Nuscenes => SourceKind::Nuscenes,
         ImportKind::Pcd => SourceKind::Pcd,
     };
+    if a.force {
+        selfcal::recording::format::remove_recording(&a.out)?;
+    }
     let period_ns = a.period_ms * 1_000_000;
     let split = a.split.then_some(SplitOptions {
         fov_deg: a.fov,

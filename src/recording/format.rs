@@ -347,6 +347,21 @@ pub fn encode_points(points: &[Point], fields: &[Field], out: &mut Vec<u8>) {
     }
 }
 
+/// Removes `dir` if it holds a recording (has `recording.toml`), so that
+/// it can be written anew; anything else is left alone and refused.
+pub fn remove_recording(dir: &Path) -> Result<()> {
+    if !dir.exists() {
+        return Ok(());
+    }
+    if !dir.join("recording.toml").is_file() {
+        return Err(Error::Input(format!(
+            "{} is not a recording (no recording.toml): not removing it",
+            dir.display()
+        )));
+    }
+    fs::remove_dir_all(dir).map_err(|e| Error::io(dir, e))
+}
+
 /// Writes a recording directory.
 pub struct RecordingWriter {
     dir: PathBuf,
@@ -355,8 +370,16 @@ pub struct RecordingWriter {
 }
 
 impl RecordingWriter {
-    /// Creates the directory (it may exist) and writes `recording.toml`.
+    /// Creates the directory and writes `recording.toml`. An existing
+    /// non-empty directory is refused: scans of an older recording left in
+    /// it would silently join the new one.
     pub fn create(dir: &Path, meta: RecordingMeta) -> Result<Self> {
+        if fs::read_dir(dir).is_ok_and(|mut d| d.next().is_some()) {
+            return Err(Error::Input(format!(
+                "{} exists and is not empty (use --force to replace a recording)",
+                dir.display()
+            )));
+        }
         fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         for s in &meta.sensors {
             let sd = dir.join(&s.name);
