@@ -127,6 +127,8 @@ pub struct SensorTrack {
     pose: Se2,
     /// Body-frame velocity (vx, vy, ω) per second.
     vel: Vector3<f64>,
+    /// The smoothed velocity used to de-skew.
+    deskew_vel: Vector3<f64>,
     last_stamp: Option<u64>,
     last_map_stamp: Option<u64>,
     prior: GroundEstimate,
@@ -139,6 +141,8 @@ pub struct SensorTrack {
     quality: f64,
     /// Consecutive scans without a registration.
     lost: u32,
+    /// The map holds de-skewed scans only (or the sensor has no point times).
+    map_deskewed: bool,
     /// Scans without a ground estimate before the first one.
     no_ground: u32,
     /// Consecutive ground estimates rejected by the established median.
@@ -167,6 +171,7 @@ impl SensorTrack {
             qbuf: Vec::new(),
             pose: Se2::IDENTITY,
             vel: Vector3::zeros(),
+            deskew_vel: Vector3::zeros(),
             last_stamp: None,
             last_map_stamp: None,
             prior,
@@ -177,6 +182,7 @@ impl SensorTrack {
             quality: 0.0,
             ground_window: heapless::HistoryBuf::new(),
             lost: 0,
+            map_deskewed: false,
             no_ground: 0,
             ground_rejections: 0,
             cfg,
@@ -192,7 +198,7 @@ impl SensorTrack {
             }
         }
         let dt = self.last_stamp.map_or(0.0, |l| (stamp_ns - l) as f64 * 1e-9);
-        let deskew = (dt > 0.0 && dt < 0.5).then_some(self.vel);
+        let deskew = (dt > 0.0 && dt < 0.5).then_some(self.deskew_vel);
         let mut pre = std::mem::take(&mut self.scratch);
         let res = self.pre.run(scan, &self.prior, &self.level, deskew, &mut pre);
         self.counters.invalid_points.merge(&pre.drops);
@@ -245,6 +251,15 @@ impl SensorTrack {
         if dt > 0.0 && dt < 1.0 {
             let d = self.pose.inverse().compose(&pose);
             self.vel = Vector3::new(d.x, d.y, d.theta) / dt;
+            // De-skewing with the raw last step closes a loop: a yaw error
+            // becomes a yaw-rate error that turns the next scan the other
+            // way (measured: a growing oscillation on a rear sensor). A
+            // low-passed velocity breaks it, at some lag in turns.
+            self.deskew_vel = if self.counters.scans <= 2 {
+                self.vel
+            } else {
+                self.deskew_vel * 0.7 + self.vel * 0.3
+            };
         } else {
             self.vel = Vector3::zeros();
         }
@@ -313,7 +328,15 @@ impl SensorTrack {
         // sides): waiting a second there is how a track gets lost.
         let since = self.last_map_stamp.map_or(f64::INFINITY, |l| (stamp_ns - l) as f64 * 1e-9);
         let starved = (reg_info.0 as usize) < self.cfg.min_map_inliers && since >= self.cfg.map_update_min_interval_s;
-        let due = since >= self.cfg.map_update_interval_s - 1e-6 || starved;
+        let mut due = since >= self.cfg.map_update_interval_s - 1e-6 || starved;
+        // The first map of a sensor with per-point times was built before
+        // any velocity was known, i.e. from skewed scans; once scans are
+        // de-skewed, restart the map from this one or the two never agree.
+        if pre.deskewed && !self.map_deskewed && source == PoseSource::Registered {
+            self.map.clear();
+            self.map_deskewed = true;
+            due = true;
+        }
         if due && (source != PoseSource::Predicted || self.map.is_empty()) {
             self.map.integrate(&pre.bev, &pose);
             let sp = self.map.surface_points(0.1, 1);

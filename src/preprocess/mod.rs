@@ -70,6 +70,10 @@ pub struct Preprocessed {
     pub drops: DropCounts,
     /// Valid points.
     pub valid: u32,
+    /// The scan carried per-point times.
+    pub timed: bool,
+    /// Those times were used to de-skew the BEV points.
+    pub deskewed: bool,
 }
 
 /// Rejection of a whole scan.
@@ -133,6 +137,8 @@ impl Preprocessor {
         out.ground = None;
         out.drops = DropCounts::default();
         out.valid = 0;
+        out.timed = false;
+        out.deskewed = false;
         if scan.len() > self.cfg.max_points {
             return Err(ScanRejected::Oversized(scan.len()));
         }
@@ -210,7 +216,9 @@ impl Preprocessor {
                 continue;
             }
             let mut f = Vector2::new(bp.x, bp.y);
+            out.timed |= !bp.t.is_nan();
             if let (Some(m), false) = (motion, bp.t.is_nan()) {
+                out.deskewed = true;
                 // First-order de-skew to the scan stamp: p(0) = Exp(v·t)·p(t).
                 let t = bp.t as f64;
                 let (s, c) = (m.z * t).sin_cos();
@@ -235,5 +243,61 @@ impl Preprocessor {
         out.ground = ground::fit(&self.cands, prior, &gc, self.seq);
         bev::voxel_downsample(&self.flat, self.cfg.voxel_m, &mut self.keys, &mut out.bev);
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod deskew_tests {
+    use super::*;
+    use crate::sim::{render_scan, rng::Rng, SimOptions, World};
+
+    /// Nearest-neighbour mean distance from `a` to `b` (brute force, small sets).
+    fn mean_nn(a: &[BevPoint], b: &[BevPoint]) -> f64 {
+        a.iter()
+            .map(|p| b.iter().map(|q| (p.p - q.p).norm()).fold(f64::MAX, f64::min))
+            .sum::<f64>()
+            / a.len() as f64
+    }
+
+    #[test]
+    fn deskew_with_the_true_motion_undoes_the_sweep() {
+        let timed = SimOptions {
+            per_point_time: true,
+            ..SimOptions::default()
+        };
+        let still = SimOptions::default();
+        let world = World::new(&timed);
+        let t0 = 3.0;
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        render_scan(&timed, &world, 1, t0, &mut Rng::new(1), &mut a);
+        render_scan(&still, &world, 1, t0, &mut Rng::new(1), &mut b);
+        // True body velocity of the rear sensor at t0 (levelled ≈ sensor frame here).
+        let p0 = crate::geometry::se2_of_iso(&(world.vehicle(t0) * timed.sensors[1].truth.to_iso()));
+        let p1 = crate::geometry::se2_of_iso(&(world.vehicle(t0 + 0.01) * timed.sensors[1].truth.to_iso()));
+        let d = p0.inverse().compose(&p1);
+        let v = nalgebra::Vector3::new(d.x, d.y, d.theta) / 0.01;
+        let mut pre = Preprocessor::new(PreprocessConfig::default());
+        let g = crate::preprocess::ground::GroundEstimate::prior(1.88, 0.0, 0.0);
+        let (mut skewed, mut fixed, mut truth) = (Preprocessed::default(), Preprocessed::default(), Preprocessed::default());
+        pre.run(&a, &g, &g, None, &mut skewed).unwrap();
+        pre.run(&a, &g, &g, Some(v), &mut fixed).unwrap();
+        pre.run(&b, &g, &g, None, &mut truth).unwrap();
+        let (e_skew, e_fix) = (mean_nn(&skewed.bev, &truth.bev), mean_nn(&fixed.bev, &truth.bev));
+        let mut neg = Preprocessed::default();
+        pre.run(&a, &g, &g, Some(-v), &mut neg).unwrap();
+        let mut half = Preprocessed::default();
+        pre.run(&a, &g, &g, Some(v * 0.5), &mut half).unwrap();
+        let mut dbl = Preprocessed::default();
+        pre.run(&a, &g, &g, Some(v * 1.5), &mut dbl).unwrap();
+        eprintln!(
+            "skewed {e_skew:.3} m, de-skewed {e_fix:.3} m, -v {:.3} 0.5v {:.3} 1.5v {:.3}, v {v:?}",
+            mean_nn(&neg.bev, &truth.bev),
+            mean_nn(&half.bev, &truth.bev),
+            mean_nn(&dbl.bev, &truth.bev)
+        );
+        // The residual is the two scans' different sampling of the same
+        // surfaces; the sign and scale of the correction are what matter.
+        assert!(e_fix < 0.6 * e_skew, "de-skew does not help: {e_fix} vs {e_skew}");
+        assert!(e_fix < mean_nn(&half.bev, &truth.bev) && e_fix < mean_nn(&dbl.bev, &truth.bev) && e_fix < mean_nn(&neg.bev, &truth.bev));
     }
 }
