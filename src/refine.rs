@@ -207,8 +207,8 @@ pub fn refine(snapshots: &[Snapshot], x: &Se2, map_cfg: &MapConfig, cfg: &Refine
     }
     let dof = (3 * est.len()).saturating_sub(3).max(1) as f64;
     let scale = (chi2 / dof).max(1.0);
-    // With one snapshot there is no scatter to see: do not trust it more
-    // than a snapshot's own information says, times a floor.
+    // With one snapshot there is no scatter to see and `scale` is 1: the
+    // caller adds the drift floor that no snapshot's information shows.
     let cov = h.try_inverse()? * scale;
     Some((m, cov, est.len()))
 }
