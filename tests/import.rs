@@ -81,3 +81,57 @@ fn dual_split_and_odometry_on_real_scans() {
         assert!(last.theta.to_degrees().abs() < 1.5, "{s}: yaw {}", last.theta.to_degrees());
     }
 }
+
+#[test]
+fn kitti_bin_and_nuscenes_folders_import() {
+    let src = common::TempDir::new("rawbin");
+    let out = common::TempDir::new("rawout");
+    // Two KITTI scans (x y z i) and two nuScenes scans (x y z i ring).
+    for (i, name) in ["000000.bin", "000001.bin"].iter().enumerate() {
+        let mut b = Vec::new();
+        for k in 0..100 {
+            for v in [10.0f32 + k as f32 * 0.1, i as f32, -1.5, 0.3] {
+                b.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        std::fs::write(src.path().join(name), b).unwrap();
+    }
+    let rep = import(
+        SourceKind::Kitti,
+        src.path(),
+        out.path(),
+        None,
+        PoseDeg {
+            z: 1.73,
+            ..Default::default()
+        },
+        100_000_000,
+    )
+    .unwrap();
+    assert_eq!((rep.scans, rep.points), (2, 200));
+    let rec = Recording::open(out.path()).unwrap();
+    let p = rec.read_scan(0, &rec.scans[0][1]).unwrap();
+    assert_eq!((p[5].x, p[5].y, p[5].intensity), (10.5, 1.0, 0.3));
+    assert_eq!(rec.meta.sensors[0].nominal.z, 1.73);
+
+    let ns = common::TempDir::new("nus");
+    let nout = common::TempDir::new("nusout");
+    let mut b = Vec::new();
+    for k in 0..50 {
+        for v in [5.0f32, k as f32 * 0.2, 0.0, 1.0, (k % 32) as f32] {
+            b.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    std::fs::write(ns.path().join("n015-LIDAR_TOP-0001.pcd.bin"), &b).unwrap();
+    // A truncated record is an error naming the file.
+    std::fs::write(ns.path().join("n015-LIDAR_TOP-0002.pcd.bin"), &b[..b.len() - 3]).unwrap();
+    let e = import(SourceKind::Nuscenes, ns.path(), nout.path(), None, PoseDeg::default(), 50_000_000)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("0002.pcd.bin") && e.contains("truncated"), "{e}");
+    std::fs::remove_file(ns.path().join("n015-LIDAR_TOP-0002.pcd.bin")).unwrap();
+    let nout2 = common::TempDir::new("nusout2");
+    import(SourceKind::Nuscenes, ns.path(), nout2.path(), None, PoseDeg::default(), 50_000_000).unwrap();
+    let rec = Recording::open(nout2.path()).unwrap();
+    assert_eq!(rec.read_scan(0, &rec.scans[0][0]).unwrap()[33].ring, 1);
+}
