@@ -31,6 +31,10 @@ pub struct HandEyeConfig {
     pub lever_m: f64,
     /// Fewer pairs than this: no estimate.
     pub min_pairs: usize,
+    /// Variance inflation for overlapping pairs: with 1 s pairs every
+    /// 0.25 s each scan interval enters 4 pairs, which the solver would
+    /// otherwise count as 4 independent observations.
+    pub variance_inflation: f64,
 }
 
 impl Default for HandEyeConfig {
@@ -40,10 +44,11 @@ impl Default for HandEyeConfig {
             max_iterations: 50,
             prior_sigma_m: 0.5,
             prior_sigma_deg: 5.0,
-            observable_sigma_m: 0.03,
+            observable_sigma_m: 0.05,
             observable_sigma_deg: 0.1,
             lever_m: 1.0,
             min_pairs: 5,
+            variance_inflation: 4.0,
         }
     }
 }
@@ -204,7 +209,7 @@ pub fn solve(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option
     let chi2_dof = chi2 / dof.max(1.0);
     // Inflate by the residual scale when the odometry covariances were
     // optimistic (never deflate: a good fit does not make the data better).
-    let scale = chi2_dof.max(1.0);
+    let scale = chi2_dof.max(1.0) * cfg.variance_inflation.max(1.0);
     let cov = (h + prior).try_inverse()? * scale;
     let hd = h + Matrix3::identity() * 1e-12;
     let sig_data = hd
