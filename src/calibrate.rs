@@ -297,7 +297,8 @@ fn calibrate_pair(
         )));
     }
     let nominal = rs.nominal.to_iso().inverse() * ts.nominal.to_iso();
-    let (gr, gt) = (summarize(&r.grounds), summarize(&t.grounds));
+    let travelled = |tr: &[TrajSample]| tr.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum::<f64>();
+    let (gr, gt) = (summarize(&r.grounds, travelled(&r.traj)), summarize(&t.grounds, travelled(&t.traj)));
     // Without a ground estimate, keep the nominal's vertical part.
     let nominal_ground = |p: &PoseDeg| GroundSummary {
         height: p.z,
@@ -369,12 +370,20 @@ fn calibrate_pair(
     let ex = he.map(|h| h.excitation);
     let obs = ex.map_or([false; 3], |e| e.observable);
     let ground_ok = gr.is_some() && gt.is_some();
+    // The vertical DoF count as determined when both sensors saw ground and
+    // the drive's road patches pin them to 5 cm / 0.2° (their spread over
+    // the drive is the error a bending road puts into a far-seen plane).
+    let (vz, vr, vp) = (
+        gr_.std_height.hypot(gt_.std_height),
+        gr_.std_roll.hypot(gt_.std_roll),
+        gr_.std_pitch.hypot(gt_.std_pitch),
+    );
     let observable = Observability {
         x: obs[0],
         y: obs[1],
-        z: ground_ok,
-        roll: ground_ok,
-        pitch: ground_ok,
+        z: ground_ok && vz <= 0.05,
+        roll: ground_ok && vr.to_degrees() <= 0.2,
+        pitch: ground_ok && vp.to_degrees() <= 0.2,
         yaw: obs[2],
     };
     // The baseline has no uncertainty of its own worth the name: hold it
@@ -390,7 +399,7 @@ fn calibrate_pair(
         Status::DegenerateScene
     } else if baseline_off || he.is_some_and(|h| h.chi2_dof > 25.0) {
         Status::Diverged
-    } else if !(observable.x && observable.y && observable.yaw && ground_ok) {
+    } else if !(observable.x && observable.y && observable.yaw && observable.z && observable.roll && observable.pitch) {
         Status::InsufficientExcitation
     } else {
         Status::Converged

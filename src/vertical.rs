@@ -26,9 +26,14 @@ pub struct GroundSummary {
 /// Estimates fewer than this: the sensor saw too little ground.
 pub const MIN_GROUND_ESTIMATES: usize = 20;
 
-/// Median and MAD-based σ of each component. Consecutive scans see nearly
-/// the same ground, so the σ uses an effective count of n/10 (1 s at 10 Hz).
-pub fn summarize(est: &[GroundEstimate]) -> Option<GroundSummary> {
+/// Road length over which ground errors stay correlated (m): the bias of a
+/// far-seen ground plane follows the road's vertical profile, not the scan.
+pub const GROUND_CORRELATION_M: f64 = 50.0;
+
+/// Median and MAD-based σ of each component. The σ divides the MAD by the
+/// square root of an effective count: the independent road patches seen,
+/// `distance_m / GROUND_CORRELATION_M` (never more than the estimates).
+pub fn summarize(est: &[GroundEstimate], distance_m: f64) -> Option<GroundSummary> {
     if est.len() < MIN_GROUND_ESTIMATES {
         return None;
     }
@@ -39,7 +44,8 @@ pub fn summarize(est: &[GroundEstimate]) -> Option<GroundSummary> {
         let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
         dev.sort_unstable_by(f64::total_cmp);
         let mad = 1.4826 * dev[dev.len() / 2];
-        (med, mad / ((est.len() as f64 / 10.0).max(1.0)).sqrt())
+        let n_eff = (distance_m / GROUND_CORRELATION_M).clamp(1.0, est.len() as f64);
+        (med, mad / n_eff.sqrt())
     };
     let (height, std_height) = stat(|g| g.height);
     let (roll, std_roll) = stat(|g| g.roll);
@@ -68,8 +74,8 @@ mod tests {
             g.height = 0.4;
             g.pitch = -0.07;
         }
-        let s = summarize(&v).unwrap();
+        let s = summarize(&v, 500.0).unwrap();
         assert!((s.height - 1.903).abs() < 0.005 && (s.pitch + 0.02).abs() < 1e-9, "{s:?}");
-        assert!(summarize(&v[..5]).is_none());
+        assert!(summarize(&v[..5], 500.0).is_none());
     }
 }
