@@ -83,12 +83,6 @@ impl PairMonitor {
         self.deployed
     }
 
-    /// Replaces the extrinsic under test (after a confirmed, applied change).
-    pub fn set_deployed(&mut self, x: Se2) {
-        self.deployed = x;
-        self.detector = DriftDetector::new(self.cfg.drift);
-    }
-
     /// Adds a reference sample; out-of-order samples are ignored (false).
     pub fn push_reference(&mut self, s: TrajSample) -> bool {
         push(&mut self.reference, s)
