@@ -128,13 +128,35 @@ pub struct CalibrationResult {
     pub details: Details,
 }
 
-/// What one sensor's pass over the recording leaves.
-struct SensorRun {
-    traj: Vec<TrajSample>,
-    grounds: Vec<GroundEstimate>,
-    snapshots: Vec<(u64, Se2, Vec<SurfacePoint>)>,
-    cloud: Vec<nalgebra::Vector2<f64>>,
-    predicted: u64,
+/// What one sensor's pass over a drive leaves for the pair stage: the
+/// offline command fills it from a recording, the daemon from its bounded
+/// window of track updates.
+#[derive(Debug, Clone, Default)]
+pub struct SensorData {
+    /// Planar odometry trajectory (levelled frame).
+    pub traj: Vec<TrajSample>,
+    /// Per-scan ground estimates.
+    pub grounds: Vec<GroundEstimate>,
+    /// Surface snapshots: (stamp, odometry pose, zero-level points).
+    pub snapshots: Vec<(u64, Se2, Vec<SurfacePoint>)>,
+    /// The bev-icp baseline's accumulated raw cloud (empty for other methods).
+    pub cloud: Vec<nalgebra::Vector2<f64>>,
+    /// Scans whose registration failed.
+    pub predicted: u64,
+}
+
+/// A sensor as the pair stage sees it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SensorInfo {
+    /// Name.
+    pub name: String,
+    /// Deployed (nominal) extrinsic in the vehicle frame.
+    pub nominal: PoseDeg,
+}
+
+/// Surface points for a snapshot: the map's zero level, thinned to 0.1 m.
+pub fn snapshot_surface(track: &SensorTrack) -> Vec<SurfacePoint> {
+    track.map().surface_points(0.1, 2)
 }
 
 fn run_sensor(
@@ -143,17 +165,11 @@ fn run_sensor(
     cfg: &CalibrationConfig,
     want_cloud: bool,
     progress: &(dyn Fn(usize) + Sync),
-) -> Result<SensorRun> {
+) -> Result<SensorData> {
     let s = &rec.meta.sensors[si];
     let mut track = SensorTrack::new(&s.name, &s.nominal, cfg.track);
     let mut pts = Vec::new();
-    let mut run = SensorRun {
-        traj: Vec::new(),
-        grounds: Vec::new(),
-        snapshots: Vec::new(),
-        cloud: Vec::new(),
-        predicted: 0,
-    };
+    let mut run = SensorData::default();
     let mut next_snap = None;
     let snap_ns = (cfg.snapshot_interval_s.max(0.5) * 1e9) as u64;
     let mut voxels = std::collections::HashSet::new();
@@ -172,7 +188,7 @@ fn run_sensor(
         }
         let due = *next_snap.get_or_insert(sc.stamp_ns + snap_ns);
         if ok && sc.stamp_ns >= due {
-            run.snapshots.push((u.stamp_ns, u.pose, track.map().surface_points(0.1, 2)));
+            run.snapshots.push((u.stamp_ns, u.pose, snapshot_surface(&track)));
             next_snap = Some(due + snap_ns);
         }
         if want_cloud && ok {
@@ -214,14 +230,28 @@ fn level_iso(g: &GroundSummary) -> Isometry3<f64> {
     )
 }
 
+/// Without a ground estimate, the nominal extrinsic's vertical part stands
+/// in for the sensor's attitude over the ground (loosely).
+pub fn nominal_ground(p: &PoseDeg) -> GroundSummary {
+    GroundSummary {
+        height: p.z,
+        roll: p.roll_deg.to_radians(),
+        pitch: p.pitch_deg.to_radians(),
+        std_height: 0.5,
+        std_roll: 0.05,
+        std_pitch: 0.05,
+        n: 0,
+    }
+}
+
 /// Planar X between levelled frames + vertical → T_ref_target.
-fn compose(x: &Se2, gr: &GroundSummary, gt: &GroundSummary) -> Isometry3<f64> {
+pub fn compose(x: &Se2, gr: &GroundSummary, gt: &GroundSummary) -> Isometry3<f64> {
     let planar = iso_from_xyzrpy(x.x, x.y, gt.height - gr.height, 0.0, 0.0, x.theta);
     level_iso(gr).inverse() * planar * level_iso(gt)
 }
 
 /// The planar X between levelled frames implied by a 6-DoF T_ref_target.
-fn planar_of(t: &Isometry3<f64>, gr: &GroundSummary, gt: &GroundSummary) -> Se2 {
+pub fn planar_of(t: &Isometry3<f64>, gr: &GroundSummary, gt: &GroundSummary) -> Se2 {
     se2_of_iso(&(level_iso(gr) * t * level_iso(gt).inverse()))
 }
 
@@ -258,7 +288,7 @@ pub fn calibrate(
     };
     let want_cloud = method == Method::BevIcp;
     // Sensors are independent until the pair stage: one thread each (bounded by 2 at a time).
-    let runs: Vec<Result<SensorRun>> = std::thread::scope(|sc| {
+    let runs: Vec<Result<SensorData>> = std::thread::scope(|sc| {
         let hs: Vec<_> = (0..rec.meta.sensors.len())
             .map(|si| sc.spawn(move || run_sensor(rec, si, cfg, want_cloud, &tick)))
             .collect();
@@ -266,28 +296,36 @@ pub fn calibrate(
             .map(|h| h.join().unwrap_or_else(|_| Err(Error::Input("a sensor thread panicked".into()))))
             .collect()
     });
-    let runs: Vec<SensorRun> = runs.into_iter().collect::<Result<_>>()?;
+    let runs: Vec<SensorData> = runs.into_iter().collect::<Result<_>>()?;
     let r = &runs[ri];
     let mut out = Vec::new();
     for (ti, t) in runs.iter().enumerate() {
         if ti == ri {
             continue;
         }
-        out.push(calibrate_pair(rec, ri, ti, r, t, cfg, method)?);
+        let info = |i: usize| SensorInfo {
+            name: rec.meta.sensors[i].name.clone(),
+            nominal: rec.meta.sensors[i].nominal,
+        };
+        out.push(calibrate_pair(&info(ri), &info(ti), r, t, cfg, method)?);
     }
     Ok(out)
 }
 
-fn calibrate_pair(
-    rec: &Recording,
-    ri: usize,
-    ti: usize,
-    r: &SensorRun,
-    t: &SensorRun,
+/// The pair stage: motion pairs → hand-eye with excitation → vertical from
+/// the ground → (when every planar DoF is excited) map-level refinement,
+/// accepted only when χ²-consistent with the motion → status.
+pub fn calibrate_pair(
+    rs: &SensorInfo,
+    ts: &SensorInfo,
+    r: &SensorData,
+    t: &SensorData,
     cfg: &CalibrationConfig,
     method: Method,
 ) -> Result<CalibrationResult> {
-    let (rs, ts) = (&rec.meta.sensors[ri], &rec.meta.sensors[ti]);
+    if r.traj.len() < 2 || t.traj.len() < 2 {
+        return Err(Error::Input(format!("sensors {:?} and {:?}: too few poses", rs.name, ts.name)));
+    }
     let overlap =
         r.traj.last().unwrap().stamp_ns.min(t.traj.last().unwrap().stamp_ns) as i128 - r.traj[0].stamp_ns.max(t.traj[0].stamp_ns) as i128;
     if overlap <= (cfg.pairs.interval_s * 1e9) as i128 {
@@ -299,16 +337,6 @@ fn calibrate_pair(
     let nominal = rs.nominal.to_iso().inverse() * ts.nominal.to_iso();
     let travelled = |tr: &[TrajSample]| tr.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum::<f64>();
     let (gr, gt) = (summarize(&r.grounds, travelled(&r.traj)), summarize(&t.grounds, travelled(&t.traj)));
-    // Without a ground estimate, keep the nominal's vertical part.
-    let nominal_ground = |p: &PoseDeg| GroundSummary {
-        height: p.z,
-        roll: p.roll_deg.to_radians(),
-        pitch: p.pitch_deg.to_radians(),
-        std_height: 0.5,
-        std_roll: 0.05,
-        std_pitch: 0.05,
-        n: 0,
-    };
     let gr_ = gr.unwrap_or_else(|| nominal_ground(&rs.nominal));
     let gt_ = gt.unwrap_or_else(|| nominal_ground(&ts.nominal));
     let x_nominal = planar_of(&nominal, &gr_, &gt_);
@@ -436,7 +464,7 @@ fn calibrate_pair(
 
 /// The classic baseline: ICP of the target's accumulated raw BEV cloud
 /// (moved by the nominal X) against the reference's, normals by PCA.
-fn bev_icp(r: &SensorRun, t: &SensorRun, x0: &Se2) -> Option<(Se2, Matrix3<f64>)> {
+fn bev_icp(r: &SensorData, t: &SensorData, x0: &Se2) -> Option<(Se2, Matrix3<f64>)> {
     let t0 = t.traj.first()?.stamp_ns;
     let p_r = pose_at(&r.traj, t0)?;
     let p_t = t.traj.first()?.pose;

@@ -3,17 +3,39 @@
 //! a default on a vehicle), and range checks name the key.
 
 use crate::calibrate::CalibrationConfig;
+use crate::daemon::{default_sensors, DaemonConfig, SensorConfig};
+use crate::ipc::IpcConfig;
+use crate::monitor::MonitorConfig;
 use crate::error::{Error, Result};
 use serde::Deserialize;
 use std::path::Path;
 
 /// The whole file.
-#[derive(Debug, Clone, Default, PartialEq, Deserialize, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct Config {
-    /// Per-sensor pipeline and calibration settings (the daemon's section
-    /// joins when the daemon does).
+    /// Per-sensor pipeline and calibration settings (offline and daemon).
     pub calibration: CalibrationConfig,
+    /// The daemon's sliding-window drift monitor.
+    pub monitor: MonitorConfig,
+    /// The daemon.
+    pub daemon: DaemonConfig,
+    /// Shared-memory services.
+    pub ipc: IpcConfig,
+    /// The vehicle's LiDARs; the first is the reference.
+    pub sensors: Vec<SensorConfig>,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            calibration: CalibrationConfig::default(),
+            monitor: MonitorConfig::default(),
+            daemon: DaemonConfig::default(),
+            ipc: IpcConfig::default(),
+            sensors: default_sensors(),
+        }
+    }
 }
 
 impl Config {
@@ -50,6 +72,14 @@ impl Config {
             ("calibration.track.odometry.robust_m", t.odometry.robust_m),
             ("calibration.pairs.interval_s", self.calibration.pairs.interval_s),
             ("calibration.pairs.step_s", self.calibration.pairs.step_s),
+            ("monitor.window_s", self.monitor.window_s),
+            ("monitor.decision_period_s", self.monitor.decision_period_s),
+            ("monitor.drift.false_alarm_rate", self.monitor.drift.false_alarm_rate),
+            ("daemon.sensor_timeout_s", self.daemon.sensor_timeout_s),
+            ("daemon.estimate_period_s", self.daemon.estimate_period_s),
+            ("daemon.refit_period_s", self.daemon.refit_period_s),
+            ("daemon.state_period_s", self.daemon.state_period_s),
+            ("daemon.realert_period_s", self.daemon.realert_period_s),
         ];
         for (k, v) in pos {
             if !(v > 0.0 && v.is_finite()) {
@@ -64,6 +94,42 @@ impl Config {
                 "calibration.track.map.kernel_radius_m",
                 "must exceed twice a GP's support (6 cells)",
             );
+        }
+        if self.monitor.drift.false_alarm_rate >= 0.5 {
+            return bad("monitor.drift.false_alarm_rate", "must be below 0.5");
+        }
+        // The window must fit the fixed-capacity history at 10 Hz.
+        if self.monitor.window_s > crate::monitor::HISTORY as f64 / 10.0 {
+            return bad("monitor.window_s", "must fit the 512-sample history (≤ 51.2 s at 10 Hz)");
+        }
+        if self.daemon.channel_capacity == 0 {
+            return bad("daemon.channel_capacity", "must be at least 1");
+        }
+        if self.daemon.snapshots_kept == 0 {
+            return bad("daemon.snapshots_kept", "must be at least 1");
+        }
+        if self.ipc.service_root.is_empty() || self.ipc.service_root.contains(char::is_whitespace) {
+            return bad("ipc.service_root", "must be a non-empty name without spaces");
+        }
+        if self.ipc.scan_buffer == 0 || self.ipc.initial_max_points == 0 {
+            return bad("ipc.scan_buffer", "scan_buffer and initial_max_points must be at least 1");
+        }
+        if self.sensors.len() < 2 {
+            return bad("sensors", "needs at least two sensors (the first is the reference)");
+        }
+        for (i, s) in self.sensors.iter().enumerate() {
+            let ok_name = !s.name.is_empty()
+                && s.name.len() <= crate::ipc::messages::SENSOR_NAME_LEN
+                && s.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_');
+            if !ok_name {
+                return bad(&format!("sensors[{i}].name"), "must be 1–32 characters of [A-Za-z0-9_]");
+            }
+            if self.sensors[..i].iter().any(|o| o.name == s.name) {
+                return bad(&format!("sensors[{i}].name"), "duplicate sensor name");
+            }
+            if !s.extrinsic.is_finite() {
+                return bad(&format!("sensors[{i}].extrinsic"), "must be finite");
+            }
         }
         if t.preprocess.band_min_m >= t.preprocess.band_max_m {
             return bad("calibration.track.preprocess.band_min_m", "must be below band_max_m");
@@ -99,5 +165,11 @@ mod tests {
             .to_string();
         assert!(e.contains("calibration.track.map.cell_m"), "{e}");
         assert!(Config::parse("[daemon\n", Path::new("c.toml")).is_err());
+        let e = Config::parse("[daemon]\nmode = \"loud\"\n", Path::new("c.toml")).unwrap_err().to_string();
+        assert!(e.contains("mode"), "{e}");
+        let e = Config::parse("[[sensors]]\nname = \"a\"\nextrinsic = { x = 0, y = 0, z = 0, roll_deg = 0, pitch_deg = 0, yaw_deg = 0 }\n", Path::new("c.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("sensors"), "{e}");
     }
 }

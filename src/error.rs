@@ -33,6 +33,9 @@ pub enum Error {
     /// The input data cannot give an answer (e.g. an empty sensor).
     #[error("{0}")]
     Input(String),
+    /// Shared-memory transport (iceoryx2) failed.
+    #[error("ipc: {0}")]
+    Ipc(String),
 }
 
 /// Shorthand result.

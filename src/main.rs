@@ -11,6 +11,8 @@ use selfcal::track::{SensorTrack, TrackConfig};
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+mod live;
+
 /// `println!` that treats a closed stdout (`selfcal … | head`) as the end
 /// of the job, as Unix tools do, instead of panicking.
 macro_rules! out {
@@ -46,6 +48,18 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
+    /// Run a simulated drive through the real daemon path (daemon + replay over iceoryx2).
+    Demo(live::DemoArgs),
+    /// The daemon: calibrate and monitor live scans from iceoryx2.
+    Run(live::RunArgs),
+    /// Publish a recording over iceoryx2 as LiDAR drivers would.
+    Replay(live::ReplayArgs),
+    /// Print a running daemon's estimates and alerts as they come.
+    Watch(live::WatchArgs),
+    /// Deployed version, saved monitor state and live counters.
+    Status(live::StatusArgs),
+    /// List or roll back calibration store versions.
+    Store(live::StoreArgs),
     /// Simulate a drive with two LiDARs and write it as a recording.
     Simulate(SimulateArgs),
     /// Convert KITTI, nuScenes or PCD scans into a recording.
@@ -69,6 +83,12 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .try_init();
     let res = match cli.cmd {
+        Cmd::Demo(a) => live::cmd_demo(a),
+        Cmd::Run(a) => live::cmd_run(a),
+        Cmd::Replay(a) => live::cmd_replay(a),
+        Cmd::Watch(a) => live::cmd_watch(a),
+        Cmd::Status(a) => live::cmd_status(a),
+        Cmd::Store(a) => live::cmd_store(a),
         Cmd::Simulate(a) => cmd_simulate(a),
         Cmd::Import(a) => cmd_import(a),
         Cmd::Odometry(a) => cmd_odometry(a),
@@ -91,6 +111,11 @@ fn main() -> ExitCode {
             ExitCode::from(if bad_input { exit::BAD_INPUT } else { exit::FAILURE })
         }
     }
+}
+
+/// One line to stdout (`out!` for the other module).
+fn out_line(s: &str) {
+    out!("{s}");
 }
 
 /// Parses "x,y,z,roll_deg,pitch_deg,yaw_deg".

@@ -83,6 +83,35 @@ impl PairMonitor {
         self.deployed
     }
 
+    /// Changes the extrinsic under test (a new version was deployed, or the
+    /// levelling of the frames was refined).
+    pub fn set_deployed(&mut self, x: Se2) {
+        self.deployed = x;
+    }
+
+    /// True while a drift is suspected.
+    pub fn is_suspect(&self) -> bool {
+        self.detector.suspect()
+    }
+
+    /// Forgets a suspicion (after a refinement dismissed or applied it).
+    pub fn reset_suspicion(&mut self) {
+        self.detector = DriftDetector::new(self.cfg.drift);
+    }
+
+    /// Restores a suspicion (state resumed after a restart).
+    pub fn restore_suspicion(&mut self, suspect: bool) {
+        self.detector.restore(suspect);
+    }
+
+    /// The bounded trajectories held, oldest first: (reference, target).
+    pub fn histories(&self) -> (Vec<TrajSample>, Vec<TrajSample>) {
+        (
+            self.reference.oldest_ordered().copied().collect(),
+            self.target.oldest_ordered().copied().collect(),
+        )
+    }
+
     /// Adds a reference sample; out-of-order samples are ignored (false).
     pub fn push_reference(&mut self, s: TrajSample) -> bool {
         push(&mut self.reference, s)

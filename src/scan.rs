@@ -1,12 +1,15 @@
 //! The point type shared by recordings, shared memory and the pipeline, and
 //! the rules that decide which returns are valid.
 
+use iceoryx2::prelude::ZeroCopySend;
+
 /// One LiDAR return, in the sensor's own frame.
 ///
 /// The layout is fixed (`#[repr(C)]`, 24 bytes, no padding) because the same
 /// type is the payload of the shared-memory scan service: see `docs/ipc.md`.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[type_name("selfcal::Point")]
 pub struct Point {
     /// x (m).
     pub x: f32,

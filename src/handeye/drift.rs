@@ -69,17 +69,40 @@ fn erfc(x: f64) -> f64 {
     }
 }
 
+/// P(χ²_k > x), exact for every k (the recurrence
+/// Q(k+2, x) = Q(k, x) + (x/2)^{k/2} e^{−x/2} / Γ(k/2 + 1)).
+pub fn chi2_survival(k: usize, x: f64) -> f64 {
+    if x <= 0.0 {
+        return 1.0;
+    }
+    let (mut q, mut term, mut j) = if k % 2 == 0 {
+        // Q(2) = e^{−x/2}; term for the step 2 → 4 is (x/2) e^{−x/2}.
+        ((-x / 2.0).exp(), (-x / 2.0).exp(), 2)
+    } else {
+        let t = (2.0 * x / std::f64::consts::PI).sqrt() * (-x / 2.0).exp();
+        (erfc((x / 2.0).sqrt()), t, 1)
+    };
+    if k % 2 == 0 {
+        while j < k.max(2) {
+            term *= x / j as f64;
+            q += term;
+            j += 2;
+        }
+    } else {
+        while j < k {
+            q += term;
+            term *= x / (j + 2) as f64;
+            j += 2;
+        }
+    }
+    q.clamp(0.0, 1.0)
+}
+
 /// χ²_{k, 1−α}: exact for the 1–3 DoF the drift test uses (closed-form
 /// survival functions, solved by bisection), Wilson–Hilferty beyond, where
 /// it is accurate.
 pub fn chi2_quantile(k: usize, alpha: f64) -> f64 {
-    let survival = |x: f64| -> f64 {
-        match k {
-            0 | 1 => erfc((x / 2.0).sqrt()),
-            2 => (-x / 2.0).exp(),
-            _ => erfc((x / 2.0).sqrt()) + (2.0 * x / std::f64::consts::PI).sqrt() * (-x / 2.0).exp(),
-        }
-    };
+    let survival = |x: f64| chi2_survival(k, x);
     if k <= 3 {
         let (mut lo, mut hi) = (0.0, 1000.0);
         for _ in 0..100 {
@@ -159,6 +182,12 @@ impl DriftDetector {
         }
     }
 
+    /// Sets the suspicion state (resumed from a saved state).
+    pub fn restore(&mut self, suspect: bool) {
+        self.suspect = suspect;
+        self.run = 0;
+    }
+
     /// True while a drift is suspected.
     pub fn suspect(&self) -> bool {
         self.suspect
@@ -224,6 +253,11 @@ mod tests {
         assert!((chi2_quantile(2, 0.05) - 5.991).abs() < 1e-3);
         assert!((chi2_quantile(3, 1e-3) - 16.266).abs() < 1e-2);
         assert!((chi2_quantile(10, 0.01) - 23.209).abs() < 0.1);
+        // Survival against tables: χ²(4) 9.488 → 0.05, χ²(6) 16.812 → 0.01, χ²(5) 11.070 → 0.05.
+        assert!((chi2_survival(4, 9.488) - 0.05).abs() < 1e-4);
+        assert!((chi2_survival(6, 16.812) - 0.01).abs() < 1e-4);
+        assert!((chi2_survival(5, 11.070) - 0.05).abs() < 1e-4);
+        assert!((chi2_survival(1, 3.841) - 0.05).abs() < 1e-4);
     }
 
     fn window(x: &Se2, seed: u64, turns: bool) -> Vec<MotionPair> {

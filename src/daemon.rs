@@ -1,0 +1,884 @@
+//! `selfcal run`: the always-on service.
+//!
+//! ```text
+//!  scan services ──► sensor thread (one per LiDAR: WaitSet, SensorTrack)
+//!                        │ crossbeam bounded, drop-oldest
+//!                        ▼
+//!                    pair thread (one per target: PairMonitor, calibrate_pair,
+//!                        │        decisions, store)
+//!                        ▼
+//!            estimate (1 Hz) / alert (+ event) services, calibration store
+//! ```
+//!
+//! The sensor threads own their subscribers and read each scan in place in
+//! shared memory. A pair thread runs the same `calibrate_pair` as the
+//! offline command on its bounded window; it can take a while, so it sits
+//! behind the channel and never delays intake. Shutdown is cooperative:
+//! a stop flag, checked at least every `POLL` by every thread.
+
+use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, snapshot_surface, Method, SensorData, SensorInfo, Status};
+use crate::config::Config;
+use crate::error::{Error, Result};
+use crate::geometry::{wrap_angle, PoseDeg, Se2};
+use crate::gpis::cell::SurfacePoint;
+use crate::handeye::drift::{chi2_quantile, chi2_survival};
+use crate::handeye::TrajSample;
+use crate::ipc::{self, messages as msg};
+use crate::monitor::{PairMonitor, HISTORY};
+use crate::preprocess::ground::GroundEstimate;
+use crate::store::Store;
+use crate::track::{PoseSource, SensorTrack, TrackUpdate};
+use crate::vertical::summarize;
+use crossbeam_channel::{Receiver, Sender, TrySendError};
+use heapless::HistoryBuf;
+use iceoryx2::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// How often every thread looks at the stop flag.
+const POLL: Duration = Duration::from_millis(100);
+
+/// What the daemon does with a confirmed drift.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Validate and alert; never change the deployed calibration.
+    Shadow,
+    /// Write a confirmed estimate as a new store version and deploy it.
+    Active,
+}
+
+/// One sensor of the vehicle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorConfig {
+    /// Name: the scan service is `<root>/scan/<name>`.
+    pub name: String,
+    /// Deployed extrinsic in the vehicle frame (used until the store has one).
+    pub extrinsic: PoseDeg,
+}
+
+/// Daemon settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DaemonConfig {
+    /// `shadow` or `active`.
+    pub mode: Mode,
+    /// Calibration store and daemon state.
+    pub store_dir: PathBuf,
+    /// Track updates buffered per pair before the oldest is dropped.
+    pub channel_capacity: usize,
+    /// A sensor silent this long is reported (s).
+    pub sensor_timeout_s: f64,
+    /// Estimate publication period (s).
+    pub estimate_period_s: f64,
+    /// Re-estimation on the window (hand-eye + refinement) at most this often (s).
+    pub refit_period_s: f64,
+    /// State saved at least this often (s).
+    pub state_period_s: f64,
+    /// Surface snapshots kept per sensor for the refinement.
+    pub snapshots_kept: usize,
+    /// A confirmed drift is re-alerted at most this often while it persists (s).
+    pub realert_period_s: f64,
+    /// The change is taken to lie at most this long before the first
+    /// positive test; an estimate to apply uses only data after it (s).
+    pub change_margin_s: f64,
+    /// Active mode applies an estimate made on at least this much data after the change (s).
+    pub min_apply_s: f64,
+}
+
+impl Default for DaemonConfig {
+    fn default() -> Self {
+        DaemonConfig {
+            mode: Mode::Shadow,
+            store_dir: PathBuf::from("/var/lib/selfcal"),
+            channel_capacity: 64,
+            sensor_timeout_s: 1.0,
+            estimate_period_s: 1.0,
+            refit_period_s: 10.0,
+            state_period_s: 10.0,
+            snapshots_kept: 10,
+            realert_period_s: 60.0,
+            change_margin_s: 3.0,
+            min_apply_s: 15.0,
+        }
+    }
+}
+
+/// The sensors the simulator's vehicle carries, as shipped defaults.
+pub fn default_sensors() -> Vec<SensorConfig> {
+    crate::sim::SimOptions::default()
+        .sensors
+        .into_iter()
+        .map(|s| SensorConfig {
+            name: s.name,
+            extrinsic: s.nominal,
+        })
+        .collect()
+}
+
+/// A track update on its way to the pair threads.
+#[derive(Debug, Clone)]
+struct TrackMsg {
+    update: TrackUpdate,
+    snapshot: Option<Arc<Vec<SurfacePoint>>>,
+    counters: msg::SensorCounters,
+}
+
+/// A sender that drops the oldest queued message when the queue is full.
+struct DropOldest {
+    tx: Sender<TrackMsg>,
+    rx: Receiver<TrackMsg>,
+}
+
+impl DropOldest {
+    /// Sends; true when an older message had to go.
+    fn send(&self, m: TrackMsg) -> bool {
+        match self.tx.try_send(m) {
+            Ok(()) => false,
+            Err(TrySendError::Full(m)) => {
+                let _ = self.rx.try_recv();
+                let _ = self.tx.try_send(m);
+                true
+            }
+            Err(TrySendError::Disconnected(_)) => false,
+        }
+    }
+}
+
+/// Monitor state that survives a restart (`state.json` in the store).
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PairState {
+    /// Drift decisions made.
+    pub decisions: u64,
+    /// Decisions whose window agreed with the deployed extrinsic.
+    pub agreements: u64,
+    /// Refinements run.
+    pub refinements: u64,
+    /// Drift alerts published.
+    pub alerts: u64,
+    /// Shadow mode: confirmed estimates that would have been applied.
+    pub would_apply: u64,
+    /// A drift was suspected at the last save.
+    pub suspect: bool,
+    /// The last confirmed (alerted) estimate of T_ref_target.
+    pub last_alert_pose: Option<PoseDeg>,
+    /// The latest estimate and its σ.
+    pub estimate: Option<(PoseDeg, PoseDeg, String)>,
+}
+
+/// `state.json`.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+#[serde(default)]
+pub struct DaemonState {
+    /// Per pair name.
+    pub pairs: BTreeMap<String, PairState>,
+}
+
+const STATE_FILE: &str = "state.json";
+
+/// What `run` hands back at shutdown.
+#[derive(Debug, Clone, Default)]
+pub struct RunReport {
+    /// Per-pair state at exit.
+    pub state: DaemonState,
+}
+
+/// Runs until `stop` is set. `ready` is called once every subscriber is
+/// connected (systemd READY, test handshakes); `alive` at least every
+/// `POLL` while all threads run (the systemd watchdog).
+pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: &mut dyn FnMut()) -> Result<RunReport> {
+    let sensors = &cfg.sensors;
+    if sensors.len() < 2 {
+        return Err(Error::Config {
+            key: "sensors".into(),
+            msg: "the daemon needs at least two sensors".into(),
+        });
+    }
+    let store = Store::open(&cfg.daemon.store_dir)?;
+    let deployed = deployed_sensors(cfg, &store)?;
+    let mut state: DaemonState = store.read_json(STATE_FILE).unwrap_or_else(|e| {
+        tracing::warn!("ignoring unreadable daemon state: {e}");
+        None
+    })
+    .unwrap_or_default();
+
+    // One channel per pair; the reference's thread feeds all of them.
+    let pairs: Vec<usize> = (1..sensors.len()).collect();
+    let chans: Vec<(Sender<TrackMsg>, Receiver<TrackMsg>)> = pairs
+        .iter()
+        .flat_map(|_| [0, 1])
+        .map(|_| crossbeam_channel::bounded(cfg.daemon.channel_capacity.max(1)))
+        .collect();
+    let (ready_tx, ready_rx) = crossbeam_channel::unbounded::<Result<()>>();
+    let shared_store = Arc::new(std::sync::Mutex::new(store));
+
+    std::thread::scope(|sc| -> Result<RunReport> {
+        let mut handles = Vec::new();
+        for (si, s) in sensors.iter().enumerate() {
+            // Sensor si feeds pair p's channel 0 (reference) or 1 (target).
+            let outs: Vec<DropOldest> = pairs
+                .iter()
+                .enumerate()
+                .filter_map(|(p, &ti)| {
+                    let k = if si == 0 {
+                        2 * p
+                    } else if si == ti {
+                        2 * p + 1
+                    } else {
+                        return None;
+                    };
+                    Some(DropOldest {
+                        tx: chans[k].0.clone(),
+                        rx: chans[k].1.clone(),
+                    })
+                })
+                .collect();
+            let (stop, ready_tx) = (stop.clone(), ready_tx.clone());
+            let nominal = deployed.get(&s.name).copied().unwrap_or(s.extrinsic);
+            handles.push(
+                std::thread::Builder::new()
+                    .name(format!("sensor-{}", s.name))
+                    .spawn_scoped(sc, move || sensor_thread(cfg, &s.name, nominal, outs, &stop, &ready_tx))
+                    .map_err(|e| Error::Input(format!("spawn: {e}")))?,
+            );
+        }
+        let mut pair_handles = Vec::new();
+        for (p, &ti) in pairs.iter().enumerate() {
+            let (rx_ref, rx_tgt) = (chans[2 * p].1.clone(), chans[2 * p + 1].1.clone());
+            let (stop, ready_tx) = (stop.clone(), ready_tx.clone());
+            let name = ipc::pair_name(&sensors[0].name, &sensors[ti].name);
+            let prior = state.pairs.get(&name).cloned().unwrap_or_default();
+            let deployed = deployed.clone();
+            let store = shared_store.clone();
+            let h = std::thread::Builder::new()
+                .name(format!("pair-{name}"))
+                .spawn_scoped(sc, move || pair_thread(cfg, ti, deployed, prior, rx_ref, rx_tgt, &store, &stop, &ready_tx))
+                .map_err(|e| Error::Input(format!("spawn: {e}")))?;
+            pair_handles.push((h, name));
+        }
+        drop(ready_tx);
+        // Ready once every thread has its ports; any failure stops them all.
+        let want = handles.len() + pair_handles.len();
+        let mut got = 0;
+        let mut failure = None;
+        while got < want && failure.is_none() {
+            match ready_rx.recv_timeout(Duration::from_secs(10)) {
+                Ok(Ok(())) => got += 1,
+                Ok(Err(e)) => failure = Some(e),
+                Err(_) => failure = Some(Error::Ipc("threads did not become ready within 10 s".into())),
+            }
+        }
+        if failure.is_none() {
+            tracing::info!(sensors = sensors.len(), mode = ?cfg.daemon.mode, "selfcal daemon ready");
+            ready();
+        }
+        while failure.is_none() && !stop.load(Ordering::Relaxed) {
+            std::thread::sleep(POLL);
+            if handles.iter().any(|h| h.is_finished()) || pair_handles.iter().any(|(h, _)| h.is_finished()) {
+                break;
+            }
+            alive();
+        }
+        stop.store(true, Ordering::Relaxed);
+        let mut first_err = failure;
+        for h in handles {
+            match h.join() {
+                Ok(Err(e)) => first_err = first_err.or(Some(e)),
+                Err(_) => first_err = first_err.or(Some(Error::Input("a sensor thread panicked".into()))),
+                Ok(Ok(())) => {}
+            }
+        }
+        let mut report = RunReport::default();
+        for (h, name) in pair_handles {
+            match h.join() {
+                Ok(Ok(st)) => {
+                    report.state.pairs.insert(name, st);
+                }
+                Ok(Err(e)) => first_err = first_err.or(Some(e)),
+                Err(_) => first_err = first_err.or(Some(Error::Input("a pair thread panicked".into()))),
+            }
+        }
+        state.pairs.extend(report.state.pairs.clone());
+        if let Ok(s) = shared_store.lock() {
+            if let Err(e) = s.write_json(STATE_FILE, &state) {
+                tracing::warn!("could not save the daemon state: {e}");
+            }
+        }
+        match first_err {
+            Some(e) => Err(e),
+            None => Ok(report),
+        }
+    })
+}
+
+/// The deployed vehicle-frame extrinsics: the store's current version, or
+/// the config's (written as version 1 in active mode).
+fn deployed_sensors(cfg: &Config, store: &Store) -> Result<BTreeMap<String, PoseDeg>> {
+    if let Some(v) = store.current()? {
+        if cfg.sensors.iter().all(|s| v.sensors.contains_key(&s.name)) {
+            tracing::info!(version = v.version, "deployed calibration from the store");
+            return Ok(v.sensors);
+        }
+        tracing::warn!(version = v.version, "the store's version lacks a configured sensor: using the config");
+    }
+    let m: BTreeMap<String, PoseDeg> = cfg.sensors.iter().map(|s| (s.name.clone(), s.extrinsic)).collect();
+    if cfg.daemon.mode == Mode::Active {
+        store.commit(&cfg.sensors[0].name, m.clone(), "initial (config)")?;
+    }
+    Ok(m)
+}
+
+/// One sensor: WaitSet on the scan event → SensorTrack → channels.
+fn sensor_thread(
+    cfg: &Config,
+    name: &str,
+    nominal: PoseDeg,
+    outs: Vec<DropOldest>,
+    stop: &AtomicBool,
+    ready: &Sender<Result<()>>,
+) -> Result<()> {
+    let setup = || -> Result<_> {
+        let node = ipc::node(&cfg.ipc, &format!("selfcal-{name}"))?;
+        let svc = ipc::scan_service(&node, &cfg.ipc, name)?;
+        let ev = ipc::event_service(&node, &ipc::scan_service_name(&cfg.ipc, name))?;
+        let sub = svc
+            .subscriber_builder()
+            .buffer_size(cfg.ipc.scan_buffer.max(1))
+            .create()
+            .map_err(|e| Error::Ipc(format!("scan subscriber {name}: {e:?}")))?;
+        let listener = ev
+            .listener_builder()
+            .create()
+            .map_err(|e| Error::Ipc(format!("scan listener {name}: {e:?}")))?;
+        let ws = WaitSetBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<iceoryx2::service::ipc::Service>()
+            .map_err(|e| Error::Ipc(format!("waitset: {e:?}")))?;
+        Ok((node, svc, ev, sub, listener, ws))
+    };
+    let (node, _svc, _ev, sub, listener, ws) = match setup() {
+        Ok(v) => v,
+        Err(e) => {
+            let _ = ready.send(Err(Error::Ipc(e.to_string())));
+            return Err(e);
+        }
+    };
+    let timeout = Duration::from_secs_f64(cfg.daemon.sensor_timeout_s.max(0.01));
+    let guard = ws
+        .attach_deadline(&listener, timeout)
+        .map_err(|e| Error::Ipc(format!("attach: {e:?}")))?;
+    let _ = ready.send(Ok(()));
+
+    let expected: Option<[u8; msg::SENSOR_NAME_LEN]> = msg::encode_name(name);
+    let mut track = SensorTrack::new(name, &nominal, cfg.calibration.track);
+    let mut counters = msg::SensorCounters::default();
+    let mut last_seq: Option<u64> = None;
+    let snap_ns = (cfg.calibration.snapshot_interval_s.max(0.5) * 1e9) as u64;
+    let mut next_snap: Option<u64> = None;
+    let mut silent = false;
+    let mut latency = HistoryBuf::<u32, 1024>::new();
+    while !stop.load(Ordering::Relaxed) {
+        let mut woke = false;
+        let mut missed = false;
+        let res = ws.wait_and_process_once_with_timeout(
+            |id| {
+                if id.has_event_from(&guard) {
+                    woke = true;
+                } else if id.has_missed_deadline(&guard) {
+                    missed = true;
+                }
+                CallbackProgression::Continue
+            },
+            POLL,
+        );
+        if let Err(e) = res {
+            return Err(Error::Ipc(format!("wait on {name}: {e:?}")));
+        }
+        if woke {
+            let _ = listener.try_wait(|_| {});
+        }
+        if missed && !silent {
+            tracing::warn!(sensor = name, "no scan for {:.1} s", timeout.as_secs_f64());
+            silent = true;
+        }
+        // Drain every scan queued (a missed wake-up must not strand a sample).
+        loop {
+            let sample = match sub.receive() {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(sensor = name, "receive failed: {e:?}");
+                    break;
+                }
+            };
+            silent = false;
+            let h = *sample.user_header();
+            let pts = sample.payload();
+            counters.scans += 1;
+            if let Some(l) = last_seq {
+                if h.seq > l + 1 {
+                    counters.dropped_scans += h.seq - l - 1;
+                }
+            }
+            last_seq = Some(h.seq);
+            if h.version != msg::IPC_VERSION || h.point_count as usize != pts.len() || Some(h.sensor) != expected {
+                counters.dropped_scans += 1;
+                tracing::debug!(sensor = name, seq = h.seq, "malformed scan header dropped");
+                continue;
+            }
+            let u = match track.process(h.stamp_ns, pts) {
+                Ok(u) => u,
+                Err(e) => {
+                    counters.dropped_scans += 1;
+                    tracing::debug!(sensor = name, "scan dropped: {e}");
+                    continue;
+                }
+            };
+            drop(sample);
+            let now_ns = unix_ns();
+            // Latency is measurable only when the driver stamps with this clock.
+            if now_ns >= h.stamp_ns && now_ns - h.stamp_ns < 5_000_000_000 {
+                latency.write(((now_ns - h.stamp_ns) / 1000) as u32);
+            }
+            let tc = track.counters();
+            counters.invalid_points = tc.invalid_points.non_finite + tc.invalid_points.origin + tc.invalid_points.too_close + tc.invalid_points.too_far;
+            counters.predicted = tc.predicted;
+            let due = *next_snap.get_or_insert(u.stamp_ns + snap_ns);
+            let snapshot = (u.source == PoseSource::Registered && u.stamp_ns >= due).then(|| {
+                next_snap = Some(u.stamp_ns + snap_ns);
+                Arc::new(snapshot_surface(&track))
+            });
+            let m = TrackMsg {
+                update: u,
+                snapshot,
+                counters,
+            };
+            for o in &outs {
+                if o.send(m.clone()) {
+                    counters.dropped_scans += 1;
+                }
+            }
+        }
+    }
+    let mut l: Vec<u32> = latency.oldest_ordered().copied().collect();
+    if !l.is_empty() {
+        l.sort_unstable();
+        tracing::info!(
+            sensor = name,
+            scans = counters.scans,
+            dropped = counters.dropped_scans,
+            p50_us = l[l.len() / 2],
+            p99_us = l[(l.len() * 99 / 100).min(l.len() - 1)],
+            "publish → track update latency"
+        );
+    }
+    drop(sub);
+    drop(node);
+    Ok(())
+}
+
+fn unix_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// The bounded window one pair thread holds of each sensor.
+#[derive(Default)]
+struct Window {
+    grounds: Vec<(u64, GroundEstimate)>,
+    snapshots: Vec<(u64, Se2, Arc<Vec<SurfacePoint>>)>,
+    counters: msg::SensorCounters,
+    newest_ns: u64,
+}
+
+impl Window {
+    fn push(&mut self, m: &TrackMsg, snapshots_kept: usize) {
+        if let Some(g) = m.update.ground {
+            if self.grounds.len() >= HISTORY {
+                self.grounds.remove(0);
+            }
+            self.grounds.push((m.update.stamp_ns, g));
+        }
+        if let Some(s) = &m.snapshot {
+            if self.snapshots.len() >= snapshots_kept.max(1) {
+                self.snapshots.remove(0);
+            }
+            self.snapshots.push((m.update.stamp_ns, m.update.pose, s.clone()));
+        }
+        self.counters = m.counters;
+        self.newest_ns = self.newest_ns.max(m.update.stamp_ns);
+    }
+
+    /// The window from `from_ns` on, as the pair stage takes it.
+    fn data(&self, traj: Vec<TrajSample>, from_ns: u64) -> SensorData {
+        SensorData {
+            predicted: traj.iter().filter(|s| !s.ok).count() as u64,
+            traj,
+            grounds: self.grounds.iter().filter(|(t, _)| *t >= from_ns).map(|(_, g)| *g).collect(),
+            snapshots: self
+                .snapshots
+                .iter()
+                .filter(|(t, ..)| *t >= from_ns)
+                .map(|(t, p, s)| (*t, *p, s.as_ref().clone()))
+                .collect(),
+            cloud: Vec::new(),
+        }
+    }
+
+    fn grounds(&self) -> Vec<GroundEstimate> {
+        self.grounds.iter().map(|(_, g)| *g).collect()
+    }
+}
+
+/// An estimate and how it compares with the deployed extrinsic.
+struct Verdict {
+    pose: PoseDeg,
+    std: PoseDeg,
+    status: Status,
+    observable: [bool; 6],
+}
+
+fn pose_delta(a: &PoseDeg, b: &PoseDeg) -> [f64; 6] {
+    [
+        a.x - b.x,
+        a.y - b.y,
+        a.z - b.z,
+        wrap_angle((a.roll_deg - b.roll_deg).to_radians()).to_degrees(),
+        wrap_angle((a.pitch_deg - b.pitch_deg).to_radians()).to_degrees(),
+        wrap_angle((a.yaw_deg - b.yaw_deg).to_radians()).to_degrees(),
+    ]
+}
+
+/// One pair: window → decisions → (suspect and excited) re-estimate → confirm or dismiss.
+#[allow(clippy::too_many_arguments)]
+fn pair_thread(
+    cfg: &Config,
+    ti: usize,
+    mut deployed_sensors: BTreeMap<String, PoseDeg>,
+    mut st: PairState,
+    rx_ref: Receiver<TrackMsg>,
+    rx_tgt: Receiver<TrackMsg>,
+    store: &std::sync::Mutex<Store>,
+    stop: &AtomicBool,
+    ready: &Sender<Result<()>>,
+) -> Result<PairState> {
+    let (rs, ts) = (&cfg.sensors[0], &cfg.sensors[ti]);
+    let pair = ipc::pair_name(&rs.name, &ts.name);
+    let setup = || -> Result<_> {
+        let node = ipc::node(&cfg.ipc, &format!("selfcal-{pair}"))?;
+        let est = ipc::estimate_service(&node, &cfg.ipc, &pair)?;
+        let alert = ipc::alert_service(&node, &cfg.ipc, &pair)?;
+        let alert_ev = ipc::event_service(&node, &ipc::alert_service_name(&cfg.ipc, &pair))?;
+        let est_pub = est.publisher_builder().create().map_err(|e| Error::Ipc(format!("{e:?}")))?;
+        let alert_pub = alert.publisher_builder().create().map_err(|e| Error::Ipc(format!("{e:?}")))?;
+        let notifier = alert_ev.notifier_builder().create().map_err(|e| Error::Ipc(format!("{e:?}")))?;
+        Ok((node, est, alert, alert_ev, est_pub, alert_pub, notifier))
+    };
+    let (node, _e, _a, _ae, est_pub, alert_pub, notifier) = match setup() {
+        Ok(v) => v,
+        Err(e) => {
+            let _ = ready.send(Err(Error::Ipc(e.to_string())));
+            return Err(e);
+        }
+    };
+    let _ = ready.send(Ok(()));
+    let pair_name_bytes: [u8; msg::PAIR_NAME_LEN] = msg::encode_name(&pair).unwrap_or([0; msg::PAIR_NAME_LEN]);
+    let mode = cfg.daemon.mode;
+    let mode_code = if mode == Mode::Active { msg::MODE_ACTIVE } else { msg::MODE_SHADOW };
+    let mut deployed_version = store.lock().ok().and_then(|s| s.current().ok().flatten()).map_or(0, |v| v.version);
+
+    let info = |d: &BTreeMap<String, PoseDeg>, s: &SensorConfig| SensorInfo {
+        name: s.name.clone(),
+        nominal: d.get(&s.name).copied().unwrap_or(s.extrinsic),
+    };
+    let t_rt = |d: &BTreeMap<String, PoseDeg>| PoseDeg::from_iso(&(info(d, rs).nominal.to_iso().inverse() * info(d, ts).nominal.to_iso()));
+    let mut deployed = t_rt(&deployed_sensors);
+    let mut monitor = PairMonitor::new(Se2::IDENTITY, cfg.monitor);
+    monitor.restore_suspicion(st.suspect);
+    let (mut wr, mut wt) = (Window::default(), Window::default());
+    let mut last_test: Option<(f64, f64)> = None;
+    let mut next_refit_ns = 0u64;
+    let mut positive_refits = 0u32;
+    let mut segment_from: Option<u64> = None;
+    let mut pending_apply = false;
+    let margin_ns = (cfg.daemon.change_margin_s.max(0.0) * 1e9) as u64;
+    let min_apply_ns = (cfg.daemon.min_apply_s.max(1.0) * 1e9) as u64;
+    let mut last_alert_at: Option<Instant> = None;
+    let mut next_publish = Instant::now();
+    let mut next_save = Instant::now() + Duration::from_secs_f64(cfg.daemon.state_period_s.max(1.0));
+    let mut estimate: Option<Verdict> = None;
+    let cov_deployed = {
+        let d = cfg.monitor.drift;
+        [d.deployed_sigma_m, d.deployed_sigma_m, d.deployed_sigma_m, d.deployed_sigma_deg, d.deployed_sigma_deg, d.deployed_sigma_deg]
+    };
+
+    while !stop.load(Ordering::Relaxed) {
+        let mut got = Vec::new();
+        crossbeam_channel::select! {
+            recv(rx_ref) -> m => if let Ok(m) = m { got.push((true, m)) },
+            recv(rx_tgt) -> m => if let Ok(m) = m { got.push((false, m)) },
+            default(POLL) => {},
+        }
+        got.extend(rx_ref.try_iter().map(|m| (true, m)));
+        got.extend(rx_tgt.try_iter().map(|m| (false, m)));
+        for (is_ref, m) in got {
+            let s = TrajSample {
+                stamp_ns: m.update.stamp_ns,
+                pose: m.update.pose,
+                cov: m.update.cov,
+                ok: m.update.source != PoseSource::Predicted,
+            };
+            if is_ref {
+                monitor.push_reference(s);
+                wr.push(&m, cfg.daemon.snapshots_kept);
+            } else {
+                monitor.push_target(s);
+                wt.push(&m, cfg.daemon.snapshots_kept);
+            }
+        }
+        // The planar extrinsic under test lives in levelled frames: re-level
+        // it with the grounds seen so far.
+        let dist = |tr: &[TrajSample]| tr.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum::<f64>();
+        let (hr, ht) = monitor.histories();
+        let gr = summarize(&wr.grounds(), dist(&hr)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, rs).nominal));
+        let gt = summarize(&wt.grounds(), dist(&ht)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, ts).nominal));
+        monitor.set_deployed(planar_of(&deployed.to_iso(), &gr, &gt));
+
+        if let Some(d) = monitor.poll() {
+            st.decisions += 1;
+            if !d.test.positive {
+                st.agreements += 1;
+            }
+            last_test = Some((d.test.statistic, d.test.threshold));
+            let now = d.stamp_ns;
+            // Change point: the window before the first positive test may
+            // predate the change, so a value to deploy is estimated only on
+            // what follows it (detection may use the whole, blended window).
+            if d.test.positive && segment_from.is_none() {
+                segment_from = Some(if st.decisions == 1 { 0 } else { now.saturating_sub(margin_ns) });
+            } else if !d.test.positive && !d.suspect && !pending_apply {
+                segment_from = None;
+            }
+            let excited = d.test.window.excitation.observable.iter().all(|o| *o);
+            let from = if pending_apply { segment_from.unwrap_or(0) } else { 0 };
+            let segment_ready = !pending_apply || now.saturating_sub(from.max(hr.first().map_or(now, |s| s.stamp_ns))) >= min_apply_ns;
+            if excited && segment_ready && (d.suspect || pending_apply || now >= next_refit_ns) {
+                next_refit_ns = now + (cfg.daemon.refit_period_s.max(1.0) * 1e9) as u64;
+                st.refinements += 1;
+                let cut = |v: &[TrajSample]| v.iter().filter(|s| s.stamp_ns >= from).copied().collect::<Vec<_>>();
+                let (r, t) = (wr.data(cut(&hr), from), wt.data(cut(&ht), from));
+                match calibrate_pair(&info(&deployed_sensors, rs), &info(&deployed_sensors, ts), &r, &t, &cfg.calibration, Method::Full) {
+                    Ok(res) => {
+                        let o = res.details.observable;
+                        let observable = [o.x, o.y, o.z, o.roll, o.pitch, o.yaw];
+                        let delta = pose_delta(&res.extrinsic, &deployed);
+                        let sd = [res.std.x, res.std.y, res.std.z, res.std.roll_deg, res.std.pitch_deg, res.std.yaw_deg];
+                        let idx: Vec<usize> = (0..6).filter(|&i| observable[i]).collect();
+                        let d2: f64 = idx.iter().map(|&i| delta[i].powi(2) / (sd[i].powi(2) + cov_deployed[i].powi(2))).sum();
+                        let thr = chi2_quantile(idx.len().max(1), cfg.monitor.drift.false_alarm_rate);
+                        let usable = matches!(res.status, Status::Converged | Status::InsufficientExcitation);
+                        let drifted = !idx.is_empty() && d2 > thr && usable;
+                        tracing::info!(
+                            pair = %pair, suspect = d.suspect, pending_apply, d2 = format!("{d2:.1}"), threshold = format!("{thr:.1}"),
+                            status = ?res.status, x = res.extrinsic.x, y = res.extrinsic.y, yaw = res.extrinsic.yaw_deg,
+                            "window estimate"
+                        );
+                        if pending_apply {
+                            pending_apply = false;
+                            if drifted {
+                                // Only what the data determined changes; the rest stays as deployed.
+                                let mut a = msg::pose_array(&deployed);
+                                let e = msg::pose_array(&res.extrinsic);
+                                for &i in &idx {
+                                    a[i] = e[i];
+                                }
+                                let new_rt = msg::array_pose(&a);
+                                let target_vehicle = info(&deployed_sensors, rs).nominal.to_iso() * new_rt.to_iso();
+                                let mut next = deployed_sensors.clone();
+                                next.insert(ts.name.clone(), PoseDeg::from_iso(&target_vehicle));
+                                let committed = store
+                                    .lock()
+                                    .map_err(|_| Error::Input("store lock poisoned".into()))?
+                                    .commit(&rs.name, next.clone(), &format!("drift confirmed on {pair}"));
+                                match committed {
+                                    Ok(ver) => {
+                                        deployed_sensors = next;
+                                        deployed = t_rt(&deployed_sensors);
+                                        deployed_version = ver.version;
+                                        tracing::warn!(pair = %pair, version = ver.version, "applied a confirmed extrinsic");
+                                    }
+                                    Err(e) => tracing::error!(pair = %pair, "store write failed, nothing applied: {e}"),
+                                }
+                            } else {
+                                tracing::info!(pair = %pair, "the post-change segment agrees with the deployed extrinsic: nothing applied");
+                            }
+                            segment_from = None;
+                            positive_refits = 0;
+                            monitor.reset_suspicion();
+                        } else {
+                            // A confirmation is the refinement agreeing with the
+                            // motion test, or two refits in a row seeing the same
+                            // drift on DoF the motion test does not cover.
+                            positive_refits = if drifted { positive_refits + 1 } else { 0 };
+                            let confirmed = drifted && (d.suspect || positive_refits >= 2);
+                            if confirmed {
+                                let persists = st.last_alert_pose.is_some_and(|p| {
+                                    let dd = pose_delta(&res.extrinsic, &p);
+                                    idx.iter().map(|&i| dd[i].powi(2) / (2.0 * sd[i].powi(2) + cov_deployed[i].powi(2))).sum::<f64>() <= thr
+                                });
+                                let realert = last_alert_at.is_none_or(|t| t.elapsed().as_secs_f64() >= cfg.daemon.realert_period_s);
+                                if !persists || realert {
+                                    if mode == Mode::Active {
+                                        pending_apply = true;
+                                    } else {
+                                        st.would_apply += 1;
+                                        tracing::warn!(pair = %pair, ?delta, "shadow mode: would apply a confirmed extrinsic");
+                                    }
+                                    st.alerts += 1;
+                                    st.last_alert_pose = Some(res.extrinsic);
+                                    last_alert_at = Some(Instant::now());
+                                    let a = msg::DriftAlert {
+                                        version: msg::IPC_VERSION,
+                                        severity: if idx.iter().any(|&i| delta[i].abs() >= if i < 3 { 0.1 } else { 1.0 }) {
+                                            msg::SEVERITY_MAJOR
+                                        } else {
+                                            msg::SEVERITY_DRIFT
+                                        },
+                                        stamp_ns: now,
+                                        pair: pair_name_bytes,
+                                        delta,
+                                        pose: msg::pose_array(&res.extrinsic),
+                                        std: sd,
+                                        statistic: d2,
+                                        threshold: thr,
+                                        confidence: 1.0 - chi2_survival(idx.len(), d2),
+                                        observable: msg::observable_bits(observable),
+                                        mode: mode_code,
+                                        applied: 0,
+                                        new_version: 0,
+                                    };
+                                    tracing::warn!(pair = %pair, d2, thr, ?delta, "DRIFT ALERT");
+                                    if let Err(e) = alert_pub.send_copy(a) {
+                                        tracing::error!("alert publish failed: {e:?}");
+                                    }
+                                    let _ = notifier.notify();
+                                }
+                            } else if d.suspect && !drifted {
+                                tracing::info!(pair = %pair, "refinement dismissed the suspected drift");
+                                monitor.reset_suspicion();
+                                segment_from = None;
+                            }
+                        }
+                        st.estimate = Some((res.extrinsic, res.std, format!("{:?}", res.status)));
+                        estimate = Some(Verdict {
+                            pose: res.extrinsic,
+                            std: res.std,
+                            status: res.status,
+                            observable,
+                        });
+                    }
+                    Err(e) => tracing::debug!(pair = %pair, "window estimate failed: {e}"),
+                }
+            }
+            st.suspect = monitor.is_suspect();
+        }
+
+        if Instant::now() >= next_publish {
+            next_publish += Duration::from_secs_f64(cfg.daemon.estimate_period_s.max(0.05));
+            if next_publish < Instant::now() {
+                next_publish = Instant::now();
+            }
+            let (pose, std, status, source, observable) = match &estimate {
+                Some(v) => (v.pose, v.std, status_code(v.status), msg::SOURCE_REFINED, msg::observable_bits(v.observable)),
+                None => {
+                    let s = cov_deployed;
+                    (
+                        deployed,
+                        PoseDeg {
+                            x: s[0],
+                            y: s[1],
+                            z: s[2],
+                            roll_deg: s[3],
+                            pitch_deg: s[4],
+                            yaw_deg: s[5],
+                        },
+                        msg::STATUS_DEPLOYED,
+                        msg::SOURCE_DEPLOYED,
+                        0,
+                    )
+                }
+            };
+            let sd = msg::pose_array(&std);
+            let mut covariance = [0.0; 36];
+            for i in 0..6 {
+                covariance[i * 7] = sd[i] * sd[i];
+            }
+            let (statistic, threshold) = last_test.unwrap_or((0.0, 0.0));
+            let e = msg::ExtrinsicEstimate {
+                version: msg::IPC_VERSION,
+                status,
+                stamp_ns: wr.newest_ns.max(wt.newest_ns),
+                pair: pair_name_bytes,
+                pose: msg::pose_array(&pose),
+                covariance,
+                observable,
+                source,
+                mode: mode_code,
+                deployed_version,
+                deployed: msg::pose_array(&deployed),
+                statistic,
+                threshold,
+                reference: wr.counters,
+                target: wt.counters,
+                decisions: st.decisions,
+                agreements: st.agreements,
+                refinements: st.refinements,
+                alerts: st.alerts,
+            };
+            if let Err(e) = est_pub.send_copy(e) {
+                tracing::warn!("estimate publish failed: {e:?}");
+            }
+        }
+        if Instant::now() >= next_save {
+            next_save = Instant::now() + Duration::from_secs_f64(cfg.daemon.state_period_s.max(1.0));
+            save_pair_state(store, &pair, &st);
+        }
+    }
+    save_pair_state(store, &pair, &st);
+    drop(est_pub);
+    drop(alert_pub);
+    drop(notifier);
+    drop(node);
+    Ok(st)
+}
+
+fn save_pair_state(store: &std::sync::Mutex<Store>, pair: &str, st: &PairState) {
+    if let Ok(s) = store.lock() {
+        let mut all: DaemonState = s.read_json(STATE_FILE).ok().flatten().unwrap_or_default();
+        all.pairs.insert(pair.to_string(), st.clone());
+        if let Err(e) = s.write_json(STATE_FILE, &all) {
+            tracing::warn!("could not save the daemon state: {e}");
+        }
+    }
+}
+
+fn status_code(s: Status) -> u32 {
+    match s {
+        Status::Converged => msg::STATUS_CONVERGED,
+        Status::InsufficientExcitation => msg::STATUS_INSUFFICIENT_EXCITATION,
+        Status::DegenerateScene => msg::STATUS_DEGENERATE_SCENE,
+        Status::Diverged => msg::STATUS_DIVERGED,
+    }
+}
+
+/// Reads the daemon's saved state from a store directory (for `selfcal status`).
+pub fn read_state(dir: &std::path::Path) -> Result<Option<DaemonState>> {
+    Store::open(dir)?.read_json(STATE_FILE)
+}

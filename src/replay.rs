@@ -1,0 +1,148 @@
+//! `selfcal replay`: publishes a recording over iceoryx2 the way a LiDAR
+//! driver would: one scan service per sensor, scans in stamp order, paced
+//! by their stamps, an event after every send.
+
+use crate::error::{Error, Result};
+use crate::ipc::{self, messages as msg, IpcConfig};
+use crate::recording::Recording;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Replay settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ReplayOptions {
+    /// Playback speed relative to the stamps; `None` publishes as fast as
+    /// possible (a slow subscriber then loses the oldest scans, as on a car).
+    pub speed: Option<f64>,
+    /// Stamp scans with the wall clock at publication (keeps the recording's
+    /// spacing; with speed 1 this is a live driver, and the daemon can
+    /// measure publish → track-update latency).
+    pub restamp: bool,
+    /// Wait this long for every scan service to have a subscriber (s);
+    /// scans published before the daemon connects would be lost.
+    pub wait_for_subscriber_s: f64,
+    /// Start at this offset into the recording (s).
+    pub start_s: f64,
+}
+
+impl Default for ReplayOptions {
+    fn default() -> Self {
+        ReplayOptions {
+            speed: Some(1.0),
+            restamp: false,
+            wait_for_subscriber_s: 30.0,
+            start_s: 0.0,
+        }
+    }
+}
+
+/// What a replay did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReplayStats {
+    /// Scans published.
+    pub published: u64,
+    /// Scans skipped (unreadable file, or too large to loan).
+    pub skipped: u64,
+}
+
+/// Publishes `rec` until it ends or `stop` is set.
+pub fn replay(
+    rec: &Recording,
+    ipc_cfg: &IpcConfig,
+    opts: &ReplayOptions,
+    stop: &AtomicBool,
+    progress: &mut dyn FnMut(f64),
+) -> Result<ReplayStats> {
+    let node = ipc::node(ipc_cfg, &format!("selfcal-replay-{}", std::process::id()))?;
+    let mut ports = Vec::new();
+    for s in &rec.meta.sensors {
+        let svc = ipc::scan_service(&node, ipc_cfg, &s.name)?;
+        let ev = ipc::event_service(&node, &ipc::scan_service_name(ipc_cfg, &s.name))?;
+        let publisher = ipc::scan_publisher(&svc, ipc_cfg)?;
+        let notifier = ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| Error::Ipc(format!("scan notifier {}: {e:?}", s.name)))?;
+        let name: [u8; msg::SENSOR_NAME_LEN] =
+            msg::encode_name(&s.name).ok_or_else(|| Error::Input(format!("sensor name {:?} is longer than 32 bytes", s.name)))?;
+        ports.push((svc, publisher, notifier, name));
+    }
+    // Handshake: every scan service has a subscriber before the first scan.
+    let t0 = Instant::now();
+    while ports.iter().any(|(svc, ..)| ipc::scan_subscribers(svc) == 0) {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(ReplayStats::default());
+        }
+        if t0.elapsed().as_secs_f64() > opts.wait_for_subscriber_s {
+            return Err(Error::Ipc(format!(
+                "no subscriber on the scan services after {:.0} s (is `selfcal run` up with the same ipc settings?)",
+                opts.wait_for_subscriber_s
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // All scans in stamp order.
+    let mut order: Vec<(u64, usize, usize)> = rec
+        .scans
+        .iter()
+        .enumerate()
+        .flat_map(|(si, v)| v.iter().enumerate().map(move |(k, s)| (s.stamp_ns, si, k)))
+        .collect();
+    order.sort_unstable();
+    let Some(&(first, ..)) = order.first() else {
+        return Ok(ReplayStats::default());
+    };
+    let start_ns = first + (opts.start_s.max(0.0) * 1e9) as u64;
+    let wall0 = Instant::now();
+    let unix0 = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let mut stats = ReplayStats::default();
+    let mut seq = vec![0u64; ports.len()];
+    let mut pts = Vec::new();
+    let n = order.len();
+    for (i, &(stamp, si, k)) in order.iter().enumerate() {
+        if stamp < start_ns {
+            continue;
+        }
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        let rel = (stamp - start_ns) as f64 * 1e-9;
+        if let Some(speed) = opts.speed {
+            let due = Duration::from_secs_f64(rel / speed.max(1e-3));
+            let el = wall0.elapsed();
+            if due > el {
+                // Sleep in short steps so a stop request is honoured promptly.
+                let mut left = due - el;
+                while left > Duration::ZERO && !stop.load(Ordering::Relaxed) {
+                    let step = left.min(Duration::from_millis(50));
+                    std::thread::sleep(step);
+                    left = left.saturating_sub(step);
+                }
+            }
+        }
+        if let Err(e) = rec.read_scan_into(si, &rec.scans[si][k], &mut pts) {
+            tracing::warn!("skipping a scan: {e}");
+            stats.skipped += 1;
+            continue;
+        }
+        let out_stamp = if opts.restamp { unix0 + (stamp - start_ns) } else { stamp };
+        let (_, publisher, notifier, name) = &ports[si];
+        match ipc::publish_scan(publisher, notifier, name, seq[si], out_stamp, &pts) {
+            Ok(()) => stats.published += 1,
+            Err(e) => {
+                tracing::warn!("skipping a scan: {e}");
+                stats.skipped += 1;
+            }
+        }
+        seq[si] += 1;
+        if i % 20 == 0 {
+            progress(i as f64 / n as f64);
+        }
+    }
+    // Ports before the node, so the node leaves no stale files.
+    drop(ports);
+    drop(node);
+    Ok(stats)
+}
