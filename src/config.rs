@@ -4,9 +4,9 @@
 
 use crate::calibrate::CalibrationConfig;
 use crate::daemon::{default_sensors, DaemonConfig, SensorConfig};
+use crate::error::{Error, Result};
 use crate::ipc::IpcConfig;
 use crate::monitor::MonitorConfig;
-use crate::error::{Error, Result};
 use serde::Deserialize;
 use std::path::Path;
 
@@ -165,11 +165,16 @@ mod tests {
             .to_string();
         assert!(e.contains("calibration.track.map.cell_m"), "{e}");
         assert!(Config::parse("[daemon\n", Path::new("c.toml")).is_err());
-        let e = Config::parse("[daemon]\nmode = \"loud\"\n", Path::new("c.toml")).unwrap_err().to_string();
-        assert!(e.contains("mode"), "{e}");
-        let e = Config::parse("[[sensors]]\nname = \"a\"\nextrinsic = { x = 0, y = 0, z = 0, roll_deg = 0, pitch_deg = 0, yaw_deg = 0 }\n", Path::new("c.toml"))
+        let e = Config::parse("[daemon]\nmode = \"loud\"\n", Path::new("c.toml"))
             .unwrap_err()
             .to_string();
+        assert!(e.contains("mode"), "{e}");
+        let e = Config::parse(
+            "[[sensors]]\nname = \"a\"\nextrinsic = { x = 0, y = 0, z = 0, roll_deg = 0, pitch_deg = 0, yaw_deg = 0 }\n",
+            Path::new("c.toml"),
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("sensors"), "{e}");
     }
 }

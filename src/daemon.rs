@@ -202,11 +202,13 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
     }
     let store = Store::open(&cfg.daemon.store_dir)?;
     let deployed = deployed_sensors(cfg, &store)?;
-    let mut state: DaemonState = store.read_json(STATE_FILE).unwrap_or_else(|e| {
-        tracing::warn!("ignoring unreadable daemon state: {e}");
-        None
-    })
-    .unwrap_or_default();
+    let mut state: DaemonState = store
+        .read_json(STATE_FILE)
+        .unwrap_or_else(|e| {
+            tracing::warn!("ignoring unreadable daemon state: {e}");
+            None
+        })
+        .unwrap_or_default();
 
     // One channel per pair; the reference's thread feeds all of them.
     let pairs: Vec<usize> = (1..sensors.len()).collect();
@@ -258,7 +260,9 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
             let store = shared_store.clone();
             let h = std::thread::Builder::new()
                 .name(format!("pair-{name}"))
-                .spawn_scoped(sc, move || pair_thread(cfg, ti, deployed, prior, rx_ref, rx_tgt, &store, &stop, &ready_tx))
+                .spawn_scoped(sc, move || {
+                    pair_thread(cfg, ti, deployed, prior, rx_ref, rx_tgt, &store, &stop, &ready_tx)
+                })
                 .map_err(|e| Error::Input(format!("spawn: {e}")))?;
             pair_handles.push((h, name));
         }
@@ -325,7 +329,10 @@ fn deployed_sensors(cfg: &Config, store: &Store) -> Result<BTreeMap<String, Pose
             tracing::info!(version = v.version, "deployed calibration from the store");
             return Ok(v.sensors);
         }
-        tracing::warn!(version = v.version, "the store's version lacks a configured sensor: using the config");
+        tracing::warn!(
+            version = v.version,
+            "the store's version lacks a configured sensor: using the config"
+        );
     }
     let m: BTreeMap<String, PoseDeg> = cfg.sensors.iter().map(|s| (s.name.clone(), s.extrinsic)).collect();
     if cfg.daemon.mode == Mode::Active {
@@ -447,7 +454,8 @@ fn sensor_thread(
                 latency.write(((now_ns - h.stamp_ns) / 1000) as u32);
             }
             let tc = track.counters();
-            counters.invalid_points = tc.invalid_points.non_finite + tc.invalid_points.origin + tc.invalid_points.too_close + tc.invalid_points.too_far;
+            counters.invalid_points =
+                tc.invalid_points.non_finite + tc.invalid_points.origin + tc.invalid_points.too_close + tc.invalid_points.too_far;
             counters.predicted = tc.predicted;
             let due = *next_snap.get_or_insert(u.stamp_ns + snap_ns);
             let snapshot = (u.source == PoseSource::Registered && u.stamp_ns >= due).then(|| {
@@ -608,6 +616,7 @@ fn pair_thread(
     let mut positive_refits = 0u32;
     let mut segment_from: Option<u64> = None;
     let mut pending_apply = false;
+    let mut epoch_from = 0u64;
     let margin_ns = (cfg.daemon.change_margin_s.max(0.0) * 1e9) as u64;
     let min_apply_ns = (cfg.daemon.min_apply_s.max(1.0) * 1e9) as u64;
     let mut last_alert_at: Option<Instant> = None;
@@ -616,7 +625,14 @@ fn pair_thread(
     let mut estimate: Option<Verdict> = None;
     let cov_deployed = {
         let d = cfg.monitor.drift;
-        [d.deployed_sigma_m, d.deployed_sigma_m, d.deployed_sigma_m, d.deployed_sigma_deg, d.deployed_sigma_deg, d.deployed_sigma_deg]
+        [
+            d.deployed_sigma_m,
+            d.deployed_sigma_m,
+            d.deployed_sigma_m,
+            d.deployed_sigma_deg,
+            d.deployed_sigma_deg,
+            d.deployed_sigma_deg,
+        ]
     };
 
     while !stop.load(Ordering::Relaxed) {
@@ -667,21 +683,39 @@ fn pair_thread(
                 segment_from = None;
             }
             let excited = d.test.window.excitation.observable.iter().all(|o| *o);
-            let from = if pending_apply { segment_from.unwrap_or(0) } else { 0 };
+            // Estimates use the current epoch only: data from before a confirmed change describe another mount.
+            let from = epoch_from;
             let segment_ready = !pending_apply || now.saturating_sub(from.max(hr.first().map_or(now, |s| s.stamp_ns))) >= min_apply_ns;
             if excited && segment_ready && (d.suspect || pending_apply || now >= next_refit_ns) {
                 next_refit_ns = now + (cfg.daemon.refit_period_s.max(1.0) * 1e9) as u64;
                 st.refinements += 1;
                 let cut = |v: &[TrajSample]| v.iter().filter(|s| s.stamp_ns >= from).copied().collect::<Vec<_>>();
                 let (r, t) = (wr.data(cut(&hr), from), wt.data(cut(&ht), from));
-                match calibrate_pair(&info(&deployed_sensors, rs), &info(&deployed_sensors, ts), &r, &t, &cfg.calibration, Method::Full) {
+                match calibrate_pair(
+                    &info(&deployed_sensors, rs),
+                    &info(&deployed_sensors, ts),
+                    &r,
+                    &t,
+                    &cfg.calibration,
+                    Method::Full,
+                ) {
                     Ok(res) => {
                         let o = res.details.observable;
                         let observable = [o.x, o.y, o.z, o.roll, o.pitch, o.yaw];
                         let delta = pose_delta(&res.extrinsic, &deployed);
-                        let sd = [res.std.x, res.std.y, res.std.z, res.std.roll_deg, res.std.pitch_deg, res.std.yaw_deg];
+                        let sd = [
+                            res.std.x,
+                            res.std.y,
+                            res.std.z,
+                            res.std.roll_deg,
+                            res.std.pitch_deg,
+                            res.std.yaw_deg,
+                        ];
                         let idx: Vec<usize> = (0..6).filter(|&i| observable[i]).collect();
-                        let d2: f64 = idx.iter().map(|&i| delta[i].powi(2) / (sd[i].powi(2) + cov_deployed[i].powi(2))).sum();
+                        let d2: f64 = idx
+                            .iter()
+                            .map(|&i| delta[i].powi(2) / (sd[i].powi(2) + cov_deployed[i].powi(2)))
+                            .sum();
                         let thr = chi2_quantile(idx.len().max(1), cfg.monitor.drift.false_alarm_rate);
                         let usable = matches!(res.status, Status::Converged | Status::InsufficientExcitation);
                         let drifted = !idx.is_empty() && d2 > thr && usable;
@@ -703,10 +737,11 @@ fn pair_thread(
                                 let target_vehicle = info(&deployed_sensors, rs).nominal.to_iso() * new_rt.to_iso();
                                 let mut next = deployed_sensors.clone();
                                 next.insert(ts.name.clone(), PoseDeg::from_iso(&target_vehicle));
-                                let committed = store
-                                    .lock()
-                                    .map_err(|_| Error::Input("store lock poisoned".into()))?
-                                    .commit(&rs.name, next.clone(), &format!("drift confirmed on {pair}"));
+                                let committed = store.lock().map_err(|_| Error::Input("store lock poisoned".into()))?.commit(
+                                    &rs.name,
+                                    next.clone(),
+                                    &format!("drift confirmed on {pair}"),
+                                );
                                 match committed {
                                     Ok(ver) => {
                                         deployed_sensors = next;
@@ -731,10 +766,14 @@ fn pair_thread(
                             if confirmed {
                                 let persists = st.last_alert_pose.is_some_and(|p| {
                                     let dd = pose_delta(&res.extrinsic, &p);
-                                    idx.iter().map(|&i| dd[i].powi(2) / (2.0 * sd[i].powi(2) + cov_deployed[i].powi(2))).sum::<f64>() <= thr
+                                    idx.iter()
+                                        .map(|&i| dd[i].powi(2) / (2.0 * sd[i].powi(2) + cov_deployed[i].powi(2)))
+                                        .sum::<f64>()
+                                        <= thr
                                 });
                                 let realert = last_alert_at.is_none_or(|t| t.elapsed().as_secs_f64() >= cfg.daemon.realert_period_s);
                                 if !persists || realert {
+                                    epoch_from = segment_from.unwrap_or(epoch_from);
                                     if mode == Mode::Active {
                                         pending_apply = true;
                                     } else {
@@ -796,7 +835,13 @@ fn pair_thread(
                 next_publish = Instant::now();
             }
             let (pose, std, status, source, observable) = match &estimate {
-                Some(v) => (v.pose, v.std, status_code(v.status), msg::SOURCE_REFINED, msg::observable_bits(v.observable)),
+                Some(v) => (
+                    v.pose,
+                    v.std,
+                    status_code(v.status),
+                    msg::SOURCE_REFINED,
+                    msg::observable_bits(v.observable),
+                ),
                 None => {
                     let s = cov_deployed;
                     (

@@ -95,6 +95,9 @@ pub struct ReplayArgs {
     /// Start this many seconds into the recording.
     #[arg(long, default_value_t = 0.0)]
     start: f64,
+    /// Wait this long for the daemon's subscribers (s).
+    #[arg(long, default_value_t = 30.0, env = "SELFCAL_REPLAY_WAIT_S")]
+    wait: f64,
     /// Configuration file (its `[ipc]` section names the services).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -108,7 +111,9 @@ pub fn cmd_replay(a: ReplayArgs) -> Result<ExitCode> {
         "max" => None,
         s => match s.parse::<f64>() {
             Ok(v) if v > 0.0 && v.is_finite() => Some(v),
-            _ => bail!(selfcal::error::Error::Input(format!("--speed {s:?}: expected a positive factor or \"max\""))),
+            _ => bail!(selfcal::error::Error::Input(format!(
+                "--speed {s:?}: expected a positive factor or \"max\""
+            ))),
         },
     };
     let stop = stop_flag()?;
@@ -116,7 +121,7 @@ pub fn cmd_replay(a: ReplayArgs) -> Result<ExitCode> {
         speed,
         restamp: a.restamp,
         start_s: a.start,
-        ..ReplayOptions::default()
+        wait_for_subscriber_s: a.wait,
     };
     let t0 = Instant::now();
     let stats = replay(&rec, &cfg.ipc, &opts, &stop, &mut |_| {})?;
@@ -159,9 +164,15 @@ impl Watcher {
             .iter()
             .map(|(_, e, a, ev)| {
                 Ok((
-                    e.subscriber_builder().create().map_err(|e| anyhow::anyhow!("estimate subscriber: {e:?}"))?,
-                    a.subscriber_builder().create().map_err(|e| anyhow::anyhow!("alert subscriber: {e:?}"))?,
-                    ev.listener_builder().create().map_err(|e| anyhow::anyhow!("alert listener: {e:?}"))?,
+                    e.subscriber_builder()
+                        .create()
+                        .map_err(|e| anyhow::anyhow!("estimate subscriber: {e:?}"))?,
+                    a.subscriber_builder()
+                        .create()
+                        .map_err(|e| anyhow::anyhow!("alert subscriber: {e:?}"))?,
+                    ev.listener_builder()
+                        .create()
+                        .map_err(|e| anyhow::anyhow!("alert listener: {e:?}"))?,
                 ))
             })
             .collect()
@@ -204,23 +215,33 @@ fn estimate_line(e: &msg::ExtrinsicEstimate) -> String {
 
 /// One alert as a line of text.
 fn alert_line(a: &msg::DriftAlert) -> String {
+    // DoF the data did not determine carry no delta worth printing.
+    let names = ["x", "y", "z", "roll", "pitch", "yaw"];
+    let dofs: Vec<String> = (0..6)
+        .map(|i| {
+            if a.observable & (1 << i) != 0 {
+                format!("{} {:+.4}{}", names[i], a.delta[i], if i < 3 { " m" } else { "°" })
+            } else {
+                format!("{} n/o", names[i])
+            }
+        })
+        .collect();
     format!(
-        "ALERT {} {}: Δ x {:+.4} y {:+.4} z {:+.4} m  roll {:+.3} pitch {:+.3} yaw {:+.4} deg  d² {:.1} > {:.1} (confidence {:.6}){}",
+        "ALERT {} {}: Δ {}  d² {:.1} > {:.1} (confidence {:.6}){}",
         msg::decode_name(&a.pair),
         if a.severity == msg::SEVERITY_MAJOR { "major" } else { "drift" },
-        a.delta[0],
-        a.delta[1],
-        a.delta[2],
-        a.delta[3],
-        a.delta[4],
-        a.delta[5],
+        dofs.join(", "),
         a.statistic,
         a.threshold,
         a.confidence,
         if a.applied == 1 {
             format!("  applied as v{}", a.new_version)
         } else {
-            "  (shadow: not applied)".into()
+            if a.mode == msg::MODE_ACTIVE {
+                "  (applied once post-change data suffice)".into()
+            } else {
+                "  (shadow: not applied)".into()
+            }
         }
     )
 }
@@ -300,7 +321,12 @@ pub fn cmd_status(a: StatusArgs) -> Result<ExitCode> {
                     crate::out_line(&format!("live {}", estimate_line(&s)));
                     crate::out_line(&format!(
                         "  counters: invalid points {}/{}, predicted {}/{}, decisions {}, refinements {}",
-                        s.reference.invalid_points, s.target.invalid_points, s.reference.predicted, s.target.predicted, s.decisions, s.refinements
+                        s.reference.invalid_points,
+                        s.target.invalid_points,
+                        s.reference.predicted,
+                        s.target.predicted,
+                        s.decisions,
+                        s.refinements
                     ));
                 }
                 seen[i] = true;
@@ -445,7 +471,10 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
     std::fs::write(&cfg_path, toml::to_string(&cfg)?).context("writing the demo config")?;
     let exe = std::env::current_exe()?;
     let log = std::fs::File::create(dir.join("daemon.log"))?;
-    println!("demo: starting `selfcal run` (active mode; log in {})", dir.join("daemon.log").display());
+    println!(
+        "demo: starting `selfcal run` (active mode; log in {})",
+        dir.join("daemon.log").display()
+    );
     let mut daemon = std::process::Command::new(&exe)
         .args(["--log", "info", "run", "--config"])
         .arg(&cfg_path)
@@ -541,7 +570,10 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
     println!("demo: calibration store holds {} versions:", versions.len());
     for v in &versions {
         if let Some(p) = v.sensors.get(ts) {
-            println!("  v{}  {:<32} {ts}: x {:.4} y {:.4} yaw {:.4}°", v.version, v.reason, p.x, p.y, p.yaw_deg);
+            println!(
+                "  v{}  {:<32} {ts}: x {:.4} y {:.4} yaw {:.4}°",
+                v.version, v.reason, p.x, p.y, p.yaw_deg
+            );
         }
     }
     let ok_alert = alerts_after_knock.iter().any(|t| *t <= change_at + 20.0);

@@ -75,14 +75,14 @@ pub fn chi2_survival(k: usize, x: f64) -> f64 {
     if x <= 0.0 {
         return 1.0;
     }
-    let (mut q, mut term, mut j) = if k % 2 == 0 {
+    let (mut q, mut term, mut j) = if k.is_multiple_of(2) {
         // Q(2) = e^{−x/2}; term for the step 2 → 4 is (x/2) e^{−x/2}.
         ((-x / 2.0).exp(), (-x / 2.0).exp(), 2)
     } else {
         let t = (2.0 * x / std::f64::consts::PI).sqrt() * (-x / 2.0).exp();
         (erfc((x / 2.0).sqrt()), t, 1)
     };
-    if k % 2 == 0 {
+    if k.is_multiple_of(2) {
         while j < k.max(2) {
             term *= x / j as f64;
             q += term;

@@ -181,9 +181,7 @@ pub fn publish_scan(
     stamp_ns: u64,
     points: &[Point],
 ) -> Result<()> {
-    let mut sample = publisher
-        .loan_slice_uninit(points.len())
-        .map_err(|e| ipc_err("loan scan", e))?;
+    let mut sample = publisher.loan_slice_uninit(points.len()).map_err(|e| ipc_err("loan scan", e))?;
     *sample.user_header_mut() = ScanHeader {
         version: messages::IPC_VERSION,
         point_count: points.len() as u32,

@@ -1,0 +1,225 @@
+//! The daemon and its publishers as separate processes over iceoryx2. Every
+//! test has its own iceoryx2 prefix and service root, so tests run in
+//! parallel and never meet a daemon running on the machine.
+
+mod common;
+
+use common::TempDir;
+use selfcal::config::Config;
+use selfcal::daemon::{DaemonState, Mode, SensorConfig};
+use selfcal::sim::{trajectory::PathKind, SimOptions};
+use selfcal::store::Store;
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+const EXE: &str = env!("CARGO_BIN_EXE_selfcal");
+
+/// A config isolated to this test, deployed at `sensors`.
+fn config(dir: &Path, tag: &str, mode: Mode, sensors: Vec<SensorConfig>) -> PathBuf {
+    let mut c = Config::default();
+    c.daemon.mode = mode;
+    c.daemon.store_dir = dir.join("store");
+    c.ipc.iceoryx_prefix = format!("selfcal_t_{tag}_{}_", std::process::id());
+    c.ipc.service_root = format!("selfcal_{tag}");
+    c.sensors = sensors;
+    let p = dir.join("selfcal.toml");
+    std::fs::write(&p, toml::to_string(&c).unwrap()).unwrap();
+    p
+}
+
+fn sensors(o: &SimOptions, truth: bool) -> Vec<SensorConfig> {
+    o.sensors
+        .iter()
+        .map(|s| SensorConfig {
+            name: s.name.clone(),
+            extrinsic: if truth { s.truth } else { s.nominal },
+        })
+        .collect()
+}
+
+fn sigterm(c: &Child) {
+    unsafe {
+        libc::kill(c.id() as libc::pid_t, libc::SIGTERM);
+    }
+}
+
+/// Starts `selfcal run` and waits for its "ready" line.
+fn start_daemon(cfg: &Path, log: &Path) -> Child {
+    let mut c = Command::new(EXE)
+        .args(["--log", "info", "run", "--config"])
+        .arg(cfg)
+        .stdout(Stdio::piped())
+        .stderr(std::fs::File::create(log).unwrap())
+        .spawn()
+        .unwrap();
+    let mut r = std::io::BufReader::new(c.stdout.take().unwrap());
+    let mut line = String::new();
+    r.read_line(&mut line).unwrap();
+    assert!(
+        line.contains("ready"),
+        "daemon not ready: {line:?}; log: {}",
+        std::fs::read_to_string(log).unwrap_or_default()
+    );
+    std::thread::spawn(move || std::io::copy(&mut r, &mut std::io::sink()));
+    c
+}
+
+fn replay(cfg: &Path, rec: &Path, speed: &str, start: f64) -> Child {
+    Command::new(EXE)
+        .args(["replay", "--speed", speed, "--start", &start.to_string(), "--config"])
+        .arg(cfg)
+        .arg(rec)
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// SIGTERM, then the exit must come within 1 s, cleanly.
+fn stop_daemon(mut d: Child) -> Duration {
+    let t = Instant::now();
+    sigterm(&d);
+    loop {
+        if let Some(st) = d.try_wait().unwrap() {
+            assert!(st.success(), "daemon exit {st}");
+            return t.elapsed();
+        }
+        if t.elapsed() > Duration::from_secs(5) {
+            let _ = d.kill();
+            panic!("daemon did not exit within 5 s of SIGTERM");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn state(dir: &Path) -> DaemonState {
+    selfcal::daemon::read_state(&dir.join("store")).unwrap().expect("no state saved")
+}
+
+#[test]
+fn demo_converges_and_alerts_the_knock() {
+    let tmp = TempDir::new("demo");
+    let out = Command::new(EXE)
+        .args(["demo", "--speed", "4", "--dir"])
+        .arg(tmp.path().join("demo"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "demo failed:\n{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("knock alerted: yes"), "{text}");
+    // Active mode wrote the correction and the knock as store versions.
+    let store = Store::open(&tmp.path().join("demo/store")).unwrap();
+    assert!(store.list().unwrap().len() >= 3, "{text}");
+}
+
+#[test]
+fn no_drift_gives_no_alert_and_a_killed_publisher_is_survived() {
+    let tmp = TempDir::new("nodrift");
+    let o = SimOptions {
+        duration_s: 60.0,
+        ..SimOptions::default()
+    };
+    let rec = tmp.path().join("drive");
+    selfcal::sim::simulate(&o, &rec).unwrap();
+    let cfg = config(tmp.path(), "nodrift", Mode::Shadow, sensors(&o, true));
+    let log = tmp.path().join("daemon.log");
+    let d = start_daemon(&cfg, &log);
+    // The driver dies after ~20 s of driving and comes back at 24 s.
+    let mut p = replay(&cfg, &rec, "4", 0.0);
+    std::thread::sleep(Duration::from_secs(5));
+    p.kill().unwrap();
+    p.wait().unwrap();
+    let p = replay(&cfg, &rec, "4", 24.0);
+    let st = p.wait_with_output().unwrap();
+    assert!(st.status.success());
+    std::thread::sleep(Duration::from_millis(1500));
+    let took = stop_daemon(d);
+    assert!(took < Duration::from_secs(1), "SIGTERM took {took:?}");
+    let s = state(tmp.path());
+    let p = &s.pairs["front-rear"];
+    let logtext = std::fs::read_to_string(&log).unwrap();
+    assert!(p.decisions >= 20, "{p:?}\n{logtext}");
+    assert_eq!(p.alerts, 0, "false alarm: {p:?}\n{logtext}");
+    // A restart resumes the saved monitor state.
+    let d = start_daemon(&cfg, &log);
+    std::thread::sleep(Duration::from_millis(300));
+    stop_daemon(d);
+    assert_eq!(state(tmp.path()).pairs["front-rear"].decisions, p.decisions);
+}
+
+#[test]
+fn straight_drive_gives_no_xy_alert() {
+    let tmp = TempDir::new("straight");
+    let o = SimOptions {
+        duration_s: 30.0,
+        path: PathKind::Straight,
+        ..SimOptions::default()
+    };
+    // Deployed rear wrong in x and y only: a straight drive cannot see it.
+    let mut s = sensors(&o, true);
+    s[1].extrinsic.x += 0.3;
+    s[1].extrinsic.y -= 0.2;
+    let rec = tmp.path().join("drive");
+    selfcal::sim::simulate(&o, &rec).unwrap();
+    let cfg = config(tmp.path(), "straight", Mode::Shadow, s);
+    let log = tmp.path().join("daemon.log");
+    let d = start_daemon(&cfg, &log);
+    assert!(replay(&cfg, &rec, "4", 0.0).wait().unwrap().success());
+    std::thread::sleep(Duration::from_millis(1500));
+    stop_daemon(d);
+    let p = state(tmp.path()).pairs["front-rear"].clone();
+    assert!(p.decisions > 5, "{p:?}");
+    assert_eq!(p.alerts, 0, "{p:?}\n{}", std::fs::read_to_string(&log).unwrap());
+}
+
+#[test]
+fn sigkill_during_store_writes_leaves_a_whole_version() {
+    let tmp = TempDir::new("storekill");
+    let dir = tmp.path().join("store");
+    for delay_ms in [30u64, 90, 200] {
+        let mut c = Command::new(EXE)
+            .args(["store", "stress", "100000", "--dir"])
+            .arg(&dir)
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        c.kill().unwrap(); // SIGKILL
+        c.wait().unwrap();
+        let s = Store::open(&dir).unwrap();
+        let versions = s.list().expect("every version file parses");
+        if let Some(cur) = s.current().expect("current.json parses") {
+            assert!(versions.contains(&cur), "current is not a written version");
+        }
+    }
+}
+
+#[test]
+fn replay_without_a_daemon_is_a_clear_error() {
+    let tmp = TempDir::new("nodaemon");
+    let o = SimOptions {
+        duration_s: 1.0,
+        ..SimOptions::default()
+    };
+    let rec = tmp.path().join("drive");
+    selfcal::sim::simulate(&o, &rec).unwrap();
+    let mut c = Config::default();
+    c.ipc.iceoryx_prefix = format!("selfcal_t_nod_{}_", std::process::id());
+    let cfg = tmp.path().join("c.toml");
+    std::fs::write(&cfg, toml::to_string(&c).unwrap()).unwrap();
+    // Wait only briefly: the error must name the missing subscriber.
+    let out = Command::new(EXE)
+        .env("SELFCAL_REPLAY_WAIT_S", "0.5")
+        .args(["replay", "--config"])
+        .arg(&cfg)
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("no subscriber"), "{e}");
+}
