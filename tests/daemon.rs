@@ -223,3 +223,45 @@ fn replay_without_a_daemon_is_a_clear_error() {
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(e.contains("no subscriber"), "{e}");
 }
+
+/// The Python publisher (PyPI iceoryx2) feeds the daemon every scan.
+/// CI installs the package (`.ci/run`) and sets SELFCAL_REQUIRE_PYTHON, so
+/// there a missing package fails; elsewhere the test says it skipped.
+#[test]
+fn python_publisher_feeds_the_daemon() {
+    let has = Command::new("python3")
+        .args(["-c", "import iceoryx2"])
+        .status()
+        .is_ok_and(|s| s.success());
+    if !has {
+        assert!(
+            std::env::var_os("SELFCAL_REQUIRE_PYTHON").is_none(),
+            "python3 with iceoryx2 is required here: pip install -r python/requirements.txt"
+        );
+        eprintln!("skipped: python3 -c 'import iceoryx2' failed (pip install -r python/requirements.txt)");
+        return;
+    }
+    let tmp = TempDir::new("python");
+    let o = SimOptions {
+        duration_s: 3.0,
+        ..SimOptions::default()
+    };
+    let rec = tmp.path().join("drive");
+    selfcal::sim::simulate(&o, &rec).unwrap();
+    let cfg = config(tmp.path(), "python", Mode::Shadow, sensors(&o, true));
+    let c = Config::load(&cfg).unwrap();
+    let d = start_daemon(&cfg, &tmp.path().join("daemon.log"));
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/selfcal_publish.py");
+    let out = Command::new("python3")
+        .arg(&script)
+        .arg(&rec)
+        .args(["--speed", "2", "--prefix", &c.ipc.iceoryx_prefix, "--root", &c.ipc.service_root])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    std::thread::sleep(Duration::from_millis(1500));
+    let status = Command::new(EXE).args(["status", "--config"]).arg(&cfg).output().unwrap();
+    stop_daemon(d);
+    let text = String::from_utf8_lossy(&status.stdout);
+    assert!(text.contains("scans 30/30 dropped 0/0"), "{text}");
+}
