@@ -126,7 +126,30 @@ pub fn default_sensors() -> Vec<SensorConfig> {
 struct TrackMsg {
     update: TrackUpdate,
     snapshot: Option<Arc<Vec<SurfacePoint>>>,
-    counters: msg::SensorCounters,
+}
+
+/// A sensor's counters, written by its thread after every scan (dropped
+/// ones too) and read by the pair threads when they publish: a sensor that
+/// sends only garbage must still show up as such.
+#[derive(Debug, Default)]
+struct LiveCounters([std::sync::atomic::AtomicU64; 4]);
+
+impl LiveCounters {
+    fn set(&self, c: &msg::SensorCounters) {
+        for (a, v) in self.0.iter().zip([c.scans, c.dropped_scans, c.invalid_points, c.predicted]) {
+            a.store(v, Ordering::Relaxed);
+        }
+    }
+
+    fn get(&self) -> msg::SensorCounters {
+        let v = |i: usize| self.0[i].load(Ordering::Relaxed);
+        msg::SensorCounters {
+            scans: v(0),
+            dropped_scans: v(1),
+            invalid_points: v(2),
+            predicted: v(3),
+        }
+    }
 }
 
 /// A sender that drops the oldest queued message when the queue is full.
@@ -219,6 +242,8 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
         .collect();
     let (ready_tx, ready_rx) = crossbeam_channel::unbounded::<Result<()>>();
     let shared_store = Arc::new(std::sync::Mutex::new(store));
+    let live: Vec<LiveCounters> = sensors.iter().map(|_| LiveCounters::default()).collect();
+    let live = &live[..];
 
     std::thread::scope(|sc| -> Result<RunReport> {
         let mut handles = Vec::new();
@@ -246,7 +271,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
             handles.push(
                 std::thread::Builder::new()
                     .name(format!("sensor-{}", s.name))
-                    .spawn_scoped(sc, move || sensor_thread(cfg, &s.name, nominal, outs, &stop, &ready_tx))
+                    .spawn_scoped(sc, move || sensor_thread(cfg, &s.name, nominal, outs, &live[si], &stop, &ready_tx))
                     .map_err(|e| Error::Input(format!("spawn: {e}")))?,
             );
         }
@@ -261,7 +286,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
             let h = std::thread::Builder::new()
                 .name(format!("pair-{name}"))
                 .spawn_scoped(sc, move || {
-                    pair_thread(cfg, ti, deployed, prior, rx_ref, rx_tgt, &store, &stop, &ready_tx)
+                    pair_thread(cfg, ti, deployed, prior, rx_ref, rx_tgt, live, &store, &stop, &ready_tx)
                 })
                 .map_err(|e| Error::Input(format!("spawn: {e}")))?;
             pair_handles.push((h, name));
@@ -347,6 +372,7 @@ fn sensor_thread(
     name: &str,
     nominal: PoseDeg,
     outs: Vec<DropOldest>,
+    live: &LiveCounters,
     stop: &AtomicBool,
     ready: &Sender<Result<()>>,
 ) -> Result<()> {
@@ -437,41 +463,41 @@ fn sensor_thread(
             if h.version != msg::IPC_VERSION || h.point_count as usize != pts.len() || Some(h.sensor) != expected {
                 counters.dropped_scans += 1;
                 tracing::debug!(sensor = name, seq = h.seq, "malformed scan header dropped");
+                live.set(&counters);
                 continue;
             }
-            let u = match track.process(h.stamp_ns, pts) {
+            let processed = track.process(h.stamp_ns, pts);
+            drop(sample);
+            let tc = track.counters();
+            counters.invalid_points =
+                tc.invalid_points.non_finite + tc.invalid_points.origin + tc.invalid_points.too_close + tc.invalid_points.too_far;
+            counters.predicted = tc.predicted;
+            let u = match processed {
                 Ok(u) => u,
                 Err(e) => {
                     counters.dropped_scans += 1;
                     tracing::debug!(sensor = name, "scan dropped: {e}");
+                    live.set(&counters);
                     continue;
                 }
             };
-            drop(sample);
             let now_ns = unix_ns();
             // Latency is measurable only when the driver stamps with this clock.
             if now_ns >= h.stamp_ns && now_ns - h.stamp_ns < 5_000_000_000 {
                 latency.write(((now_ns - h.stamp_ns) / 1000) as u32);
             }
-            let tc = track.counters();
-            counters.invalid_points =
-                tc.invalid_points.non_finite + tc.invalid_points.origin + tc.invalid_points.too_close + tc.invalid_points.too_far;
-            counters.predicted = tc.predicted;
             let due = *next_snap.get_or_insert(u.stamp_ns + snap_ns);
             let snapshot = (u.source == PoseSource::Registered && u.stamp_ns >= due).then(|| {
                 next_snap = Some(u.stamp_ns + snap_ns);
                 Arc::new(snapshot_surface(&track))
             });
-            let m = TrackMsg {
-                update: u,
-                snapshot,
-                counters,
-            };
+            let m = TrackMsg { update: u, snapshot };
             for o in &outs {
                 if o.send(m.clone()) {
                     counters.dropped_scans += 1;
                 }
             }
+            live.set(&counters);
         }
     }
     let mut l: Vec<u32> = latency.oldest_ordered().copied().collect();
@@ -502,7 +528,6 @@ fn unix_ns() -> u64 {
 struct Window {
     grounds: Vec<(u64, GroundEstimate)>,
     snapshots: Vec<(u64, Se2, Arc<Vec<SurfacePoint>>)>,
-    counters: msg::SensorCounters,
     newest_ns: u64,
 }
 
@@ -520,7 +545,6 @@ impl Window {
             }
             self.snapshots.push((m.update.stamp_ns, m.update.pose, s.clone()));
         }
-        self.counters = m.counters;
         self.newest_ns = self.newest_ns.max(m.update.stamp_ns);
     }
 
@@ -573,6 +597,7 @@ fn pair_thread(
     mut st: PairState,
     rx_ref: Receiver<TrackMsg>,
     rx_tgt: Receiver<TrackMsg>,
+    live: &[LiveCounters],
     store: &std::sync::Mutex<Store>,
     stop: &AtomicBool,
     ready: &Sender<Result<()>>,
@@ -616,6 +641,9 @@ fn pair_thread(
     let mut positive_refits = 0u32;
     let mut segment_from: Option<u64> = None;
     let mut pending_apply = false;
+    // DoF an alert found changed that no post-change estimate has determined yet.
+    let mut pending_dofs = [false; 6];
+    let mut partially_applied = false;
     let mut epoch_from = 0u64;
     let margin_ns = (cfg.daemon.change_margin_s.max(0.0) * 1e9) as u64;
     let min_apply_ns = (cfg.daemon.min_apply_s.max(1.0) * 1e9) as u64;
@@ -686,7 +714,12 @@ fn pair_thread(
             // Estimates use the current epoch only: data from before a confirmed change describe another mount.
             let from = epoch_from;
             let segment_ready = !pending_apply || now.saturating_sub(from.max(hr.first().map_or(now, |s| s.stamp_ns))) >= min_apply_ns;
-            if excited && segment_ready && (d.suspect || pending_apply || now >= next_refit_ns) {
+            let want = if pending_apply {
+                segment_ready && (!partially_applied || now >= next_refit_ns)
+            } else {
+                d.suspect || now >= next_refit_ns
+            };
+            if excited && want {
                 next_refit_ns = now + (cfg.daemon.refit_period_s.max(1.0) * 1e9) as u64;
                 st.refinements += 1;
                 let cut = |v: &[TrajSample]| v.iter().filter(|s| s.stamp_ns >= from).copied().collect::<Vec<_>>();
@@ -725,8 +758,9 @@ fn pair_thread(
                             "window estimate"
                         );
                         if pending_apply {
-                            pending_apply = false;
-                            if drifted {
+                            // The change is confirmed: the epoch's estimate of every DoF it
+                            // determined is better than the deployed value, significant or not.
+                            if usable && !idx.is_empty() {
                                 // Only what the data determined changes; the rest stays as deployed.
                                 let mut a = msg::pose_array(&deployed);
                                 let e = msg::pose_array(&res.extrinsic);
@@ -747,16 +781,28 @@ fn pair_thread(
                                         deployed_sensors = next;
                                         deployed = t_rt(&deployed_sensors);
                                         deployed_version = ver.version;
-                                        tracing::warn!(pair = %pair, version = ver.version, "applied a confirmed extrinsic");
+                                        tracing::warn!(pair = %pair, version = ver.version, dofs = ?idx, "applied a confirmed extrinsic");
+                                        for &i in &idx {
+                                            pending_dofs[i] = false;
+                                        }
                                     }
                                     Err(e) => tracing::error!(pair = %pair, "store write failed, nothing applied: {e}"),
                                 }
-                            } else {
-                                tracing::info!(pair = %pair, "the post-change segment agrees with the deployed extrinsic: nothing applied");
                             }
-                            segment_from = None;
-                            positive_refits = 0;
-                            monitor.reset_suspicion();
+                            // DoF still undetermined since the change (x, y need a turn) are
+                            // retried as the epoch grows, up to a full history.
+                            let span = now.saturating_sub(from) as f64 * 1e-9;
+                            partially_applied = true;
+                            if !pending_dofs.iter().any(|p| *p) || span > crate::monitor::HISTORY as f64 / 10.0 {
+                                if pending_dofs.iter().any(|p| *p) {
+                                    tracing::warn!(pair = %pair, dofs = ?pending_dofs, "not determined since the change: kept as deployed");
+                                }
+                                pending_apply = false;
+                                partially_applied = false;
+                                segment_from = None;
+                                positive_refits = 0;
+                                monitor.reset_suspicion();
+                            }
                         } else {
                             // A confirmation is the refinement agreeing with the
                             // motion test, or two refits in a row seeing the same
@@ -776,6 +822,8 @@ fn pair_thread(
                                     epoch_from = segment_from.unwrap_or(epoch_from);
                                     if mode == Mode::Active {
                                         pending_apply = true;
+                                        partially_applied = false;
+                                        pending_dofs = observable;
                                     } else {
                                         st.would_apply += 1;
                                         tracing::warn!(pair = %pair, ?delta, "shadow mode: would apply a confirmed extrinsic");
@@ -880,8 +928,8 @@ fn pair_thread(
                 deployed: msg::pose_array(&deployed),
                 statistic,
                 threshold,
-                reference: wr.counters,
-                target: wt.counters,
+                reference: live[0].get(),
+                target: live[ti].get(),
                 decisions: st.decisions,
                 agreements: st.agreements,
                 refinements: st.refinements,

@@ -265,3 +265,80 @@ fn python_publisher_feeds_the_daemon() {
     let text = String::from_utf8_lossy(&status.stdout);
     assert!(text.contains("scans 30/30 dropped 0/0"), "{text}");
 }
+
+/// Garbage over shared memory is counted, never fatal: empty and NaN-only
+/// scans, a wrong sensor name, an out-of-order stamp, a sequence gap and an
+/// oversized scan, then a good scan that is still processed.
+#[test]
+fn bad_scans_over_ipc_are_counted_drops() {
+    use selfcal::ipc;
+    use selfcal::scan::Point;
+    let tmp = TempDir::new("badipc");
+    let o = SimOptions {
+        duration_s: 1.0,
+        ..SimOptions::default()
+    };
+    let rec_dir = tmp.path().join("drive");
+    selfcal::sim::simulate(&o, &rec_dir).unwrap();
+    let rec = selfcal::recording::Recording::open(&rec_dir).unwrap();
+    let good = rec.read_scan(0, &rec.scans[0][0]).unwrap();
+    let good2 = rec.read_scan(0, &rec.scans[0][1]).unwrap();
+    let t0 = rec.scans[0][0].stamp_ns;
+    let cfg_path = config(tmp.path(), "badipc", Mode::Shadow, sensors(&o, true));
+    let mut c = Config::load(&cfg_path).unwrap();
+    c.calibration.track.preprocess.max_points = 50_000;
+    std::fs::write(&cfg_path, toml::to_string(&c).unwrap()).unwrap();
+    let d = start_daemon(&cfg_path, &tmp.path().join("daemon.log"));
+    {
+        let node = ipc::node(&c.ipc, "badipc-test").unwrap();
+        let svc = ipc::scan_service(&node, &c.ipc, "front").unwrap();
+        let ev = ipc::event_service(&node, &ipc::scan_service_name(&c.ipc, "front")).unwrap();
+        let publisher = ipc::scan_publisher(&svc, &c.ipc).unwrap();
+        let notifier = ev.notifier_builder().create().unwrap();
+        let front: [u8; 32] = selfcal::ipc::messages::encode_name("front").unwrap();
+        let bogus: [u8; 32] = selfcal::ipc::messages::encode_name("bogus").unwrap();
+        let nan = vec![
+            Point {
+                x: f32::NAN,
+                ..Point::default()
+            };
+            100
+        ];
+        let big = vec![
+            Point {
+                x: 10.0,
+                y: 1.0,
+                z: 0.5,
+                ..Point::default()
+            };
+            60_000
+        ];
+        let ms = 100_000_000;
+        let send = |name: &[u8; 32], seq: u64, stamp: u64, pts: &[Point]| {
+            ipc::publish_scan(&publisher, &notifier, name, seq, stamp, pts).unwrap();
+            // The subscriber buffers 4: pace so nothing is overwritten.
+            std::thread::sleep(Duration::from_millis(60));
+        };
+        send(&front, 0, t0, &good);
+        send(&front, 1, t0 + ms, &[]); // empty
+        send(&front, 2, t0 + 2 * ms, &nan); // no valid point
+        send(&bogus, 3, t0 + 3 * ms, &good); // wrong sensor
+        send(&front, 4, t0 - ms, &good); // out of order
+        send(&front, 10, t0 + 5 * ms, &big); // gap of 5, and oversized
+        send(&front, 11, t0 + 6 * ms, &good2); // still processed
+        std::thread::sleep(Duration::from_millis(1500));
+    }
+    let status = Command::new(EXE).args(["status", "--config"]).arg(&cfg_path).output().unwrap();
+    let took = stop_daemon(d);
+    assert!(took < Duration::from_secs(1));
+    let text = String::from_utf8_lossy(&status.stdout);
+    // 7 scans received; dropped: empty, NaN, bogus, out of order, 5 missing, oversized = 10.
+    assert!(text.contains("scans 7/0 dropped 10/0"), "{text}");
+    let invalid: u64 = text
+        .split("invalid points ")
+        .nth(1)
+        .and_then(|r| r.split('/').next())
+        .and_then(|n| n.parse().ok())
+        .expect("no invalid-points counter");
+    assert!(invalid >= 100, "the NaN points were not counted: {text}");
+}
