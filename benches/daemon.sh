@@ -34,10 +34,10 @@ for m in $(seq 1 "$MIN"); do sleep 60; echo "$m $(awk '/VmRSS/{print $2}' /proc/
 wait $P
 T1=$(awk '{print $14+$15}' /proc/$D/stat)
 S1=$(date +%s.%N)
+$B status --config "$W/bench.toml" | head -4
 kill -TERM $D; wait $D
 HZ=$(getconf CLK_TCK)
 python3 -c "print(f'daemon CPU: {100*($T1-$T0)/$HZ/($S1-$S0):.1f} % of one core over {$S1-$S0:.0f} s')"
 grep -a "latency" "$W/daemon.log" | sed 's/\x1b\[[0-9;]*m//g' | sed 's/^.*Z *//'
-$B status --config "$W/bench.toml" | head -3
 echo "alerts: $(grep -ac 'DRIFT ALERT' "$W/daemon.log")"
 rm -rf "$W"

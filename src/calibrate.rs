@@ -138,7 +138,8 @@ pub struct SensorData {
     /// Per-scan ground estimates.
     pub grounds: Vec<GroundEstimate>,
     /// Surface snapshots: (stamp, odometry pose, zero-level points).
-    pub snapshots: Vec<(u64, Se2, Vec<SurfacePoint>)>,
+    /// Shared, not copied: the daemon keeps them in its window.
+    pub snapshots: Vec<(u64, Se2, std::sync::Arc<Vec<SurfacePoint>>)>,
     /// The bev-icp baseline's accumulated raw cloud (empty for other methods).
     pub cloud: Vec<nalgebra::Vector2<f64>>,
     /// Scans whose registration failed.
@@ -154,9 +155,20 @@ pub struct SensorInfo {
     pub nominal: PoseDeg,
 }
 
-/// Surface points for a snapshot: the map's zero level, thinned to 0.1 m.
-pub fn snapshot_surface(track: &SensorTrack) -> Vec<SurfacePoint> {
-    track.map().surface_points(0.1, 2)
+/// Surface points for a snapshot: the map's zero level, thinned to 0.1 m,
+/// within the refinement's radius of the sensor (the rest is never used,
+/// and a snapshot's size stays bounded by the area, not by the map).
+pub fn snapshot_surface(track: &SensorTrack, pose: &Se2, radius_m: f64) -> std::sync::Arc<Vec<SurfacePoint>> {
+    let c = pose.t();
+    let r2 = radius_m * radius_m;
+    std::sync::Arc::new(
+        track
+            .map()
+            .surface_points(0.1, 2)
+            .into_iter()
+            .filter(|s| (s.p - c).norm_squared() <= r2)
+            .collect(),
+    )
 }
 
 fn run_sensor(
@@ -188,7 +200,8 @@ fn run_sensor(
         }
         let due = *next_snap.get_or_insert(sc.stamp_ns + snap_ns);
         if ok && sc.stamp_ns >= due {
-            run.snapshots.push((u.stamp_ns, u.pose, snapshot_surface(&track)));
+            run.snapshots
+                .push((u.stamp_ns, u.pose, snapshot_surface(&track, &u.pose, cfg.refine.radius_m)));
             next_snap = Some(due + snap_ns);
         }
         if want_cloud && ok {

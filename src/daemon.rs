@@ -489,7 +489,7 @@ fn sensor_thread(
             let due = *next_snap.get_or_insert(u.stamp_ns + snap_ns);
             let snapshot = (u.source == PoseSource::Registered && u.stamp_ns >= due).then(|| {
                 next_snap = Some(u.stamp_ns + snap_ns);
-                Arc::new(snapshot_surface(&track))
+                snapshot_surface(&track, &u.pose, cfg.calibration.refine.radius_m)
             });
             let m = TrackMsg { update: u, snapshot };
             for o in &outs {
@@ -558,7 +558,7 @@ impl Window {
                 .snapshots
                 .iter()
                 .filter(|(t, ..)| *t >= from_ns)
-                .map(|(t, p, s)| (*t, *p, s.as_ref().clone()))
+                .map(|(t, p, s)| (*t, *p, s.clone()))
                 .collect(),
             cloud: Vec::new(),
         }
@@ -873,6 +873,7 @@ fn pair_thread(
                     }
                     Err(e) => tracing::debug!(pair = %pair, "window estimate failed: {e}"),
                 }
+                release_heap();
             }
             st.suspect = monitor.is_suspect();
         }
@@ -950,6 +951,17 @@ fn pair_thread(
     drop(notifier);
     drop(node);
     Ok(st)
+}
+
+/// A refit allocates ~10 MB for a fraction of a second (maps rebuilt from
+/// the snapshots); glibc keeps freed memory in the thread's arena, which
+/// would read as RSS growth. Handing it back keeps RSS at what is live.
+fn release_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only releases free heap pages; it has no preconditions.
+    unsafe {
+        libc::malloc_trim(0);
+    }
 }
 
 fn save_pair_state(store: &std::sync::Mutex<Store>, pair: &str, st: &PairState) {

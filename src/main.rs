@@ -78,10 +78,19 @@ enum Cmd {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let _ = tracing_subscriber::fmt()
+    // Colour only on a terminal: under systemd, stderr goes to journald,
+    // which stamps lines itself and shows escape codes verbatim.
+    use std::io::IsTerminal;
+    let tty = std::io::stderr().is_terminal();
+    let builder = tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_new(&cli.log).unwrap_or_else(|_| "warn".into()))
         .with_writer(std::io::stderr)
-        .try_init();
+        .with_ansi(tty);
+    let _ = if tty || std::env::var_os("JOURNAL_STREAM").is_none() {
+        builder.try_init()
+    } else {
+        builder.without_time().try_init()
+    };
     let res = match cli.cmd {
         Cmd::Demo(a) => live::cmd_demo(a),
         Cmd::Run(a) => live::cmd_run(a),

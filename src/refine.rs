@@ -59,9 +59,9 @@ pub struct Snapshot {
     /// Target odometry pose at that instant.
     pub p_target: Se2,
     /// Reference surface points (its odometry frame).
-    pub ref_surface: Vec<SurfacePoint>,
+    pub ref_surface: std::sync::Arc<Vec<SurfacePoint>>,
     /// Target surface points (its odometry frame).
-    pub target_surface: Vec<SurfacePoint>,
+    pub target_surface: std::sync::Arc<Vec<SurfacePoint>>,
 }
 
 /// One snapshot's estimate of X.

@@ -342,3 +342,27 @@ fn bad_scans_over_ipc_are_counted_drops() {
         .expect("no invalid-points counter");
     assert!(invalid >= 100, "the NaN points were not counted: {text}");
 }
+
+/// Ten minutes of driving with the right extrinsic deployed: not one alert
+/// (false-alarm rate 1e-4 per test, ~600 tests, hysteresis 3). Replayed at
+/// 6× so the test takes about two minutes.
+#[test]
+fn ten_minutes_without_drift_give_no_alert() {
+    let tmp = TempDir::new("tenmin");
+    let o = SimOptions {
+        duration_s: 600.0,
+        seed: 11,
+        ..SimOptions::default()
+    };
+    let rec = tmp.path().join("drive");
+    selfcal::sim::simulate(&o, &rec).unwrap();
+    let cfg = config(tmp.path(), "tenmin", Mode::Shadow, sensors(&o, true));
+    let log = tmp.path().join("daemon.log");
+    let d = start_daemon(&cfg, &log);
+    assert!(replay(&cfg, &rec, "6", 0.0).wait().unwrap().success());
+    std::thread::sleep(Duration::from_millis(1500));
+    stop_daemon(d);
+    let p = state(tmp.path()).pairs["front-rear"].clone();
+    assert!(p.decisions >= 400, "{p:?}");
+    assert_eq!(p.alerts, 0, "{p:?}\n{}", std::fs::read_to_string(&log).unwrap());
+}

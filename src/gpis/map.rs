@@ -187,8 +187,14 @@ impl GpisMap {
     /// with a pool sized to them: how a monitor rebuilds a sensor's field
     /// from the small surface snapshot a track sends it.
     pub fn from_surface(cfg: MapConfig, surface: &[SurfacePoint]) -> Self {
+        // The pool is allocated and touched up front: size it to the cells
+        // the points occupy, not to the points (ten or more per cell).
+        let cells: std::collections::HashSet<Key> = surface
+            .iter()
+            .map(|sp| ((sp.p.x / cfg.cell_m).floor() as i32, (sp.p.y / cfg.cell_m).floor() as i32))
+            .collect();
         let mut m = GpisMap::new(MapConfig {
-            max_cells: surface.len() + 16,
+            max_cells: cells.len() + 16,
             keep_radius_m: f64::INFINITY,
             ..cfg
         });
