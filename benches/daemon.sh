@@ -41,3 +41,5 @@ python3 -c "print(f'daemon CPU: {100*($T1-$T0)/$HZ/($S1-$S0):.1f} % of one core 
 grep -a "latency" "$W/daemon.log" | sed 's/\x1b\[[0-9;]*m//g' | sed 's/^.*Z *//'
 echo "alerts: $(grep -ac 'DRIFT ALERT' "$W/daemon.log")"
 rm -rf "$W"
+# iceoryx2 leaves one node-counter segment per prefix; this prefix was private.
+rm -f /dev/shm/selfcal_bench_*.global_mgmt

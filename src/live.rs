@@ -458,6 +458,8 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
     cfg.daemon.mode = Mode::Active;
     cfg.daemon.store_dir = dir.join("store");
     cfg.ipc.iceoryx_prefix = format!("selfcal_demo_{}_", std::process::id());
+    // Declared before every node of the demo, so dropped after all of them.
+    let _domain = PrivateDomain(cfg.ipc.clone());
     cfg.sensors = rec
         .meta
         .sensors
@@ -593,6 +595,18 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
     }
     println!("demo: OK");
     Ok(ExitCode::SUCCESS)
+}
+
+/// The demo's private iceoryx2 prefix, whose leftover segment is removed
+/// when the demo ends, however it ends.
+struct PrivateDomain(ipc::IpcConfig);
+
+impl Drop for PrivateDomain {
+    fn drop(&mut self) {
+        if let Err(e) = ipc::remove_private_domain(&self.0) {
+            tracing::warn!("demo cleanup: {e}");
+        }
+    }
 }
 
 /// Waits for the daemon's "ready" line.

@@ -29,6 +29,37 @@ fn config(dir: &Path, tag: &str, mode: Mode, sensors: Vec<SensorConfig>) -> Path
     p
 }
 
+/// Removes the test's iceoryx2 domain segment when the test ends (declare it
+/// before the test's processes, so it drops after they are stopped).
+struct Domain(PathBuf);
+
+impl Drop for Domain {
+    fn drop(&mut self) {
+        if let Ok(c) = Config::load(&self.0) {
+            let _ = selfcal::ipc::remove_private_domain(&c.ipc);
+        }
+    }
+}
+
+/// Files of iceoryx2 prefix `prefix` left in shared memory or in its
+/// directory (file names start with the prefix, nodes' folders hold them).
+fn leftovers(prefix: &str) -> Vec<PathBuf> {
+    fn walk(d: &Path, prefix: &str, out: &mut Vec<PathBuf>) {
+        for e in std::fs::read_dir(d).into_iter().flatten().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(&p, prefix, out);
+            } else if e.file_name().to_string_lossy().starts_with(prefix) {
+                out.push(p);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    walk(Path::new("/dev/shm"), prefix, &mut out);
+    walk(Path::new("/tmp/iceoryx2"), prefix, &mut out);
+    out
+}
+
 fn sensors(o: &SimOptions, truth: bool) -> Vec<SensorConfig> {
     o.sensors
         .iter()
@@ -127,6 +158,7 @@ fn no_drift_gives_no_alert_and_a_killed_publisher_is_survived() {
     let rec = tmp.path().join("drive");
     selfcal::sim::simulate(&o, &rec).unwrap();
     let cfg = config(tmp.path(), "nodrift", Mode::Shadow, sensors(&o, true));
+    let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
     let d = start_daemon(&cfg, &log);
     // The driver dies after ~20 s of driving and comes back at 24 s.
@@ -150,6 +182,10 @@ fn no_drift_gives_no_alert_and_a_killed_publisher_is_survived() {
     std::thread::sleep(Duration::from_millis(300));
     stop_daemon(d);
     assert_eq!(state(tmp.path()).pairs["front-rear"].decisions, p.decisions);
+    // Nothing of this test stays behind, not even the killed driver's node.
+    let prefix = Config::load(&cfg).unwrap().ipc.iceoryx_prefix;
+    drop(_domain);
+    assert_eq!(leftovers(&prefix), Vec::<PathBuf>::new());
 }
 
 #[test]
@@ -167,6 +203,7 @@ fn straight_drive_gives_no_xy_alert() {
     let rec = tmp.path().join("drive");
     selfcal::sim::simulate(&o, &rec).unwrap();
     let cfg = config(tmp.path(), "straight", Mode::Shadow, s);
+    let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
     let d = start_daemon(&cfg, &log);
     assert!(replay(&cfg, &rec, "4", 0.0).wait().unwrap().success());
@@ -211,6 +248,7 @@ fn replay_without_a_daemon_is_a_clear_error() {
     c.ipc.iceoryx_prefix = format!("selfcal_t_nod_{}_", std::process::id());
     let cfg = tmp.path().join("c.toml");
     std::fs::write(&cfg, toml::to_string(&c).unwrap()).unwrap();
+    let _domain = Domain(cfg.clone());
     // Wait only briefly: the error must name the missing subscriber.
     let out = Command::new(EXE)
         .env("SELFCAL_REPLAY_WAIT_S", "0.5")
@@ -249,6 +287,7 @@ fn python_publisher_feeds_the_daemon() {
     let rec = tmp.path().join("drive");
     selfcal::sim::simulate(&o, &rec).unwrap();
     let cfg = config(tmp.path(), "python", Mode::Shadow, sensors(&o, true));
+    let _domain = Domain(cfg.clone());
     let c = Config::load(&cfg).unwrap();
     let d = start_daemon(&cfg, &tmp.path().join("daemon.log"));
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("python/selfcal_publish.py");
@@ -285,6 +324,7 @@ fn bad_scans_over_ipc_are_counted_drops() {
     let good2 = rec.read_scan(0, &rec.scans[0][1]).unwrap();
     let t0 = rec.scans[0][0].stamp_ns;
     let cfg_path = config(tmp.path(), "badipc", Mode::Shadow, sensors(&o, true));
+    let _domain = Domain(cfg_path.clone());
     let mut c = Config::load(&cfg_path).unwrap();
     c.calibration.track.preprocess.max_points = 50_000;
     std::fs::write(&cfg_path, toml::to_string(&c).unwrap()).unwrap();
@@ -357,6 +397,7 @@ fn ten_minutes_without_drift_give_no_alert() {
     let rec = tmp.path().join("drive");
     selfcal::sim::simulate(&o, &rec).unwrap();
     let cfg = config(tmp.path(), "tenmin", Mode::Shadow, sensors(&o, true));
+    let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
     let d = start_daemon(&cfg, &log);
     assert!(replay(&cfg, &rec, "6", 0.0).wait().unwrap().success());

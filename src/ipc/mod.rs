@@ -109,6 +109,17 @@ pub fn node(cfg: &IpcConfig, name: &str) -> Result<Node<ipc::Service>> {
         .map_err(|e| ipc_err("create node", e))
 }
 
+/// Removes the domain-wide node counter iceoryx2 keeps in shared memory for
+/// `cfg.iceoryx_prefix` (one 16-byte segment per prefix, never removed by
+/// iceoryx2 itself). For private prefixes (tests, `selfcal demo`) once every
+/// process of that prefix has ended: removing it under a live node would
+/// let two nodes share an id. Returns whether a segment was there.
+pub fn remove_private_domain(cfg: &IpcConfig) -> Result<bool> {
+    let c = iceoryx_config(cfg)?;
+    // SAFETY: the caller guarantees no process uses this prefix any more.
+    unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&c) }.map_err(|e| ipc_err("remove domain segment", e))
+}
+
 fn service_name(s: &str) -> Result<ServiceName> {
     ServiceName::new(s).map_err(|e| ipc_err(&format!("service name {s:?}"), e))
 }
