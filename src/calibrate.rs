@@ -109,6 +109,9 @@ pub struct Details {
     pub ground_target: Option<GroundSummary>,
     /// Scans whose registration failed, per sensor (reference, target).
     pub predicted_scans: (u64, u64),
+    /// Full covariance of (x m, y m, yaw deg): x, y and yaw are correlated
+    /// through the lever arm, which the per-DoF `std` cannot say.
+    pub planar_covariance: [[f64; 3]; 3],
 }
 
 /// The result file of `recording-format.md`, plus `details`.
@@ -471,6 +474,11 @@ pub fn calibrate_pair(
             ground_reference: gr,
             ground_target: gt,
             predicted_scans: (r.predicted, t.predicted),
+            planar_covariance: {
+                let d = Vector3::new(1.0, 1.0, 1f64.to_degrees());
+                let c = Matrix3::from_fn(|i, j| cov[(i, j)] * d[i] * d[j]);
+                [0, 1, 2].map(|i| [0, 1, 2].map(|j| c[(i, j)]))
+            },
         },
     })
 }

@@ -575,6 +575,8 @@ struct Verdict {
     std: PoseDeg,
     status: Status,
     observable: [bool; 6],
+    /// (x, y, yaw) block with its correlations.
+    planar_cov: [[f64; 3]; 3],
 }
 
 fn pose_delta(a: &PoseDeg, b: &PoseDeg) -> [f64; 6] {
@@ -869,6 +871,7 @@ fn pair_thread(
                             std: res.std,
                             status: res.status,
                             observable,
+                            planar_cov: res.details.planar_covariance,
                         });
                     }
                     Err(e) => tracing::debug!(pair = %pair, "window estimate failed: {e}"),
@@ -883,13 +886,14 @@ fn pair_thread(
             if next_publish < Instant::now() {
                 next_publish = Instant::now();
             }
-            let (pose, std, status, source, observable) = match &estimate {
+            let (pose, std, status, source, observable, planar_cov) = match &estimate {
                 Some(v) => (
                     v.pose,
                     v.std,
                     status_code(v.status),
                     msg::SOURCE_REFINED,
                     msg::observable_bits(v.observable),
+                    Some(v.planar_cov),
                 ),
                 None => {
                     let s = cov_deployed;
@@ -906,6 +910,7 @@ fn pair_thread(
                         msg::STATUS_DEPLOYED,
                         msg::SOURCE_DEPLOYED,
                         0,
+                        None,
                     )
                 }
             };
@@ -913,6 +918,17 @@ fn pair_thread(
             let mut covariance = [0.0; 36];
             for i in 0..6 {
                 covariance[i * 7] = sd[i] * sd[i];
+            }
+            // The estimate's planar block keeps its x–y–yaw correlations
+            // (indices 0, 1, 5 of x y z roll pitch yaw); the vertical DoF
+            // come from independent ground fits and stay diagonal.
+            if let Some(c) = planar_cov {
+                const IDX: [usize; 3] = [0, 1, 5];
+                for (a, &i) in IDX.iter().enumerate() {
+                    for (b, &j) in IDX.iter().enumerate() {
+                        covariance[i * 6 + j] = c[a][b];
+                    }
+                }
             }
             let (statistic, threshold) = last_test.unwrap_or((0.0, 0.0));
             let e = msg::ExtrinsicEstimate {

@@ -56,6 +56,17 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
         "{delta:?} vs {:?}",
         full.std
     );
+    // The planar covariance is the one behind `std`, symmetric, positive
+    // definite (a valid correlation for every pair of DoF).
+    let c = nalgebra::Matrix3::from_fn(|i, j| full.details.planar_covariance[i][j]);
+    let sd = [full.std.x, full.std.y, full.std.yaw_deg];
+    for i in 0..3 {
+        assert!((c[(i, i)].sqrt() - sd[i]).abs() <= 1e-9 * sd[i].max(1e-12), "{c} vs {sd:?}");
+        for j in 0..3 {
+            assert!((c[(i, j)] - c[(j, i)]).abs() <= 1e-12 * c[(i, i)].max(c[(j, j)]), "{c}");
+        }
+    }
+    assert!(c.cholesky().is_some(), "{c}");
 }
 
 #[test]
