@@ -16,6 +16,8 @@ sim sparse --density 0.3 --seed 4
 sim straight --path straight --duration 30
 sim far --nominal-error 0.8,-0.6,0.05,0.5,-0.5,10
 sim flat --slope 0 --undulation 0
+sim three --rig three
+sim leftright --rig left-right
 echo "== odometry (relative errors vs <sensor>.tum)"
 for r in clean noisy f8 sparse; do
   for s in front rear; do
@@ -28,4 +30,9 @@ for r in clean noisy noisy10 far flat straight sparse f8; do
     st=$("$B" calibrate "$W/$r" --out "$W/$r.$m.json" --method "$m" | head -1 | sed 's/.*status: //') || true
     echo "$r $m | $st | $("$B" eval "$W/$r" "$W/$r.$m.json" | sed -n 2,3p | tr -s ' ' | tr '\n' ' ')"
   done
+done
+echo "== other rigs (every target against the reference; status, observability, errors)"
+for r in three leftright; do
+  "$B" calibrate "$W/$r" --out "$W/$r.json" | grep -E "→|observable" || true
+  "$B" eval "$W/$r" "$W/$r.json" | grep -E "→|error" | tr -s ' '
 done

@@ -109,6 +109,9 @@ pub struct Details {
     pub ground_target: Option<GroundSummary>,
     /// Scans whose registration failed, per sensor (reference, target).
     pub predicted_scans: (u64, u64),
+    /// Whether each sensor (reference, target) saw its ground on the
+    /// vehicle's path; z, roll and pitch need both.
+    pub ground_on_path: (bool, bool),
     /// Full covariance of (x m, y m, yaw deg): x, y and yaw are correlated
     /// through the lever arm, which the per-DoF `std` cannot say.
     pub planar_covariance: [[f64; 3]; 3],
@@ -257,7 +260,27 @@ pub fn nominal_ground(p: &PoseDeg) -> GroundSummary {
         std_roll: 0.05,
         std_pitch: 0.05,
         n: 0,
+        centroid: [0.0; 2],
     }
+}
+
+/// The sensor's axis of travel in its own levelled frame (unit, sign-free):
+/// the principal direction of its per-scan translations. None when it
+/// hardly moved.
+pub fn motion_axis(traj: &[TrajSample]) -> Option<nalgebra::Vector2<f64>> {
+    // Σ of the doubled-angle vectors: forward and reverse agree, as an axis should.
+    let (mut a, mut b, mut d) = (0.0, 0.0, 0.0);
+    for w in traj.windows(2).filter(|w| w[0].ok && w[1].ok) {
+        let t = w[0].pose.inverse().compose(&w[1].pose).t();
+        a += t.x * t.x - t.y * t.y;
+        b += 2.0 * t.x * t.y;
+        d += t.norm();
+    }
+    if d < 1.0 {
+        return None;
+    }
+    let phi = 0.5 * b.atan2(a);
+    Some(nalgebra::Vector2::new(phi.cos(), phi.sin()))
 }
 
 /// Planar X between levelled frames + vertical → T_ref_target.
@@ -413,7 +436,10 @@ pub fn calibrate_pair(
     let t_rt = compose(&x, &gr_, &gt_);
     let ex = he.map(|h| h.excitation);
     let obs = ex.map_or([false; 3], |e| e.observable);
-    let ground_ok = gr.is_some() && gt.is_some();
+    // A plane seen beside the path is not the road the mount sits over.
+    let on_path = |g: &Option<GroundSummary>, d: &SensorData| g.is_some_and(|g| motion_axis(&d.traj).is_none_or(|ax| g.seen_on_path(&ax)));
+    let ground_on_path = (on_path(&gr, r), on_path(&gt, t));
+    let ground_ok = ground_on_path.0 && ground_on_path.1;
     // The vertical DoF count as determined when both sensors saw ground and
     // the drive's road patches pin them to 5 cm / 0.2° (their spread over
     // the drive is the error a bending road puts into a far-seen plane).
@@ -439,7 +465,15 @@ pub fn calibrate_pair(
                 .try_inverse()
                 .is_none_or(|si| (d.transpose() * si * d)[0] > cfg.refine.chi2_accept)
         });
-    let status = if pairs.len() < cfg.handeye.min_pairs || (r.predicted + t.predicted) as usize * 5 > r.traj.len() + t.traj.len() {
+    // Either sensor lost its track on a fifth of the scans, or the two
+    // odometries disagree in rotation on most pairs (a sparse scene's
+    // occasional bad step is gated and survived, a quarter of the pairs
+    // rejected still calibrates to centimetres; most is not): the scene
+    // does not constrain the motion (one wall, open land), whatever the
+    // solver makes of what is left.
+    let lost = (r.predicted + t.predicted) as usize * 5 > r.traj.len() + t.traj.len();
+    let disagree = pstats.rotation_rejected > pstats.pairs;
+    let status = if pairs.len() < cfg.handeye.min_pairs || lost || disagree {
         Status::DegenerateScene
     } else if baseline_off || he.is_some_and(|h| h.chi2_dof > 25.0) {
         Status::Diverged
@@ -474,6 +508,7 @@ pub fn calibrate_pair(
             ground_reference: gr,
             ground_target: gt,
             predicted_scans: (r.predicted, t.predicted),
+            ground_on_path,
             planar_covariance: {
                 let d = Vector3::new(1.0, 1.0, 1f64.to_degrees());
                 let c = Matrix3::from_fn(|i, j| cov[(i, j)] * d[i] * d[j]);

@@ -191,7 +191,10 @@ struct SimulateArgs {
     /// Per-point time with motion during the sweep.
     #[arg(long)]
     per_point_time: bool,
-    /// Deployed-extrinsic error of the rear sensor, applied as truth·error.
+    /// Where the LiDARs sit (the first named is the reference).
+    #[arg(long, value_enum, default_value_t = sim::Rig::FrontRear)]
+    rig: sim::Rig,
+    /// Deployed-extrinsic error of every target sensor, applied as truth·error.
     #[arg(long, value_parser = parse_pose)]
     nominal_error: Option<PoseDeg>,
     /// Replace an existing recording at --out.
@@ -223,10 +226,7 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
     o.scene.movers = a.movers;
     o.scene.slope = a.slope;
     o.scene.undulation = a.undulation;
-    if let Some(err) = a.nominal_error {
-        let s = &mut o.sensors[1];
-        s.nominal = sim::compose_deg(&s.truth, &err);
-    }
+    o = o.with_rig(a.rig, &a.nominal_error.unwrap_or(sim::DEFAULT_NOMINAL_ERROR));
     if let (Some(at), Some(d)) = (a.change_at, a.change) {
         o.change = Some((at, d));
     }

@@ -21,6 +21,24 @@ pub struct GroundSummary {
     pub std_pitch: f64,
     /// Estimates used.
     pub n: usize,
+    /// Median of where the ground was seen (levelled sensor frame, m).
+    pub centroid: [f64; 2],
+}
+
+impl GroundSummary {
+    /// Whether the ground was seen on the vehicle's path, ahead or behind
+    /// (`axis`: the unit direction of travel in the same frame, either
+    /// sign), not beside it. The mount is relative to the road under the
+    /// wheels; a side-looking sensor's plane is the roadside (verge,
+    /// pavement, the far side of a crossing), which can sit centimetres
+    /// higher and tilt differently, and no amount of averaging removes
+    /// that. On the path: within a lane (3 m) plus half the distance ahead.
+    pub fn seen_on_path(&self, axis: &nalgebra::Vector2<f64>) -> bool {
+        let c = nalgebra::Vector2::new(self.centroid[0], self.centroid[1]);
+        let along = c.dot(axis);
+        let lateral = (c - along * axis).norm();
+        lateral <= 3.0 + 0.5 * along.abs()
+    }
 }
 
 /// Estimates fewer than this: the sensor saw too little ground.
@@ -50,7 +68,10 @@ pub fn summarize(est: &[GroundEstimate], distance_m: f64) -> Option<GroundSummar
     let (height, std_height) = stat(|g| g.height);
     let (roll, std_roll) = stat(|g| g.roll);
     let (pitch, std_pitch) = stat(|g| g.pitch);
+    let (cx, _) = stat(|g| g.centroid[0]);
+    let (cy, _) = stat(|g| g.centroid[1]);
     Some(GroundSummary {
+        centroid: [cx, cy],
         height,
         roll,
         pitch,

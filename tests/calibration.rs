@@ -161,3 +161,50 @@ fn empty_sensor_and_no_overlap_are_errors() {
         .unwrap();
     assert_eq!(out.status.code(), Some(3));
 }
+
+/// Three sensors: every target is calibrated against the reference. The
+/// left one looks sideways: its planar pose is as good as the rear's, but
+/// the ground it sees is the roadside, so z, roll and pitch are flagged
+/// rather than reported from a plane the vehicle never drives on.
+#[test]
+fn three_sensors_each_against_the_reference_and_a_side_mount_flags_its_vertical() {
+    let d = common::TempDir::new("calthree");
+    let o = SimOptions::default().with_rig(selfcal::sim::Rig::Three, &selfcal::sim::DEFAULT_NOMINAL_ERROR);
+    simulate(&o, d.path()).unwrap();
+    let rec = Recording::open(d.path()).unwrap();
+    let res = calibrate(&rec, &CalibrationConfig::default(), Method::Full, &|_| {}).unwrap();
+    let gt = rec.ground_truth().unwrap().unwrap();
+    assert_eq!(res.iter().map(|r| r.target.as_str()).collect::<Vec<_>>(), ["rear", "left"]);
+    for r in &res {
+        let truth = gt.extrinsic["front"].to_iso().inverse() * gt.extrinsic[&r.target].to_iso();
+        let e = selfcal::eval::calibration_errors(&r.extrinsic.to_iso(), &truth, &[]);
+        eprintln!("{}: {:?} planar {:.4} m, {:?}", r.target, r.status, e.planar_m, e.delta);
+        let o = r.details.observable;
+        assert!(o.x && o.y && o.yaw, "{}: {o:?}", r.target);
+        assert!(e.planar_m <= 0.02 && e.delta.yaw_deg.abs() <= 0.05, "{}: {e:?}", r.target);
+    }
+    assert_eq!(res[0].status, Status::Converged, "{:?}", res[0].details);
+    assert_eq!(res[0].details.ground_on_path, (true, true));
+    assert_eq!(res[1].status, Status::InsufficientExcitation);
+    assert_eq!(res[1].details.ground_on_path, (true, false));
+    let o = res[1].details.observable;
+    assert!(!o.z && !o.roll && !o.pitch, "{o:?}");
+}
+
+/// Left/right mounts on the loop: the right sensor faces the outside of the
+/// block, where the simulated scene has little more than one long wall, and
+/// its odometry slips along it. The pair must say `degenerate_scene`, never
+/// a number it believes.
+#[test]
+fn a_sensor_that_sees_one_wall_gives_degenerate_scene() {
+    let d = common::TempDir::new("calleftright");
+    let o = SimOptions::default().with_rig(selfcal::sim::Rig::LeftRight, &selfcal::sim::DEFAULT_NOMINAL_ERROR);
+    simulate(&o, d.path()).unwrap();
+    let rec = Recording::open(d.path()).unwrap();
+    let r = calibrate(&rec, &CalibrationConfig::default(), Method::Full, &|_| {})
+        .unwrap()
+        .remove(0);
+    assert_eq!(r.status, Status::DegenerateScene, "{:?}", r.details);
+    let o = r.details.observable;
+    assert!(!(o.x || o.y || o.z || o.roll || o.pitch), "{o:?}");
+}

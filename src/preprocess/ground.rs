@@ -23,6 +23,10 @@ pub struct GroundEstimate {
     pub std_pitch: f64,
     /// Inlier count of the final fit.
     pub inliers: u32,
+    /// Mean horizontal position of the inliers in the levelled sensor
+    /// frame (m): where the plane was seen, which says whether it is the
+    /// road the vehicle drives on or the roadside.
+    pub centroid: [f64; 2],
 }
 
 impl GroundEstimate {
@@ -36,6 +40,7 @@ impl GroundEstimate {
             std_roll: 0.05,
             std_pitch: 0.05,
             inliers: 0,
+            centroid: [0.0; 2],
         }
     }
 
@@ -193,12 +198,16 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
     let predict = |m: &V5, p: &Vector3<f64>| m[0] * p.x + m[1] * p.y + m[2] + 0.5 * (m[3] * p.x * p.x + m[4] * p.y * p.y);
     let mut cov = Matrix3::zeros();
     let mut used = 0usize;
+    let mut centroid = [0.0; 2];
     for gate in [cfg.ransac_threshold_m, cfg.ransac_threshold_m * 0.6] {
         let mut ata = nalgebra::SMatrix::<f64, 5, 5>::zeros();
         let mut atb = V5::zeros();
         used = 0;
+        centroid = [0.0; 2];
         for p in &pts {
             if (p.z - predict(&model, p)).abs() < gate {
+                centroid[0] += p.x;
+                centroid[1] += p.y;
                 let (kx, ky) = if cfg.curvature {
                     (0.5 * p.x * p.x, 0.5 * p.y * p.y)
                 } else {
@@ -259,6 +268,7 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         std_roll: cov[(1, 1)].sqrt(),
         std_pitch: cov[(0, 0)].sqrt(),
         inliers: used as u32,
+        centroid: centroid.map(|c| c / used as f64),
     })
 }
 

@@ -73,31 +73,6 @@ pub struct SimOptions {
 
 impl Default for SimOptions {
     fn default() -> Self {
-        let front = PoseDeg {
-            x: 1.6,
-            y: 0.0,
-            z: 1.9,
-            roll_deg: 0.0,
-            pitch_deg: 0.0,
-            yaw_deg: 0.0,
-        };
-        let rear = PoseDeg {
-            x: -1.2,
-            y: 0.05,
-            z: 1.88,
-            roll_deg: 0.3,
-            pitch_deg: -0.2,
-            yaw_deg: 179.2,
-        };
-        // Deployed rear off by 0.32 m and 2° (the issue's ≥ 0.3 m / 2° case).
-        let err = PoseDeg {
-            x: 0.25,
-            y: -0.2,
-            z: 0.03,
-            roll_deg: 0.2,
-            pitch_deg: -0.2,
-            yaw_deg: 2.0,
-        };
         SimOptions {
             seed: 1,
             duration_s: 60.0,
@@ -115,22 +90,78 @@ impl Default for SimOptions {
             range_noise: 0.0,
             dropout: 0.0,
             per_point_time: false,
-            sensors: vec![
-                SimSensor {
-                    name: "front".into(),
-                    truth: front,
-                    nominal: front,
-                    stamp_offset_s: 0.0,
-                },
-                SimSensor {
-                    name: "rear".into(),
-                    truth: rear,
-                    nominal: compose_deg(&rear, &err),
-                    stamp_offset_s: 0.05,
-                },
-            ],
+            sensors: Vec::new(),
             change: None,
         }
+        .with_rig(Rig::FrontRear, &DEFAULT_NOMINAL_ERROR)
+    }
+}
+
+/// The deployed targets' default error: 0.32 m and 2° (the issue's
+/// ≥ 0.3 m / 2° case).
+pub const DEFAULT_NOMINAL_ERROR: PoseDeg = PoseDeg {
+    x: 0.25,
+    y: -0.2,
+    z: 0.03,
+    roll_deg: 0.2,
+    pitch_deg: -0.2,
+    yaw_deg: 2.0,
+};
+
+/// Where the simulated LiDARs sit. The default is the paper's case; the
+/// others exercise mounts a front/rear-only pipeline could get wrong
+/// (sideways lever arms, ±90° yaw, more than one target).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Rig {
+    /// Front (reference) and rear, yaw 179.2°.
+    #[default]
+    FrontRear,
+    /// Left (reference, yaw 90°) and right (yaw −89.4°) on the roof edges.
+    LeftRight,
+    /// Front (reference), rear and a left sensor (yaw 90.7°).
+    Three,
+}
+
+impl Rig {
+    /// The rig's sensors, truth = nominal (`SimOptions::with_rig` perturbs
+    /// the targets' nominal).
+    pub fn sensors(self) -> Vec<SimSensor> {
+        let s = |name: &str, truth: PoseDeg, stamp_offset_s: f64| SimSensor {
+            name: name.into(),
+            truth,
+            nominal: truth,
+            stamp_offset_s,
+        };
+        let p = |x, y, z, roll_deg, pitch_deg, yaw_deg| PoseDeg {
+            x,
+            y,
+            z,
+            roll_deg,
+            pitch_deg,
+            yaw_deg,
+        };
+        let front = s("front", p(1.6, 0.0, 1.9, 0.0, 0.0, 0.0), 0.0);
+        let rear = s("rear", p(-1.2, 0.05, 1.88, 0.3, -0.2, 179.2), 0.05);
+        match self {
+            Rig::FrontRear => vec![front, rear],
+            Rig::LeftRight => vec![
+                s("left", p(0.3, 0.85, 2.0, 0.0, 0.4, 90.0), 0.0),
+                s("right", p(0.25, -0.9, 1.95, -0.3, 0.2, -89.4), 0.03),
+            ],
+            Rig::Three => vec![front, rear, s("left", p(0.2, 0.9, 1.7, 0.2, 0.3, 90.7), 0.07)],
+        }
+    }
+}
+
+impl SimOptions {
+    /// These options with `rig`'s sensors, every target's deployed value
+    /// off by `err` (truth · err).
+    pub fn with_rig(mut self, rig: Rig, err: &PoseDeg) -> SimOptions {
+        self.sensors = rig.sensors();
+        for t in self.sensors.iter_mut().skip(1) {
+            t.nominal = compose_deg(&t.truth, err);
+        }
+        self
     }
 }
 
