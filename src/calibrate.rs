@@ -112,6 +112,9 @@ pub struct Details {
     /// Whether each sensor (reference, target) saw its ground on the
     /// vehicle's path; z, roll and pitch need both.
     pub ground_on_path: (bool, bool),
+    /// Ground fits (accepted, rejected) per sensor (reference, target);
+    /// z, roll and pitch need a majority accepted on both.
+    pub ground_fits: ((usize, usize), (usize, usize)),
     /// Full covariance of (x m, y m, yaw deg): x, y and yaw are correlated
     /// through the lever arm, which the per-DoF `std` cannot say.
     pub planar_covariance: [[f64; 3]; 3],
@@ -150,6 +153,8 @@ pub struct SensorData {
     pub cloud: Vec<nalgebra::Vector2<f64>>,
     /// Scans whose registration failed.
     pub predicted: u64,
+    /// Ground fits rejected by the track's established attitude.
+    pub ground_rejected: usize,
 }
 
 /// A sensor as the pair stage sees it.
@@ -204,6 +209,7 @@ fn run_sensor(
         if let Some(g) = u.ground {
             run.grounds.push(g);
         }
+        run.ground_rejected += u.ground_rejected as usize;
         let due = *next_snap.get_or_insert(sc.stamp_ns + snap_ns);
         if ok && sc.stamp_ns >= due {
             run.snapshots
@@ -439,7 +445,13 @@ pub fn calibrate_pair(
     // A plane seen beside the path is not the road the mount sits over.
     let on_path = |g: &Option<GroundSummary>, d: &SensorData| g.is_some_and(|g| motion_axis(&d.traj).is_none_or(|ax| g.seen_on_path(&ax)));
     let ground_on_path = (on_path(&gr, r), on_path(&gt, t));
-    let ground_ok = ground_on_path.0 && ground_on_path.1;
+    // The per-scan fits of a sensor that sees the ground only far away are
+    // noisy (±0.3 m, ±1.5° for a +6…−4° sensor, extrapolated from 27 m);
+    // the track's median locks onto the plane most of them agree on. When
+    // most fits disagree with the lock, the lock is not to be trusted, and
+    // the spread of the ones it accepted says nothing.
+    let trusted = |d: &SensorData| d.grounds.len() >= d.ground_rejected;
+    let ground_ok = ground_on_path.0 && ground_on_path.1 && trusted(r) && trusted(t);
     // The vertical DoF count as determined when both sensors saw ground and
     // the drive's road patches pin them to 5 cm / 0.2° (their spread over
     // the drive is the error a bending road puts into a far-seen plane).
@@ -509,6 +521,7 @@ pub fn calibrate_pair(
             ground_target: gt,
             predicted_scans: (r.predicted, t.predicted),
             ground_on_path,
+            ground_fits: ((r.grounds.len(), r.ground_rejected), (t.grounds.len(), t.ground_rejected)),
             planar_covariance: {
                 let d = Vector3::new(1.0, 1.0, 1f64.to_degrees());
                 let c = Matrix3::from_fn(|i, j| cov[(i, j)] * d[i] * d[j]);

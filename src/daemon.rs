@@ -527,6 +527,8 @@ fn unix_ns() -> u64 {
 #[derive(Default)]
 struct Window {
     grounds: Vec<(u64, GroundEstimate)>,
+    /// Stamps of ground fits the track rejected.
+    ground_rejected: Vec<u64>,
     snapshots: Vec<(u64, Se2, Arc<Vec<SurfacePoint>>)>,
     newest_ns: u64,
 }
@@ -538,6 +540,12 @@ impl Window {
                 self.grounds.remove(0);
             }
             self.grounds.push((m.update.stamp_ns, g));
+        }
+        if m.update.ground_rejected {
+            if self.ground_rejected.len() >= HISTORY {
+                self.ground_rejected.remove(0);
+            }
+            self.ground_rejected.push(m.update.stamp_ns);
         }
         if let Some(s) = &m.snapshot {
             if self.snapshots.len() >= snapshots_kept.max(1) {
@@ -554,6 +562,11 @@ impl Window {
             predicted: traj.iter().filter(|s| !s.ok).count() as u64,
             traj,
             grounds: self.grounds.iter().filter(|(t, _)| *t >= from_ns).map(|(_, g)| *g).collect(),
+            // Over the span the kept ground fits cover, so the two counts compare.
+            ground_rejected: {
+                let since = from_ns.max(self.grounds.first().map_or(0, |(t, _)| *t));
+                self.ground_rejected.iter().filter(|t| **t >= since).count()
+            },
             snapshots: self
                 .snapshots
                 .iter()

@@ -81,6 +81,9 @@ pub struct TrackUpdate {
     pub cov: Matrix3<f64>,
     /// This scan's ground estimate, when the ground was seen.
     pub ground: Option<GroundEstimate>,
+    /// A plane was fitted but disagreed with the established attitude (and
+    /// `ground` is None): when most fits do, the attitude is not trusted.
+    pub ground_rejected: bool,
     /// The smoothed attitude used to level the scan.
     pub level: GroundEstimate,
     /// How the pose was obtained.
@@ -276,6 +279,7 @@ impl SensorTrack {
                 self.prior.std_height = (self.prior.std_height * 1.1).min(0.5);
             }
         }
+        let mut ground_rejected = false;
         if let Some(g) = ground {
             // Acquire on a full window (its median outvotes 7 bad fits);
             // a long run of rejections means the median locked onto the
@@ -308,6 +312,7 @@ impl SensorTrack {
                 self.ground_rejections = 0;
             } else {
                 self.counters.ground_outliers += 1;
+                ground_rejected = true;
                 self.ground_rejections += 1;
                 ground = None;
             }
@@ -350,6 +355,7 @@ impl SensorTrack {
             pose,
             cov,
             ground,
+            ground_rejected,
             level: self.level,
             source,
             bev_points: pre.bev.len() as u32,
