@@ -31,8 +31,16 @@ for r in clean noisy noisy10 far flat straight sparse f8; do
     echo "$r $m | $st | $("$B" eval "$W/$r" "$W/$r.$m.json" | sed -n 2,3p | tr -s ' ' | tr '\n' ' ')"
   done
 done
-echo "== other rigs (every target against the reference; status, observability, errors)"
-for r in three leftright; do
+sim fov360 --fov 360
+sim slow --speed 3
+sim fast --speed 15
+sim b64 --beams 64
+sim ppt --per-point-time
+sim seed9 --seed 9
+sim seed11 --seed 11 --noise 0.03
+echo "== other rigs and drives (every target against the reference; status, observability, errors)"
+for r in three leftright fov360 slow fast b64 ppt seed9 seed11; do
+  echo "-- $r"
   "$B" calibrate "$W/$r" --out "$W/$r.json" | grep -E "→|observable" || true
   "$B" eval "$W/$r" "$W/$r.json" | grep -E "→|error" | tr -s ' '
 done
