@@ -460,9 +460,24 @@ pub fn calibrate_pair(
         gr_.std_roll.hypot(gt_.std_roll),
         gr_.std_pitch.hypot(gt_.std_pitch),
     );
+    // The planar X lives between the two tracks' levelled frames: with a
+    // lock that is off by degrees, the sensors' height difference leaks
+    // into x and y (1.5 m × sin 3° = 8 cm), which no motion residual shows.
+    // An untrusted lock within a mount's tolerance of the nominal (0.3 m,
+    // 1°: a roadside plane) levels well enough; one beyond it does not.
+    let sane = |d: &SensorData, g: &Option<GroundSummary>, nominal: &PoseDeg| {
+        let n = nominal_ground(nominal);
+        trusted(d)
+            || g.is_none_or(|g| {
+                (g.height - n.height).abs() <= 0.3
+                    && (g.roll - n.roll).abs().to_degrees() <= 1.0
+                    && (g.pitch - n.pitch).abs().to_degrees() <= 1.0
+            })
+    };
+    let levelled = sane(r, &gr, &rs.nominal) && sane(t, &gt, &ts.nominal);
     let observable = Observability {
-        x: obs[0],
-        y: obs[1],
+        x: obs[0] && levelled,
+        y: obs[1] && levelled,
         z: ground_ok && vz <= 0.05,
         roll: ground_ok && vr.to_degrees() <= 0.2,
         pitch: ground_ok && vp.to_degrees() <= 0.2,

@@ -286,9 +286,21 @@ struct ImportArgs {
     /// Scan period (ms) when files carry no stamps.
     #[arg(long, default_value_t = 100)]
     period_ms: u64,
+    /// Spinning sensor without per-point times: derive them from azimuth
+    /// (cw: Velodyne HDL-64 as in KITTI raw, cut behind the sensor), so the
+    /// tracks de-skew the sweep. Wrong for already compensated scans.
+    #[arg(long, value_enum, default_value_t = SpinArg::None)]
+    spin: SpinArg,
     /// Replace an existing recording at --out.
     #[arg(long)]
     force: bool,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum SpinArg {
+    None,
+    Cw,
+    Ccw,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -317,7 +329,12 @@ fn cmd_import(a: ImportArgs) -> Result<ExitCode> {
         period_ns,
         start_ns: sim::START_NS,
     });
-    let rep = import::import(kind, &a.src, &a.out, split, a.sensor_pose, period_ns)?;
+    let spin = match a.spin {
+        SpinArg::None => import::Spin::None,
+        SpinArg::Cw => import::Spin::Cw,
+        SpinArg::Ccw => import::Spin::Ccw,
+    };
+    let rep = import::import(kind, &a.src, &a.out, split, a.sensor_pose, period_ns, spin)?;
     out!("wrote {}: {} scans per sensor, {} points", a.out.display(), rep.scans, rep.points);
     Ok(ExitCode::SUCCESS)
 }

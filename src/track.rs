@@ -201,7 +201,10 @@ impl SensorTrack {
             }
         }
         let dt = self.last_stamp.map_or(0.0, |l| (stamp_ns - l) as f64 * 1e-9);
-        let deskew = (dt > 0.0 && dt < 0.5).then_some(self.deskew_vel);
+        // No velocity before the second scan is registered: "de-skewing" the
+        // second scan with zero motion would let the map restart below from
+        // a skewed scan, which every later, de-skewed scan then disagrees with.
+        let deskew = (dt > 0.0 && dt < 0.5 && self.counters.scans >= 2).then_some(self.deskew_vel);
         let mut pre = std::mem::take(&mut self.scratch);
         let res = self.pre.run(scan, &self.prior, &self.level, deskew, &mut pre);
         self.counters.invalid_points.merge(&pre.drops);
@@ -214,10 +217,35 @@ impl SensorTrack {
 
         // 1. Predict with constant velocity; 2. register on the field.
         let mut reg_info = (0, 0);
-        let (pose, cov, source) = if self.map.is_empty() {
+        let pred = self.pose.compose(&Se2::new(self.vel.x * dt, self.vel.y * dt, self.vel.z * dt));
+        // The first map of a sensor with per-point times was built before
+        // any velocity was known, i.e. from skewed scans (0.8 m across the
+        // cut at 8 m/s); a de-skewed scan registered on it lands off by up
+        // to that, and the velocity, the next de-skew and the map with it.
+        // So at the first de-skewed scan the map restarts from it, placed by
+        // the prediction, whose velocity came from consistently skewed scans.
+        let restart = pre.deskewed && !self.map_deskewed && !self.map.is_empty();
+        if restart {
+            self.map.clear();
+            self.surface = Target::new(Vec::new(), Vec::new());
+            self.last_map_stamp = None;
+        }
+        if pre.deskewed {
+            self.map_deskewed = true;
+        }
+        let (pose, cov, source) = if restart {
+            let o = &self.cfg.odometry;
+            let (sm, sr) = (o.prior_sigma_m, o.prior_sigma_deg.to_radians());
+            // Not a failed registration: a deliberate step of the motion
+            // model, with its uncertainty (pairs across it weigh little).
+            (
+                pred,
+                Matrix3::from_diagonal(&Vector3::new(sm * sm, sm * sm, sr * sr)),
+                PoseSource::Registered,
+            )
+        } else if self.map.is_empty() {
             (Se2::IDENTITY, Matrix3::zeros(), PoseSource::Origin)
         } else {
-            let pred = self.pose.compose(&Se2::new(self.vel.x * dt, self.vel.y * dt, self.vel.z * dt));
             // No velocity yet (the second scan, or after a gap): no prior.
             let pw = if self.counters.scans <= 2 || dt >= 1.0 { 0.0 } else { 1.0 };
             let mut reg = register(&self.map, &pre.bev, pred, pw, &self.cfg.odometry, &mut self.qbuf);
@@ -333,15 +361,7 @@ impl SensorTrack {
         // sides): waiting a second there is how a track gets lost.
         let since = self.last_map_stamp.map_or(f64::INFINITY, |l| (stamp_ns - l) as f64 * 1e-9);
         let starved = (reg_info.0 as usize) < self.cfg.min_map_inliers && since >= self.cfg.map_update_min_interval_s;
-        let mut due = since >= self.cfg.map_update_interval_s - 1e-6 || starved;
-        // The first map of a sensor with per-point times was built before
-        // any velocity was known, i.e. from skewed scans; once scans are
-        // de-skewed, restart the map from this one or the two never agree.
-        if pre.deskewed && !self.map_deskewed && source == PoseSource::Registered {
-            self.map.clear();
-            self.map_deskewed = true;
-            due = true;
-        }
+        let due = since >= self.cfg.map_update_interval_s - 1e-6 || starved;
         if due && (source != PoseSource::Predicted || self.map.is_empty()) {
             self.map.integrate(&pre.bev, &pose);
             let sp = self.map.surface_points(0.1, 1);

@@ -3,7 +3,7 @@
 mod common;
 
 use selfcal::geometry::{se2_of_iso, PoseDeg};
-use selfcal::recording::import::{import, list_source, read_source_file, SourceKind, SplitOptions};
+use selfcal::recording::import::{import, list_source, read_source_file, SourceKind, Spin, SplitOptions};
 use selfcal::recording::Recording;
 
 #[test]
@@ -66,6 +66,7 @@ fn dual_split_and_odometry_on_real_scans() {
         Some(split),
         PoseDeg::default(),
         100_000_000,
+        Spin::None,
     )
     .unwrap();
     assert_eq!(rep.scans, 22);
@@ -106,6 +107,7 @@ fn kitti_bin_and_nuscenes_folders_import() {
             ..Default::default()
         },
         100_000_000,
+        Spin::None,
     )
     .unwrap();
     assert_eq!((rep.scans, rep.points), (2, 200));
@@ -125,13 +127,96 @@ fn kitti_bin_and_nuscenes_folders_import() {
     std::fs::write(ns.path().join("n015-LIDAR_TOP-0001.pcd.bin"), &b).unwrap();
     // A truncated record is an error naming the file.
     std::fs::write(ns.path().join("n015-LIDAR_TOP-0002.pcd.bin"), &b[..b.len() - 3]).unwrap();
-    let e = import(SourceKind::Nuscenes, ns.path(), nout.path(), None, PoseDeg::default(), 50_000_000)
-        .unwrap_err()
-        .to_string();
+    let e = import(
+        SourceKind::Nuscenes,
+        ns.path(),
+        nout.path(),
+        None,
+        PoseDeg::default(),
+        50_000_000,
+        Spin::None,
+    )
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("0002.pcd.bin") && e.contains("truncated"), "{e}");
     std::fs::remove_file(ns.path().join("n015-LIDAR_TOP-0002.pcd.bin")).unwrap();
     let nout2 = common::TempDir::new("nusout2");
-    import(SourceKind::Nuscenes, ns.path(), nout2.path(), None, PoseDeg::default(), 50_000_000).unwrap();
+    import(
+        SourceKind::Nuscenes,
+        ns.path(),
+        nout2.path(),
+        None,
+        PoseDeg::default(),
+        50_000_000,
+        Spin::None,
+    )
+    .unwrap();
     let rec = Recording::open(nout2.path()).unwrap();
     assert_eq!(rec.read_scan(0, &rec.scans[0][0]).unwrap()[33].ring, 1);
+}
+
+/// The real-data case: the 2.1 s straight KITTI drive split into a
+/// front and a rear half with a known transform. The HDL-64 sweeps
+/// clockwise with its cut behind the car, so the rear half's two sides are
+/// 0.8 m apart unless de-skewed (`Spin::Cw`). Only yaw is excited, and in
+/// 17 m not enough to be sure of it: x and y are flagged, and the yaw
+/// itself must be within 0.2° of the truth.
+#[test]
+fn kitti_split_straight_drive_yaw_within_a_fifth_of_a_degree() {
+    use selfcal::calibrate::{calibrate, CalibrationConfig, Method, Status};
+    let out = common::TempDir::new("kittical");
+    let split = SplitOptions {
+        fov_deg: 120.0,
+        sensor_pose: PoseDeg {
+            z: 1.73,
+            ..Default::default()
+        },
+        front_rear: PoseDeg {
+            x: -0.5,
+            y: 0.05,
+            z: -0.02,
+            roll_deg: 0.3,
+            pitch_deg: -0.2,
+            yaw_deg: 179.2,
+        },
+        nominal_perturbation: PoseDeg {
+            x: 0.25,
+            y: -0.2,
+            z: 0.03,
+            roll_deg: 0.2,
+            pitch_deg: -0.2,
+            yaw_deg: 2.0,
+        },
+        period_ns: 100_000_000,
+        start_ns: 1_000_000_000,
+    };
+    let src = common::shared_data().join("kitti-straight-22");
+    import(
+        SourceKind::Pcd,
+        &src,
+        out.path(),
+        Some(split),
+        PoseDeg::default(),
+        100_000_000,
+        Spin::Cw,
+    )
+    .unwrap();
+    let rec = Recording::open(out.path()).unwrap();
+    let r = calibrate(&rec, &CalibrationConfig::default(), Method::Full, &|_| {})
+        .unwrap()
+        .remove(0);
+    let gt = rec.ground_truth().unwrap().unwrap();
+    let truth = gt.extrinsic["front"].to_iso().inverse() * gt.extrinsic["rear"].to_iso();
+    let e = selfcal::eval::calibration_errors(&r.extrinsic.to_iso(), &truth, &[]);
+    eprintln!("{:?}, yaw error {:.3}° ± {:.3}°", r.status, e.delta.yaw_deg, r.std.yaw_deg);
+    assert_eq!(r.status, Status::InsufficientExcitation);
+    assert!(!r.details.observable.x && !r.details.observable.y, "{:?}", r.details.observable);
+    assert!(e.delta.yaw_deg.abs() <= 0.2, "yaw error {:.3}°", e.delta.yaw_deg);
+    // Whatever the flag, the reported σ must cover the error.
+    assert!(
+        e.delta.yaw_deg.abs() <= 2.0 * r.std.yaw_deg,
+        "{:.3}° vs σ {:.3}°",
+        e.delta.yaw_deg,
+        r.std.yaw_deg
+    );
 }

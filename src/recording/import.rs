@@ -272,6 +272,38 @@ pub struct ImportReport {
     pub points: u64,
 }
 
+/// How a spinning sensor without per-point times swept its scan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Spin {
+    /// Leave points untimed (already motion-compensated, or unknown).
+    #[default]
+    None,
+    /// Clockwise seen from above (azimuth decreasing), the cut behind the
+    /// sensor: Velodyne HDL-64 as recorded in KITTI.
+    Cw,
+    /// Counter-clockwise, the cut behind the sensor.
+    Ccw,
+}
+
+/// Gives untimed points of a spinning sensor their time within the sweep
+/// from their azimuth: 0 straight ahead (the scan stamp), ±period/2 at the
+/// cut behind. At 8 m/s one 0.1 s sweep moves the sensor 0.8 m, so the two
+/// sides of the cut are 0.8 m apart unless de-skewed (measured on
+/// `kitti-straight-22`: the rear half's heading bias drops from 0.57° to
+/// 0.15°).
+pub fn time_by_azimuth(pts: &mut [Point], spin: Spin, period_s: f64) {
+    let sign = match spin {
+        Spin::None => return,
+        Spin::Cw => -1.0,
+        Spin::Ccw => 1.0,
+    };
+    for p in pts.iter_mut().filter(|p| p.flags & crate::scan::FLAG_HAS_T == 0) {
+        let az = (p.y as f64).atan2(p.x as f64);
+        p.t = (sign * az / std::f64::consts::TAU * period_s) as f32;
+        p.flags |= crate::scan::FLAG_HAS_T;
+    }
+}
+
 /// Imports a folder as a single-sensor recording (`split = None`) or as a
 /// front/rear dual recording with a known extrinsic.
 /// `sensor_pose` is the source sensor's pose in the vehicle frame (the
@@ -283,9 +315,14 @@ pub fn import(
     split: Option<SplitOptions>,
     sensor_pose: PoseDeg,
     period_ns: u64,
+    spin: Spin,
 ) -> Result<ImportReport> {
     let files = list_source(kind, src)?;
-    let fields = vec![Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring];
+    let mut fields = vec![Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring];
+    if spin != Spin::None {
+        fields.push(Field::T);
+    }
+    let period_s = period_ns as f64 * 1e-9;
     let mut rep = ImportReport::default();
     let mut pts = Vec::new();
     match split {
@@ -302,6 +339,7 @@ pub fn import(
             let mut w = RecordingWriter::create(out, meta)?;
             for (i, f) in files.iter().enumerate() {
                 read_source_file(kind, f, &mut pts)?;
+                time_by_azimuth(&mut pts, spin, period_s);
                 w.write_scan(0, 1_000_000_000 + i as u64 * period_ns, &pts)?;
                 rep.scans += 1;
                 rep.points += pts.len() as u64;
@@ -339,6 +377,8 @@ pub fn import(
             let (mut front, mut rear) = (Vec::new(), Vec::new());
             for (i, f) in files.iter().enumerate() {
                 read_source_file(kind, f, &mut pts)?;
+                // Times from the source sensor's azimuth, before the split.
+                time_by_azimuth(&mut pts, spin, period_s);
                 split_scan(&pts, half, &rear_front, &mut front, &mut rear);
                 let stamp = o.start_ns + i as u64 * o.period_ns;
                 w.write_scan(0, stamp, &front)?;
