@@ -33,10 +33,10 @@ fn pcd_files_read_exactly_points_records() {
     }
 }
 
-#[test]
-fn dual_split_and_odometry_on_real_scans() {
-    let out = common::TempDir::new("kitti");
-    let split = SplitOptions {
+/// The front/rear split of `kitti-straight-22` with the CLI's default
+/// rear transform, the deployed rear off by `perturbation`.
+fn kitti_split(perturbation: PoseDeg) -> SplitOptions {
+    SplitOptions {
         fov_deg: 120.0,
         sensor_pose: PoseDeg {
             z: 1.73,
@@ -50,15 +50,21 @@ fn dual_split_and_odometry_on_real_scans() {
             pitch_deg: -0.2,
             yaw_deg: 179.2,
         },
-        nominal_perturbation: PoseDeg {
-            x: 0.25,
-            y: -0.2,
-            yaw_deg: 2.0,
-            ..Default::default()
-        },
+        nominal_perturbation: perturbation,
         period_ns: 100_000_000,
         start_ns: 1_000_000_000,
-    };
+    }
+}
+
+#[test]
+fn dual_split_and_odometry_on_real_scans() {
+    let out = common::TempDir::new("kitti");
+    let split = kitti_split(PoseDeg {
+        x: 0.25,
+        y: -0.2,
+        yaw_deg: 2.0,
+        ..Default::default()
+    });
     let rep = import(
         SourceKind::Pcd,
         &common::shared_data().join("kitti-straight-22"),
@@ -165,31 +171,7 @@ fn kitti_bin_and_nuscenes_folders_import() {
 fn kitti_split_straight_drive_yaw_within_a_fifth_of_a_degree() {
     use selfcal::calibrate::{calibrate, CalibrationConfig, Method, Status};
     let out = common::TempDir::new("kittical");
-    let split = SplitOptions {
-        fov_deg: 120.0,
-        sensor_pose: PoseDeg {
-            z: 1.73,
-            ..Default::default()
-        },
-        front_rear: PoseDeg {
-            x: -0.5,
-            y: 0.05,
-            z: -0.02,
-            roll_deg: 0.3,
-            pitch_deg: -0.2,
-            yaw_deg: 179.2,
-        },
-        nominal_perturbation: PoseDeg {
-            x: 0.25,
-            y: -0.2,
-            z: 0.03,
-            roll_deg: 0.2,
-            pitch_deg: -0.2,
-            yaw_deg: 2.0,
-        },
-        period_ns: 100_000_000,
-        start_ns: 1_000_000_000,
-    };
+    let split = kitti_split(selfcal::sim::DEFAULT_NOMINAL_ERROR);
     let src = common::shared_data().join("kitti-straight-22");
     import(
         SourceKind::Pcd,
