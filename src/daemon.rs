@@ -784,16 +784,17 @@ fn pair_thread(
                                 }
                                 let new_rt = msg::array_pose(&a);
                                 let target_vehicle = info(&deployed_sensors, rs).nominal.to_iso() * new_rt.to_iso();
-                                let mut next = deployed_sensors.clone();
-                                next.insert(ts.name.clone(), PoseDeg::from_iso(&target_vehicle));
-                                let committed = store.lock().map_err(|_| Error::Input("store lock poisoned".into()))?.commit(
+                                // Only this pair's target changes, on top of whatever the
+                                // other pairs have deployed since this thread last looked.
+                                let committed = store.lock().map_err(|_| Error::Input("store lock poisoned".into()))?.commit_sensor(
                                     &rs.name,
-                                    next.clone(),
+                                    &ts.name,
+                                    PoseDeg::from_iso(&target_vehicle),
                                     &format!("drift confirmed on {pair}"),
                                 );
                                 match committed {
                                     Ok(ver) => {
-                                        deployed_sensors = next;
+                                        deployed_sensors = ver.sensors.clone();
                                         deployed = t_rt(&deployed_sensors);
                                         deployed_version = ver.version;
                                         tracing::warn!(pair = %pair, version = ver.version, dofs = ?idx, "applied a confirmed extrinsic");

@@ -102,6 +102,19 @@ impl Store {
         Ok(v)
     }
 
+    /// Changes one sensor's extrinsic on top of the deployed version and
+    /// commits the result: read-modify-write, so pairs applying their own
+    /// target one after the other keep each other's changes (the caller
+    /// serialises calls; the daemon holds the store behind one mutex).
+    pub fn commit_sensor(&self, reference: &str, sensor: &str, pose: PoseDeg, reason: &str) -> Result<CalibrationVersion> {
+        let mut sensors = self
+            .current()?
+            .ok_or_else(|| Error::Input(format!("store {}: nothing deployed to change", self.dir.display())))?
+            .sensors;
+        sensors.insert(sensor.to_string(), pose);
+        self.commit(reference, sensors, reason)
+    }
+
     /// Deploys the content of an earlier `version` again, as a new version
     /// (history stays append-only: a rollback is itself recorded).
     pub fn rollback(&self, version: u32) -> Result<CalibrationVersion> {
@@ -176,10 +189,42 @@ mod tests {
         assert_eq!((r.version, r.sensors["rear"].x), (3, -1.0));
         assert_eq!(s.list().unwrap().len(), 3);
         assert!(s.rollback(9).is_err());
+        // One sensor changed at a time: the other sensors stay as deployed.
+        let mut m = sensors(-1.0);
+        m.insert(
+            "left".into(),
+            PoseDeg {
+                y: 0.9,
+                ..PoseDeg::default()
+            },
+        );
+        s.commit("front", m, "three").unwrap();
+        s.commit_sensor(
+            "front",
+            "rear",
+            PoseDeg {
+                x: -1.2,
+                ..PoseDeg::default()
+            },
+            "rear",
+        )
+        .unwrap();
+        let c = s
+            .commit_sensor(
+                "front",
+                "left",
+                PoseDeg {
+                    y: 0.95,
+                    ..PoseDeg::default()
+                },
+                "left",
+            )
+            .unwrap();
+        assert_eq!((c.sensors["rear"].x, c.sensors["left"].y, c.sensors.len()), (-1.2, 0.95, 3));
         // A torn temp file from a crash is ignored and cleaned.
         std::fs::write(dir.join(".current.json.tmp123"), b"{garbage").unwrap();
         let s = Store::open(&dir).unwrap();
-        assert_eq!(s.current().unwrap().unwrap().version, 3);
+        assert_eq!(s.current().unwrap().unwrap().version, 6);
         assert!(!dir.join(".current.json.tmp123").exists());
         std::fs::remove_dir_all(&dir).unwrap();
     }

@@ -407,3 +407,44 @@ fn ten_minutes_without_drift_give_no_alert() {
     assert!(p.decisions >= 400, "{p:?}");
     assert_eq!(p.alerts, 0, "{p:?}\n{}", std::fs::read_to_string(&log).unwrap());
 }
+
+/// Three sensors in active mode: each pair applies its own target, and no
+/// pair's store version undoes another's (read-modify-write under the
+/// store's lock).
+#[test]
+fn two_pairs_applying_keep_each_others_versions() {
+    let tmp = TempDir::new("threepairs");
+    let o = SimOptions {
+        duration_s: 40.0,
+        ..SimOptions::default()
+    }
+    .with_rig(selfcal::sim::Rig::Three, &selfcal::sim::DEFAULT_NOMINAL_ERROR);
+    let rec = tmp.path().join("drive");
+    selfcal::sim::simulate(&o, &rec).unwrap();
+    let cfg = config(tmp.path(), "threepairs", Mode::Active, sensors(&o, false));
+    let _domain = Domain(cfg.clone());
+    let log = tmp.path().join("daemon.log");
+    let d = start_daemon(&cfg, &log);
+    assert!(replay(&cfg, &rec, "4", 0.0).wait().unwrap().success());
+    std::thread::sleep(Duration::from_millis(1500));
+    stop_daemon(d);
+    let store = Store::open(&tmp.path().join("store")).unwrap();
+    let cur = store.current().unwrap().unwrap();
+    let logtext = std::fs::read_to_string(&log).unwrap();
+    let versions = store.list().unwrap();
+    for t in ["rear", "left"] {
+        let truth = o.sensors.iter().find(|s| s.name == t).unwrap();
+        let planar = |p: &selfcal::geometry::PoseDeg| (p.x - truth.truth.x).hypot(p.y - truth.truth.y);
+        assert!(
+            versions.iter().any(|v| v.reason.contains(&format!("front-{t}"))),
+            "{t} never applied: {versions:?}\n{logtext}"
+        );
+        // The deployed value of both targets is the applied one, not the config's.
+        assert!(
+            planar(&cur.sensors[t]) < 0.05 && planar(&truth.nominal) > 0.3,
+            "{t}: deployed {:?}, truth {:?}",
+            cur.sensors[t],
+            truth.truth
+        );
+    }
+}
