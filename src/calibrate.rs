@@ -6,7 +6,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::{iso_from_xyzrpy, se2_of_iso, tilt_rotation, PoseDeg, Se2};
 use crate::gpis::cell::SurfacePoint;
-use crate::handeye::{motion_pairs, solve, Excitation, HandEyeConfig, PairConfig, PairStats, TrajSample};
+use crate::handeye::{motion_pairs, solve, Excitation, HandEyeConfig, HandEyeSolution, PairConfig, PairStats, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
 use crate::recording::Recording;
 use crate::refine::{refine, RefineConfig, Snapshot};
@@ -388,101 +388,21 @@ pub fn calibrate_pair(
 
     let (pairs, pstats) = motion_pairs(&r.traj, &t.traj, &cfg.pairs);
     let he = solve(&pairs, &x_nominal, &cfg.handeye);
-    let mut refinement = "not run";
-    let mut snapshots = 0;
+    let (mut refinement, mut snapshots) = ("not run", 0);
     let (x, cov) = match (method, &he) {
         (Method::BevIcp, _) => bev_icp(r, t, &x_nominal).unwrap_or((x_nominal, Matrix3::identity())),
         (_, None) => (x_nominal, Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.1))),
         (Method::Handeye, Some(h)) => (h.x, h.cov),
         (Method::Full, Some(h)) => {
-            let excited = h.excitation.observable.iter().all(|o| *o);
-            let mut res = (h.x, h.cov);
-            if excited {
-                let snaps: Vec<Snapshot> = t
-                    .snapshots
-                    .iter()
-                    .filter_map(|(st, pt, surf)| {
-                        let (_, _, rsurf) = r.snapshots.iter().min_by_key(|(rst, _, _)| rst.abs_diff(*st))?;
-                        Some(Snapshot {
-                            stamp_ns: *st,
-                            p_ref: pose_at(&r.traj, *st)?,
-                            p_target: *pt,
-                            ref_surface: rsurf.clone(),
-                            target_surface: surf.clone(),
-                        })
-                    })
-                    .collect();
-                refinement = "rejected";
-                if let Some((xr, cr, n)) = refine(&snaps, &h.x, &cfg.track.map, &cfg.refine) {
-                    snapshots = n;
-                    // The maps were built seconds apart: odometry drift over
-                    // that time is error no snapshot's information shows.
-                    let sd = cfg.refine.drift_sigma_m;
-                    let cr = cr + Matrix3::from_diagonal(&Vector3::new(sd * sd, sd * sd, (sd / 30.0).powi(2)));
-                    let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
-                    let s = h.cov + cr;
-                    let d2 = s.try_inverse().map(|si| (d.transpose() * si * d)[0]).unwrap_or(f64::INFINITY);
-                    // Accept only what stays consistent with the motion: a map
-                    // alignment that jumps to another minimum is refused.
-                    if d2 <= cfg.refine.chi2_accept {
-                        // Fuse, do not replace: each estimate with its information.
-                        let (hi, ri) = (h.cov.try_inverse(), cr.try_inverse());
-                        if let (Some(hi), Some(ri)) = (hi, ri) {
-                            if let Some((xf, info)) = crate::refine::fuse(&[h.x, xr], &[hi, ri]) {
-                                res = (xf, info.try_inverse().unwrap_or(h.cov));
-                                refinement = "accepted";
-                            }
-                        }
-                    }
-                }
-            }
-            res
+            let (xf, cf, how, n) = refine_on_maps(h, r, t, cfg);
+            (refinement, snapshots) = (how, n);
+            (xf, cf)
         }
     };
     let t_rt = compose(&x, &gr_, &gt_);
     let ex = he.map(|h| h.excitation);
     let obs = ex.map_or([false; 3], |e| e.observable);
-    // A plane seen beside the path is not the road the mount sits over.
-    let on_path = |g: &Option<GroundSummary>, d: &SensorData| g.is_some_and(|g| motion_axis(&d.traj).is_none_or(|ax| g.seen_on_path(&ax)));
-    let ground_on_path = (on_path(&gr, r), on_path(&gt, t));
-    // The per-scan fits of a sensor that sees the ground only far away are
-    // noisy (±0.3 m, ±1.5° for a +6…−4° sensor, extrapolated from 27 m);
-    // the track's median locks onto the plane most of them agree on. When
-    // most fits disagree with the lock, the lock is not to be trusted, and
-    // the spread of the ones it accepted says nothing.
-    let trusted = |d: &SensorData| d.grounds.len() >= d.ground_rejected;
-    let ground_ok = ground_on_path.0 && ground_on_path.1 && trusted(r) && trusted(t);
-    // The vertical DoF count as determined when both sensors saw ground and
-    // the drive's road patches pin them to 5 cm / 0.2° (their spread over
-    // the drive is the error a bending road puts into a far-seen plane).
-    let (vz, vr, vp) = (
-        gr_.std_height.hypot(gt_.std_height),
-        gr_.std_roll.hypot(gt_.std_roll),
-        gr_.std_pitch.hypot(gt_.std_pitch),
-    );
-    // The planar X lives between the two tracks' levelled frames: with a
-    // lock that is off by degrees, the sensors' height difference leaks
-    // into x and y (1.5 m × sin 3° = 8 cm), which no motion residual shows.
-    // An untrusted lock within a mount's tolerance of the nominal (0.3 m,
-    // 1°: a roadside plane) levels well enough; one beyond it does not.
-    let sane = |d: &SensorData, g: &Option<GroundSummary>, nominal: &PoseDeg| {
-        let n = nominal_ground(nominal);
-        trusted(d)
-            || g.is_none_or(|g| {
-                (g.height - n.height).abs() <= 0.3
-                    && (g.roll - n.roll).abs().to_degrees() <= 1.0
-                    && (g.pitch - n.pitch).abs().to_degrees() <= 1.0
-            })
-    };
-    let levelled = sane(r, &gr, &rs.nominal) && sane(t, &gt, &ts.nominal);
-    let observable = Observability {
-        x: obs[0] && levelled,
-        y: obs[1] && levelled,
-        z: ground_ok && vz <= 0.05,
-        roll: ground_ok && vr.to_degrees() <= 0.2,
-        pitch: ground_ok && vp.to_degrees() <= 0.2,
-        yaw: obs[2],
-    };
+    let (observable, ground_on_path) = observability(rs, ts, r, t, &gr, &gt, &obs);
     // The baseline has no uncertainty of its own worth the name: hold it
     // against the motion, and call a disagreement what it is.
     let baseline_off = method == Method::BevIcp
@@ -544,6 +464,119 @@ pub fn calibrate_pair(
             },
         },
     })
+}
+
+/// Map-level refinement (gpis-digest §8) of an excited hand-eye estimate:
+/// the target's surface snapshots against the reference's, accepted only
+/// when consistent with the motion, then fused with it. Returns the
+/// estimate, its covariance, what became of the refinement, and the
+/// snapshots used.
+fn refine_on_maps(
+    h: &HandEyeSolution,
+    r: &SensorData,
+    t: &SensorData,
+    cfg: &CalibrationConfig,
+) -> (Se2, Matrix3<f64>, &'static str, usize) {
+    if !h.excitation.observable.iter().all(|o| *o) {
+        return (h.x, h.cov, "not run", 0);
+    }
+    let snaps: Vec<Snapshot> = t
+        .snapshots
+        .iter()
+        .filter_map(|(st, pt, surf)| {
+            let (_, _, rsurf) = r.snapshots.iter().min_by_key(|(rst, _, _)| rst.abs_diff(*st))?;
+            Some(Snapshot {
+                stamp_ns: *st,
+                p_ref: pose_at(&r.traj, *st)?,
+                p_target: *pt,
+                ref_surface: rsurf.clone(),
+                target_surface: surf.clone(),
+            })
+        })
+        .collect();
+    let Some((xr, cr, n)) = refine(&snaps, &h.x, &cfg.track.map, &cfg.refine) else {
+        return (h.x, h.cov, "rejected", 0);
+    };
+    // The maps were built seconds apart: odometry drift over that time is
+    // error no snapshot's information shows.
+    let sd = cfg.refine.drift_sigma_m;
+    let cr = cr + Matrix3::from_diagonal(&Vector3::new(sd * sd, sd * sd, (sd / 30.0).powi(2)));
+    let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
+    let d2 = (h.cov + cr).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
+    // Accept only what stays consistent with the motion: a map alignment
+    // that jumps to another minimum is refused.
+    if d2 > cfg.refine.chi2_accept {
+        return (h.x, h.cov, "rejected", n);
+    }
+    // Fuse, do not replace: each estimate with its information.
+    let fused = h
+        .cov
+        .try_inverse()
+        .zip(cr.try_inverse())
+        .and_then(|(hi, ri)| crate::refine::fuse(&[h.x, xr], &[hi, ri]));
+    match fused {
+        Some((xf, info)) => (xf, info.try_inverse().unwrap_or(h.cov), "accepted", n),
+        None => (h.x, h.cov, "rejected", n),
+    }
+}
+
+/// Which DoF the data determined: x, y, yaw from the hand-eye excitation
+/// (`planar`), unless a levelling lock is implausible; z, roll, pitch from
+/// both sensors' grounds, when they were seen on the path, by a trusted
+/// lock, and pinned by the drive. Also returns where each ground was seen.
+fn observability(
+    rs: &SensorInfo,
+    ts: &SensorInfo,
+    r: &SensorData,
+    t: &SensorData,
+    gr: &Option<GroundSummary>,
+    gt: &Option<GroundSummary>,
+    planar: &[bool; 3],
+) -> (Observability, (bool, bool)) {
+    // A plane seen beside the path is not the road the mount sits over.
+    let on_path = |g: &Option<GroundSummary>, d: &SensorData| g.is_some_and(|g| motion_axis(&d.traj).is_none_or(|ax| g.seen_on_path(&ax)));
+    let ground_on_path = (on_path(gr, r), on_path(gt, t));
+    // The per-scan fits of a sensor that sees the ground only far away are
+    // noisy (±0.3 m, ±1.5° for a +6…−4° sensor, extrapolated from 27 m);
+    // the track's median locks onto the plane most of them agree on. When
+    // most fits disagree with the lock, the lock is not to be trusted, and
+    // the spread of the ones it accepted says nothing.
+    let trusted = |d: &SensorData| d.grounds.len() >= d.ground_rejected;
+    let ground_ok = ground_on_path.0 && ground_on_path.1 && trusted(r) && trusted(t);
+    // The vertical DoF count as determined when both sensors saw ground and
+    // the drive's road patches pin them to 5 cm / 0.2° (their spread over
+    // the drive is the error a bending road puts into a far-seen plane).
+    let gr_ = gr.unwrap_or_else(|| nominal_ground(&rs.nominal));
+    let gt_ = gt.unwrap_or_else(|| nominal_ground(&ts.nominal));
+    let (vz, vr, vp) = (
+        gr_.std_height.hypot(gt_.std_height),
+        gr_.std_roll.hypot(gt_.std_roll),
+        gr_.std_pitch.hypot(gt_.std_pitch),
+    );
+    // The planar X lives between the two tracks' levelled frames: with a
+    // lock that is off by degrees, the sensors' height difference leaks
+    // into x and y (1.5 m × sin 3° = 8 cm), which no motion residual shows.
+    // An untrusted lock within a mount's tolerance of the nominal (0.3 m,
+    // 1°: a roadside plane) levels well enough; one beyond it does not.
+    let sane = |d: &SensorData, g: &Option<GroundSummary>, nominal: &PoseDeg| {
+        let n = nominal_ground(nominal);
+        trusted(d)
+            || g.is_none_or(|g| {
+                (g.height - n.height).abs() <= 0.3
+                    && (g.roll - n.roll).abs().to_degrees() <= 1.0
+                    && (g.pitch - n.pitch).abs().to_degrees() <= 1.0
+            })
+    };
+    let levelled = sane(r, gr, &rs.nominal) && sane(t, gt, &ts.nominal);
+    let observable = Observability {
+        x: planar[0] && levelled,
+        y: planar[1] && levelled,
+        z: ground_ok && vz <= 0.05,
+        roll: ground_ok && vr.to_degrees() <= 0.2,
+        pitch: ground_ok && vp.to_degrees() <= 0.2,
+        yaw: planar[2],
+    };
+    (observable, ground_on_path)
 }
 
 /// The classic baseline: ICP of the target's accumulated raw BEV cloud
