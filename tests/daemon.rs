@@ -29,6 +29,13 @@ fn config(dir: &Path, tag: &str, mode: Mode, sensors: Vec<SensorConfig>) -> Path
     p
 }
 
+/// Simulates `o` into the test's directory; returns the recording.
+fn drive(tmp: &TempDir, o: &SimOptions) -> PathBuf {
+    let rec = tmp.path().join("drive");
+    selfcal::sim::simulate(o, &rec).unwrap();
+    rec
+}
+
 /// Removes the test's iceoryx2 domain segment when the test ends (declare it
 /// before the test's processes, so it drops after they are stopped).
 struct Domain(PathBuf);
@@ -155,8 +162,7 @@ fn no_drift_gives_no_alert_and_a_killed_publisher_is_survived() {
         duration_s: 60.0,
         ..SimOptions::default()
     };
-    let rec = tmp.path().join("drive");
-    selfcal::sim::simulate(&o, &rec).unwrap();
+    let rec = drive(&tmp, &o);
     let cfg = config(tmp.path(), "nodrift", Mode::Shadow, sensors(&o, true));
     let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
@@ -200,8 +206,7 @@ fn straight_drive_gives_no_xy_alert() {
     let mut s = sensors(&o, true);
     s[1].extrinsic.x += 0.3;
     s[1].extrinsic.y -= 0.2;
-    let rec = tmp.path().join("drive");
-    selfcal::sim::simulate(&o, &rec).unwrap();
+    let rec = drive(&tmp, &o);
     let cfg = config(tmp.path(), "straight", Mode::Shadow, s);
     let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
@@ -242,12 +247,8 @@ fn replay_without_a_daemon_is_a_clear_error() {
         duration_s: 1.0,
         ..SimOptions::default()
     };
-    let rec = tmp.path().join("drive");
-    selfcal::sim::simulate(&o, &rec).unwrap();
-    let mut c = Config::default();
-    c.ipc.iceoryx_prefix = format!("selfcal_t_nod_{}_", std::process::id());
-    let cfg = tmp.path().join("c.toml");
-    std::fs::write(&cfg, toml::to_string(&c).unwrap()).unwrap();
+    let rec = drive(&tmp, &o);
+    let cfg = config(tmp.path(), "nod", Mode::Shadow, sensors(&o, true));
     let _domain = Domain(cfg.clone());
     // Wait only briefly: the error must name the missing subscriber.
     let out = Command::new(EXE)
@@ -284,8 +285,7 @@ fn python_publisher_feeds_the_daemon() {
         duration_s: 3.0,
         ..SimOptions::default()
     };
-    let rec = tmp.path().join("drive");
-    selfcal::sim::simulate(&o, &rec).unwrap();
+    let rec = drive(&tmp, &o);
     let cfg = config(tmp.path(), "python", Mode::Shadow, sensors(&o, true));
     let _domain = Domain(cfg.clone());
     let c = Config::load(&cfg).unwrap();
@@ -394,8 +394,7 @@ fn ten_minutes_without_drift_give_no_alert() {
         seed: 11,
         ..SimOptions::default()
     };
-    let rec = tmp.path().join("drive");
-    selfcal::sim::simulate(&o, &rec).unwrap();
+    let rec = drive(&tmp, &o);
     let cfg = config(tmp.path(), "tenmin", Mode::Shadow, sensors(&o, true));
     let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
@@ -419,8 +418,7 @@ fn two_pairs_applying_keep_each_others_versions() {
         ..SimOptions::default()
     }
     .with_rig(selfcal::sim::Rig::Three, &selfcal::sim::DEFAULT_NOMINAL_ERROR);
-    let rec = tmp.path().join("drive");
-    selfcal::sim::simulate(&o, &rec).unwrap();
+    let rec = drive(&tmp, &o);
     let cfg = config(tmp.path(), "threepairs", Mode::Active, sensors(&o, false));
     let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
