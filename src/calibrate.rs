@@ -508,14 +508,21 @@ fn refine_on_maps(
     if d2 > cfg.refine.chi2_accept {
         return (h.x, h.cov, "rejected", n);
     }
-    // Fuse, do not replace: each estimate with its information.
-    let fused = h
-        .cov
-        .try_inverse()
-        .zip(cr.try_inverse())
-        .and_then(|(hi, ri)| crate::refine::fuse(&[h.x, xr], &[hi, ri]));
+    // Fuse, do not replace. The weights are each estimate's observed
+    // scatter: the hand-eye scaled by its own residuals (its pair
+    // covariances carry floors that make a clean drive look 7× noisier than
+    // it fits), the refinement by the spread of its snapshots plus the
+    // drift floor. The reported covariance is that weighted mean's,
+    // propagated from the conservative covariances of both.
+    let fused = (|| {
+        let (wh, wr) = (h.cov_fit.try_inverse()?, cr.try_inverse()?);
+        let (xf, info) = crate::refine::fuse(&[h.x, xr], &[wh, wr])?;
+        let s = info.try_inverse()?;
+        let (a, b) = (s * wh, s * wr);
+        Some((xf, a * h.cov * a.transpose() + b * cr * b.transpose()))
+    })();
     match fused {
-        Some((xf, info)) => (xf, info.try_inverse().unwrap_or(h.cov), "accepted", n),
+        Some((xf, cf)) => (xf, cf, "accepted", n),
         None => (h.x, h.cov, "rejected", n),
     }
 }

@@ -33,6 +33,13 @@ pub struct OdometryConfig {
     pub max_residual_m: f64,
     /// Normalised GP variance at which a point's weight halves.
     pub var_half_weight: f64,
+    /// Scan points where the map's normalised GP variance exceeds this are
+    /// left out (the map's own query gate is looser). A turn brings new
+    /// structure into view at close range, in cells the map has seen from
+    /// one or two scans: down-weighted but kept, their field, still bent
+    /// toward the few points it has, pulled the pose sideways in
+    /// proportion to the turn (3.9 cm per radian at 0.1 m range noise).
+    pub max_var: f64,
     /// Fewer usable points than this: the registration fails.
     pub min_points: usize,
     /// At most this many scan points enter the registration (an even
@@ -53,6 +60,7 @@ impl Default for OdometryConfig {
             robust_start_m: 0.4,
             max_residual_m: 0.6,
             var_half_weight: 0.002,
+            max_var: 0.005,
             min_points: 30,
             max_points: 1500,
             prior_sigma_m: 0.2,
@@ -105,8 +113,8 @@ pub fn register(
     let conf: Vec<f32> = scan
         .iter()
         .map(|b| match map.query(&init.apply(&b.p), scratch) {
-            Some(s) => (1.0 / (1.0 + s.var / cfg.var_half_weight)) as f32,
-            None => 0.0,
+            Some(s) if s.var <= cfg.max_var => (1.0 / (1.0 + s.var / cfg.var_half_weight)) as f32,
+            _ => 0.0,
         })
         .collect();
     let mut pose = init;
@@ -237,15 +245,25 @@ mod tests {
             })
             .collect();
         let mut s = Vec::new();
-        let reg = register(&map, &moved, Se2::IDENTITY, 0.0, &OdometryConfig::default(), &mut s).unwrap();
-        let e = reg.pose.compose(&truth.inverse());
-        eprintln!(
-            "known-motion error: {:.4} mm, {:.5} deg, {reg:?}",
-            1e3 * (e.x.powi(2) + e.y.powi(2)).sqrt(),
-            e.theta.to_degrees()
-        );
-        assert!(reg.converged, "{reg:?}");
-        assert!((e.x.powi(2) + e.y.powi(2)).sqrt() < 1e-3, "translation error {e:?}");
-        assert!(e.theta.to_degrees().abs() < 0.01, "yaw error {}", e.theta.to_degrees());
+        // The math, with every point the map answers for; then the default
+        // variance gate, which on a one-scan map leaves out the thinly seen
+        // edges (fewer points, so a looser bound).
+        let all = OdometryConfig {
+            max_var: MapConfig::default().query_var_max,
+            ..OdometryConfig::default()
+        };
+        for (cfg, bound_m) in [(all, 1e-3), (OdometryConfig::default(), 2e-3)] {
+            let reg = register(&map, &moved, Se2::IDENTITY, 0.0, &cfg, &mut s).unwrap();
+            let e = reg.pose.compose(&truth.inverse());
+            eprintln!(
+                "known-motion error (max_var {}): {:.4} mm, {:.5} deg, {reg:?}",
+                cfg.max_var,
+                1e3 * (e.x.powi(2) + e.y.powi(2)).sqrt(),
+                e.theta.to_degrees()
+            );
+            assert!(reg.converged, "{reg:?}");
+            assert!((e.x.powi(2) + e.y.powi(2)).sqrt() < bound_m, "translation error {e:?}");
+            assert!(e.theta.to_degrees().abs() < 0.01, "yaw error {}", e.theta.to_degrees());
+        }
     }
 }

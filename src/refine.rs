@@ -122,6 +122,9 @@ fn align(
     let ocfg = OdometryConfig {
         robust_start_m: 2.0 * cfg.gate_m,
         max_points: usize::MAX,
+        // A field built from a snapshot's surface points is as certain as
+        // it gets where it has data: the map's own gate is the right one.
+        max_var: map_cfg.query_var_max,
         ..OdometryConfig::default()
     };
     let mut scratch = Vec::new();

@@ -70,6 +70,35 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
 }
 
 #[test]
+fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
+    // The README's "0.1 m noise" row (seed 6). Targets 3 cm / 0.05°: the
+    // planar one is met (9 mm); yaw carries a noise-induced bias of the
+    // odometry (0.06–0.09° over six scenes, README "Known limits"), so it
+    // is held to 0.1° here, and the planar error to its reported σ.
+    let d = common::TempDir::new("calnoise");
+    simulate(
+        &SimOptions {
+            range_noise: 0.1,
+            seed: 6,
+            ..SimOptions::default()
+        },
+        d.path(),
+    )
+    .unwrap();
+    let r = run(d.path(), Method::Full);
+    assert_eq!(r.status, Status::Converged, "{:?}", r.details);
+    let (planar, yaw, delta) = errors(d.path(), &r);
+    eprintln!("0.1 m noise: planar {planar:.4} m, yaw {yaw:.4} deg, {delta:?}, std {:?}", r.std);
+    assert!(planar <= 0.03, "planar error {planar}");
+    assert!(yaw <= 0.1, "yaw error {yaw}");
+    assert!(
+        delta.x.abs() <= 3.0 * r.std.x && delta.y.abs() <= 3.0 * r.std.y,
+        "{delta:?} vs {:?}",
+        r.std
+    );
+}
+
+#[test]
 fn answer_does_not_depend_on_the_start() {
     let near = run(loop_recording().path(), Method::Full);
     let d = common::TempDir::new("calfar");

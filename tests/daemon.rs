@@ -423,7 +423,10 @@ fn two_pairs_applying_keep_each_others_versions() {
     let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
     let d = start_daemon(&cfg, &log);
-    assert!(replay(&cfg, &rec, "4", 0.0).wait().unwrap().success());
+    // Twice real time, not faster: three tracks share two cores with the
+    // other tests, and a loaded machine that drops scans leaves the rear's
+    // x/y undetermined in the window (seen once at 4×).
+    assert!(replay(&cfg, &rec, "2", 0.0).wait().unwrap().success());
     std::thread::sleep(Duration::from_millis(1500));
     stop_daemon(d);
     let store = Store::open(&tmp.path().join("store")).unwrap();
@@ -440,7 +443,7 @@ fn two_pairs_applying_keep_each_others_versions() {
         // The deployed value of both targets is the applied one, not the config's.
         assert!(
             planar(&cur.sensors[t]) < 0.05 && planar(&truth.nominal) > 0.3,
-            "{t}: deployed {:?}, truth {:?}",
+            "{t}: deployed {:?}, truth {:?}\n{versions:?}\n{logtext}",
             cur.sensors[t],
             truth.truth
         );

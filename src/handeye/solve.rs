@@ -77,8 +77,12 @@ pub struct Excitation {
 pub struct HandEyeSolution {
     /// X = T_ref_target (planar, levelled frames).
     pub x: Se2,
-    /// Covariance of (x, y, yaw), including the prior.
+    /// Covariance of (x, y, yaw), including the prior: what is reported.
     pub cov: Matrix3<f64>,
+    /// The same scaled by the fit's own residuals (χ²/dof, never floored
+    /// at 1, not inflated): the a-posteriori variance of the estimate, the
+    /// right weight against another estimate, never a reported σ.
+    pub cov_fit: Matrix3<f64>,
     /// Excitation.
     pub excitation: Excitation,
     /// χ² / dof of the weighted residuals (≈ 1 when the covariances are right).
@@ -210,7 +214,10 @@ pub fn solve(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option
     // Inflate by the residual scale when the odometry covariances were
     // optimistic (never deflate: a good fit does not make the data better).
     let scale = chi2_dof.max(1.0) * cfg.variance_inflation.max(1.0);
-    let cov = (h + prior).try_inverse()? * scale;
+    let unscaled = (h + prior).try_inverse()?;
+    let cov = unscaled * scale;
+    // A floor keeps a near-perfect fit of a few pairs from claiming all weight.
+    let cov_fit = unscaled * chi2_dof.max(1e-3);
     let hd = h + Matrix3::identity() * 1e-12;
     let sig_data = hd
         .try_inverse()
@@ -240,6 +247,7 @@ pub fn solve(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option
     Some(HandEyeSolution {
         x,
         cov,
+        cov_fit,
         excitation,
         chi2_dof,
         pairs: pairs.len(),
