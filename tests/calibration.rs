@@ -21,6 +21,13 @@ fn loop_recording() -> &'static common::TempDir {
     })
 }
 
+/// Simulates a drive into a fresh temporary directory.
+fn drive(name: &str, o: &SimOptions) -> common::TempDir {
+    let d = common::TempDir::new(name);
+    simulate(o, d.path()).unwrap();
+    d
+}
+
 fn run(dir: &std::path::Path, method: Method) -> CalibrationResult {
     let rec = Recording::open(dir).unwrap();
     calibrate(&rec, &CalibrationConfig::default(), method, &|_| {}).unwrap().remove(0)
@@ -75,16 +82,14 @@ fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
     // planar one is met (9 mm); yaw carries a noise-induced bias of the
     // odometry (0.06–0.09° over six scenes, README "Known limits"), so it
     // is held to 0.1° here, and the planar error to its reported σ.
-    let d = common::TempDir::new("calnoise");
-    simulate(
+    let d = drive(
+        "calnoise",
         &SimOptions {
             range_noise: 0.1,
             seed: 6,
             ..SimOptions::default()
         },
-        d.path(),
-    )
-    .unwrap();
+    );
     let r = run(d.path(), Method::Full);
     assert_eq!(r.status, Status::Converged, "{:?}", r.details);
     let (planar, yaw, delta) = errors(d.path(), &r);
@@ -101,7 +106,6 @@ fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
 #[test]
 fn answer_does_not_depend_on_the_start() {
     let near = run(loop_recording().path(), Method::Full);
-    let d = common::TempDir::new("calfar");
     let mut o = SimOptions::default();
     o.sensors[1].nominal = compose_deg(
         &o.sensors[1].truth,
@@ -114,7 +118,7 @@ fn answer_does_not_depend_on_the_start() {
             yaw_deg: 10.0,
         },
     );
-    simulate(&o, d.path()).unwrap();
+    let d = drive("calfar", &o);
     let far = run(d.path(), Method::Full);
     assert_eq!(far.status, Status::Converged);
     let (n, f) = (near.extrinsic, far.extrinsic);
@@ -128,17 +132,15 @@ fn answer_does_not_depend_on_the_start() {
 
 #[test]
 fn straight_drive_is_insufficient_excitation_with_yaw() {
-    let d = common::TempDir::new("calstraight");
-    simulate(
+    let d = drive(
+        "calstraight",
         &SimOptions {
             path: PathKind::Straight,
             duration_s: 30.0,
             seed: 1,
             ..SimOptions::default()
         },
-        d.path(),
-    )
-    .unwrap();
+    );
     let r = run(d.path(), Method::Full);
     assert_eq!(r.status, Status::InsufficientExcitation, "{:?}", r.details);
     let o = r.details.observable;
@@ -149,15 +151,13 @@ fn straight_drive_is_insufficient_excitation_with_yaw() {
 
 #[test]
 fn empty_sensor_and_no_overlap_are_errors() {
-    let d = common::TempDir::new("calbad");
-    simulate(
+    let d = drive(
+        "calbad",
         &SimOptions {
             duration_s: 3.0,
             ..SimOptions::default()
         },
-        d.path(),
-    )
-    .unwrap();
+    );
     // No time overlap: move the rear's scans 100 s later.
     let rear = d.path().join("rear");
     for e in std::fs::read_dir(&rear).unwrap() {
@@ -197,9 +197,8 @@ fn empty_sensor_and_no_overlap_are_errors() {
 /// rather than reported from a plane the vehicle never drives on.
 #[test]
 fn three_sensors_each_against_the_reference_and_a_side_mount_flags_its_vertical() {
-    let d = common::TempDir::new("calthree");
     let o = SimOptions::default().with_rig(selfcal::sim::Rig::Three, &selfcal::sim::DEFAULT_NOMINAL_ERROR);
-    simulate(&o, d.path()).unwrap();
+    let d = drive("calthree", &o);
     let rec = Recording::open(d.path()).unwrap();
     let res = calibrate(&rec, &CalibrationConfig::default(), Method::Full, &|_| {}).unwrap();
     let gt = rec.ground_truth().unwrap().unwrap();
@@ -226,9 +225,8 @@ fn three_sensors_each_against_the_reference_and_a_side_mount_flags_its_vertical(
 /// a number it believes.
 #[test]
 fn a_sensor_that_sees_one_wall_gives_degenerate_scene() {
-    let d = common::TempDir::new("calleftright");
     let o = SimOptions::default().with_rig(selfcal::sim::Rig::LeftRight, &selfcal::sim::DEFAULT_NOMINAL_ERROR);
-    simulate(&o, d.path()).unwrap();
+    let d = drive("calleftright", &o);
     let rec = Recording::open(d.path()).unwrap();
     let r = calibrate(&rec, &CalibrationConfig::default(), Method::Full, &|_| {})
         .unwrap()
