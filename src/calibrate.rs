@@ -514,13 +514,7 @@ fn refine_on_maps(
     // it fits), the refinement by the spread of its snapshots plus the
     // drift floor. The reported covariance is that weighted mean's,
     // propagated from the conservative covariances of both.
-    let fused = (|| {
-        let (wh, wr) = (h.cov_fit.try_inverse()?, cr.try_inverse()?);
-        let (xf, info) = crate::refine::fuse(&[h.x, xr], &[wh, wr])?;
-        let s = info.try_inverse()?;
-        let (a, b) = (s * wh, s * wr);
-        Some((xf, a * h.cov * a.transpose() + b * cr * b.transpose()))
-    })();
+    let fused = crate::refine::fuse_weighted(&h.x, &h.cov_fit, &h.cov, &xr, &cr, &cr);
     match fused {
         Some((xf, cf)) => (xf, cf, "accepted", n),
         None => (h.x, h.cov, "rejected", n),

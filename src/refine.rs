@@ -192,6 +192,27 @@ pub fn fuse(xs: &[Se2], infos: &[Matrix3<f64>]) -> Option<(Se2, Matrix3<f64>)> {
     Some((Se2::new(m.x, m.y, m.z), h))
 }
 
+/// Weighted mean of two planar estimates with independent errors: the
+/// weights are the inverses of `weight_a` and `weight_b` (what each
+/// estimate's own scatter says), the covariance is that mean's, propagated
+/// from `cov_a` and `cov_b` (what is reported): M = S·Wa·a + S·Wb·b with
+/// S = (Wa + Wb)⁻¹, so Cov(M) = S·Wa·Ca·Wa·S + S·Wb·Cb·Wb·S. With the
+/// weights equal to the covariances this is the usual information fusion.
+pub fn fuse_weighted(
+    a: &Se2,
+    weight_a: &Matrix3<f64>,
+    cov_a: &Matrix3<f64>,
+    b: &Se2,
+    weight_b: &Matrix3<f64>,
+    cov_b: &Matrix3<f64>,
+) -> Option<(Se2, Matrix3<f64>)> {
+    let (wa, wb) = (weight_a.try_inverse()?, weight_b.try_inverse()?);
+    let (m, info) = fuse(&[*a, *b], &[wa, wb])?;
+    let s = info.try_inverse()?;
+    let (ka, kb) = (s * wa, s * wb);
+    Some((m, ka * cov_a * ka.transpose() + kb * cov_b * kb.transpose()))
+}
+
 /// The refined X over many snapshots and its covariance, inflated by the
 /// scatter of the snapshots about their mean (drift between snapshots is
 /// real error that no single snapshot's information shows).
@@ -214,4 +235,32 @@ pub fn refine(snapshots: &[Snapshot], x: &Se2, map_cfg: &MapConfig, cfg: &Refine
     // caller adds the drift floor that no snapshot's information shows.
     let cov = h.try_inverse()? * scale;
     Some((m, cov, est.len()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn weighted_fusion_propagates_the_reported_covariances() {
+        let a = Se2::new(1.0, 0.0, 0.01);
+        let b = Se2::new(1.1, 0.2, 0.03);
+        let c = Matrix3::from_diagonal(&Vector3::new(4e-4, 1e-4, 1e-6));
+        // Weights equal to the covariances: the information-weighted mean,
+        // and the covariance halves.
+        let (m, cm) = fuse_weighted(&a, &c, &c, &b, &c, &c).unwrap();
+        assert!((m.x - 1.05).abs() < 1e-12 && (m.y - 0.1).abs() < 1e-12 && (m.theta - 0.02).abs() < 1e-12);
+        assert!((cm - c * 0.5).norm() < 1e-15, "{cm}");
+        // A far smaller weight-covariance for `a` (its fit is 100× tighter
+        // than reported): the mean stays at `a`, and the reported
+        // covariance is `a`'s reported one, not the optimistic weight.
+        let (m, cm) = fuse_weighted(&a, &(c * 1e-4), &c, &b, &c, &c).unwrap();
+        assert!(
+            (m.x - a.x).abs() < 1e-4 * 0.1 + 1e-12 && (m.y - a.y).abs() < 1e-4 * 0.2 + 1e-12,
+            "{m:?}"
+        );
+        assert!((cm - c).norm() < 1e-3 * c.norm(), "{cm}");
+        // Singular weights: no answer rather than a wrong one.
+        assert!(fuse_weighted(&a, &Matrix3::zeros(), &c, &b, &c, &c).is_none());
+    }
 }
