@@ -195,8 +195,9 @@ pub fn fuse(xs: &[Se2], infos: &[Matrix3<f64>]) -> Option<(Se2, Matrix3<f64>)> {
 /// Weighted mean of two planar estimates with independent errors: the
 /// weights are the inverses of `weight_a` and `weight_b` (what each
 /// estimate's own scatter says), the covariance is that mean's, propagated
-/// from `cov_a` and `cov_b` (what is reported): M = S·Wa·a + S·Wb·b with
-/// S = (Wa + Wb)⁻¹, so Cov(M) = S·Wa·Ca·Wa·S + S·Wb·Cb·Wb·S. With the
+/// from `cov_a` and `cov_b` (what is reported): with Wa = weight_a⁻¹,
+/// Wb = weight_b⁻¹ and S = (Wa + Wb)⁻¹, M = S·Wa·a + S·Wb·b, so
+/// Cov(M) = S·Wa·Ca·Wa·S + S·Wb·Cb·Wb·S (S, Wa, Wb symmetric). With the
 /// weights equal to the covariances this is the usual information fusion.
 pub fn fuse_weighted(
     a: &Se2,
