@@ -114,6 +114,17 @@ fn replay(cfg: &Path, rec: &Path, speed: &str, start: f64) -> Child {
         .unwrap()
 }
 
+/// Runs a daemon on `cfg` while the whole recording is replayed at `speed`,
+/// lets it drain, stops it; returns its log.
+fn drive_daemon(dir: &Path, cfg: &Path, rec: &Path, speed: &str) -> PathBuf {
+    let log = dir.join("daemon.log");
+    let d = start_daemon(cfg, &log);
+    assert!(replay(cfg, rec, speed, 0.0).wait().unwrap().success());
+    std::thread::sleep(Duration::from_millis(1500));
+    stop_daemon(d);
+    log
+}
+
 /// SIGTERM, then the exit must come within 1 s, cleanly.
 fn stop_daemon(mut d: Child) -> Duration {
     let t = Instant::now();
@@ -209,11 +220,7 @@ fn straight_drive_gives_no_xy_alert() {
     let rec = drive(&tmp, &o);
     let cfg = config(tmp.path(), "straight", Mode::Shadow, s);
     let _domain = Domain(cfg.clone());
-    let log = tmp.path().join("daemon.log");
-    let d = start_daemon(&cfg, &log);
-    assert!(replay(&cfg, &rec, "4", 0.0).wait().unwrap().success());
-    std::thread::sleep(Duration::from_millis(1500));
-    stop_daemon(d);
+    let log = drive_daemon(tmp.path(), &cfg, &rec, "4");
     let p = state(tmp.path()).pairs["front-rear"].clone();
     assert!(p.decisions > 5, "{p:?}");
     assert_eq!(p.alerts, 0, "{p:?}\n{}", std::fs::read_to_string(&log).unwrap());
@@ -397,11 +404,7 @@ fn ten_minutes_without_drift_give_no_alert() {
     let rec = drive(&tmp, &o);
     let cfg = config(tmp.path(), "tenmin", Mode::Shadow, sensors(&o, true));
     let _domain = Domain(cfg.clone());
-    let log = tmp.path().join("daemon.log");
-    let d = start_daemon(&cfg, &log);
-    assert!(replay(&cfg, &rec, "6", 0.0).wait().unwrap().success());
-    std::thread::sleep(Duration::from_millis(1500));
-    stop_daemon(d);
+    let log = drive_daemon(tmp.path(), &cfg, &rec, "6");
     let p = state(tmp.path()).pairs["front-rear"].clone();
     assert!(p.decisions >= 400, "{p:?}");
     assert_eq!(p.alerts, 0, "{p:?}\n{}", std::fs::read_to_string(&log).unwrap());
@@ -421,14 +424,10 @@ fn two_pairs_applying_keep_each_others_versions() {
     let rec = drive(&tmp, &o);
     let cfg = config(tmp.path(), "threepairs", Mode::Active, sensors(&o, false));
     let _domain = Domain(cfg.clone());
-    let log = tmp.path().join("daemon.log");
-    let d = start_daemon(&cfg, &log);
     // Twice real time, not faster: three tracks share two cores with the
     // other tests, and a loaded machine that drops scans leaves the rear's
     // x/y undetermined in the window (seen once at 4×).
-    assert!(replay(&cfg, &rec, "2", 0.0).wait().unwrap().success());
-    std::thread::sleep(Duration::from_millis(1500));
-    stop_daemon(d);
+    let log = drive_daemon(tmp.path(), &cfg, &rec, "2");
     let store = Store::open(&tmp.path().join("store")).unwrap();
     let cur = store.current().unwrap().unwrap();
     let logtext = std::fs::read_to_string(&log).unwrap();
