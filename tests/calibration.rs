@@ -78,10 +78,10 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
 
 #[test]
 fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
-    // The README's "0.1 m noise" row (seed 6). Targets 3 cm / 0.05°: the
-    // planar one is met (9 mm); yaw carries a noise-induced bias of the
-    // odometry (0.06–0.09° over six scenes, README "Known limits"), so it
-    // is held to 0.1° here, and the planar error to its reported σ.
+    // The README's "0.1 m noise" row (seed 6), held to the targets,
+    // 3 cm / 0.05° (measured 1.6 cm / 0.021°), and to the reported σ. Yaw
+    // was 0.063° while the map's fusion moved noisy walls sideways (six
+    // scenes: 0.045–0.087°, all one sign; now within ±0.031°).
     let d = drive(
         "calnoise",
         &SimOptions {
@@ -95,9 +95,9 @@ fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
     let (planar, yaw, delta) = errors(d.path(), &r);
     eprintln!("0.1 m noise: planar {planar:.4} m, yaw {yaw:.4} deg, {delta:?}, std {:?}", r.std);
     assert!(planar <= 0.03, "planar error {planar}");
-    assert!(yaw <= 0.1, "yaw error {yaw}");
+    assert!(yaw <= 0.05, "yaw error {yaw}");
     assert!(
-        delta.x.abs() <= 3.0 * r.std.x && delta.y.abs() <= 3.0 * r.std.y,
+        delta.x.abs() <= 3.0 * r.std.x && delta.y.abs() <= 3.0 * r.std.y && delta.yaw_deg.abs() <= 3.0 * r.std.yaw_deg,
         "{delta:?} vs {:?}",
         r.std
     );

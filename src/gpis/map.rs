@@ -238,7 +238,25 @@ impl GpisMap {
         self.updates = self.updates.wrapping_add(1);
         let obs = self.observe(scan);
         let (r, t) = (pose.r(), pose.t());
-        for o in &obs {
+        // Fusion is first come, first served: the first observation of a
+        // spot founds the stored point, the ones within `min_spacing` of it
+        // are averaged into it, the rest found neighbours until the cell is
+        // full. In scan order (the voxel grid's, sorted by x then y) the
+        // founders of a noisy wall are the returns nearest one side of it,
+        // so the wall moved that way: 6–15 mm sideways on a rear sensor at
+        // 0.1 m range noise, which the odometry carried on as a 0.05° crab
+        // (the hand-eye's range-noise yaw bias). Most certain first is an
+        // order the noise's sign does not enter (ties by position: the
+        // order the points came in does not matter either).
+        let mut order: Vec<usize> = (0..obs.len()).collect();
+        order.sort_unstable_by(|&a, &b| {
+            let (oa, ob) = (&obs[a], &obs[b]);
+            oa.var_pos
+                .total_cmp(&ob.var_pos)
+                .then(oa.p.x.total_cmp(&ob.p.x))
+                .then(oa.p.y.total_cmp(&ob.p.y))
+        });
+        for o in order.iter().map(|&i| &obs[i]) {
             let p = r * o.p + t;
             let n = r * o.n;
             self.fuse(Obs { p, n, ..*o });
@@ -667,6 +685,84 @@ mod tests {
             assert!((inside.f - 0.2).abs() < 0.03, "f 0.2 m inside: {}", inside.f);
         }
         assert!(m.query(&Vector2::new(0.0, 0.0), &mut s).is_none(), "room centre is unknown");
+    }
+
+    /// A corridor of two walls (y = ±6 m) seen by a sensor at (`x0`, 0)
+    /// looking along +x, rays every 0.25° with 0.1 m range noise along them,
+    /// thinned by the preprocessor's voxel grid (and so in its order).
+    fn noisy_corridor(x0: f64, rng: &mut crate::sim::rng::Rng) -> Vec<BevPoint> {
+        let mut flat = Vec::new();
+        for i in 0..=240 {
+            let a = (60.0 - i as f64 * 0.5).to_radians();
+            let d = Vector2::new(a.cos(), a.sin());
+            if d.y.abs() < 0.2 {
+                continue;
+            }
+            // Four beams per azimuth hit the wall at different heights: the
+            // same spot in the BEV, four range errors.
+            let r = 6.0 / d.y.abs();
+            for _ in 0..4 {
+                flat.push(d * (r + 0.1 * rng.normal()));
+            }
+        }
+        let (mut keys, mut out) = (Vec::new(), Vec::new());
+        crate::preprocess::bev::voxel_downsample(&flat, 0.15, &mut keys, &mut out);
+        let _ = x0;
+        out
+    }
+
+    /// Mean field value on the true wall y = `y` (m), x in [4, 22].
+    fn mean_on_wall(m: &GpisMap, y: f64) -> f64 {
+        let mut s = Vec::new();
+        let f: Vec<f64> = (0..180)
+            .filter_map(|i| m.query(&Vector2::new(4.0 + i as f64 * 0.1, y), &mut s))
+            .map(|q| q.f)
+            .collect();
+        assert!(f.len() > 150, "wall y={y} mostly unknown");
+        f.iter().sum::<f64>() / f.len() as f64
+    }
+
+    #[test]
+    fn noisy_walls_are_not_moved_by_the_order_of_the_points() {
+        // Fusing in the order the points came (the voxel grid's x-then-y)
+        // moved both walls toward −y by ~1 cm. The fused map must be the
+        // same for any order, and neither wall pulled to one side.
+        let mut left = 0.0;
+        let mut right = 0.0;
+        let seeds = 8;
+        for seed in 0..seeds {
+            let mut rng = crate::sim::rng::Rng::new(seed);
+            let (mut a, mut b) = (GpisMap::new(MapConfig::default()), GpisMap::new(MapConfig::default()));
+            // Moving away from what it sees, as a rear sensor does.
+            for k in 0..6 {
+                let pose = Se2::new(-0.8 * k as f64, 0.0, 0.0);
+                let scan = noisy_corridor(0.0, &mut rng);
+                a.integrate(&scan, &pose);
+                let rev: Vec<BevPoint> = scan.iter().rev().copied().collect();
+                b.integrate(&rev, &pose);
+            }
+            let key = |m: &GpisMap| {
+                let mut v: Vec<(f64, f64)> = m.surface_points(1.0, 1).iter().map(|s| (s.p.x, s.p.y)).collect();
+                v.sort_by(|p, q| p.0.total_cmp(&q.0).then(p.1.total_cmp(&q.1)));
+                v
+            };
+            assert_eq!(key(&a), key(&b), "seed {seed}: the map depends on the order of the points");
+            // Free space is toward the sensor: f > 0 on the true wall means
+            // the map's wall lies behind it.
+            left += mean_on_wall(&a, 6.0) / seeds as f64;
+            right += mean_on_wall(&a, -6.0) / seeds as f64;
+        }
+        eprintln!(
+            "mean field on the true walls: left {:+.2} mm, right {:+.2} mm",
+            1e3 * left,
+            1e3 * right
+        );
+        // A sideways shift shows as opposite signs; 2 mm is 4σ of the
+        // eight-scene mean here.
+        assert!(
+            (left - right).abs() < 4e-3,
+            "walls moved sideways: left {left:+.4} m, right {right:+.4} m"
+        );
     }
 
     #[test]
