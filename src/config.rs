@@ -70,6 +70,7 @@ impl Config {
             ("calibration.track.preprocess.voxel_m", t.preprocess.voxel_m),
             ("calibration.track.preprocess.max_range_m", t.preprocess.max_range_m as f64),
             ("calibration.track.odometry.robust_m", t.odometry.robust_m),
+            ("calibration.track.odometry.regate_m", t.odometry.regate_m),
             ("calibration.pairs.interval_s", self.calibration.pairs.interval_s),
             ("calibration.pairs.step_s", self.calibration.pairs.step_s),
             ("monitor.window_s", self.monitor.window_s),

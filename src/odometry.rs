@@ -40,6 +40,10 @@ pub struct OdometryConfig {
     /// toward the few points it has, pulled the pose sideways in
     /// proportion to the turn (3.9 cm per radian at 0.1 m range noise).
     pub max_var: f64,
+    /// The points' confidence is re-evaluated once the pose has moved some
+    /// scan point by more than this since the last evaluation (m); the
+    /// variance varies on the scale of the map's point spacing (0.125 m).
+    pub regate_m: f64,
     /// Fewer usable points than this: the registration fails.
     pub min_points: usize,
     /// At most this many scan points enter the registration (an even
@@ -61,6 +65,7 @@ impl Default for OdometryConfig {
             max_residual_m: 0.6,
             var_half_weight: 0.002,
             max_var: 0.005,
+            regate_m: 0.02,
             min_points: 30,
             max_points: 1500,
             prior_sigma_m: 0.2,
@@ -108,15 +113,25 @@ pub fn register(
     } else {
         scan
     };
-    // Confidence weights from the GP variance, once at the initial pose:
-    // the variance changes slowly and is the costly part of a query.
-    let conf: Vec<f32> = scan
-        .iter()
-        .map(|b| match map.query(&init.apply(&b.p), scratch) {
-            Some(s) if s.var <= cfg.max_var => (1.0 / (1.0 + s.var / cfg.var_half_weight)) as f32,
-            _ => 0.0,
-        })
-        .collect();
+    // Confidence weights from the GP variance at where each point lands.
+    // The variance is the costly part of a query and changes slowly, so it
+    // is re-evaluated only once the pose has moved some point by more than
+    // `regate_m`: evaluated once at the prediction, a turn's onset (the
+    // constant-velocity prediction lags the yaw rate) gated the points by
+    // where they were not, and at 0.1 m range noise the registration
+    // settled short of the turn, lagged more at the next scan and lost the
+    // track (2 of 12 tracks over six scenes, 2–3 % drift; none now).
+    let confidence = |at: &Se2, scratch: &mut Vec<f64>| -> Vec<f32> {
+        scan.iter()
+            .map(|b| match map.query(&at.apply(&b.p), scratch) {
+                Some(s) if s.var <= cfg.max_var => (1.0 / (1.0 + s.var / cfg.var_half_weight)) as f32,
+                _ => 0.0,
+            })
+            .collect()
+    };
+    let mut conf = confidence(&init, scratch);
+    let mut conf_at = init;
+    let reach = scan.iter().map(|b| b.p.norm()).fold(0.0, f64::max);
     let mut pose = init;
     let mut last = None;
     let prior = Matrix3::from_diagonal(&Vector3::new(
@@ -133,6 +148,11 @@ pub fn register(
     let mut absres: Vec<f64> = Vec::with_capacity(scan.len());
     for it in 1..=cfg.max_iterations {
         absres.clear();
+        let moved = conf_at.inverse().compose(&pose);
+        if moved.x.hypot(moved.y) + reach * moved.theta.abs() > cfg.regate_m {
+            conf = confidence(&pose, scratch);
+            conf_at = pose;
+        }
         let (r, t) = (pose.r(), pose.t());
         let mut h = Matrix3::zeros();
         let mut g = Vector3::zeros();
@@ -221,8 +241,8 @@ mod tests {
     use crate::preprocess::{PreprocessConfig, Preprocessed, Preprocessor};
     use crate::sim::{render_scan, rng::Rng, SimOptions, World};
 
-    #[test]
-    fn recovers_a_known_motion_of_a_simulated_scan() {
+    /// One simulated scan's BEV points and a map of that scan alone.
+    fn scan_and_map() -> (Vec<BevPoint>, GpisMap) {
         let o = SimOptions::default();
         let world = World::new(&o);
         let mut pts = Vec::new();
@@ -234,25 +254,34 @@ mod tests {
         assert!(out.bev.len() > 300, "bev points {}", out.bev.len());
         let mut map = GpisMap::new(MapConfig::default());
         map.integrate(&out.bev, &Se2::IDENTITY);
-        // The same scan moved by a known motion must register back to it.
-        let truth = Se2::new(0.12, -0.08, 0.6f64.to_radians());
-        let moved: Vec<BevPoint> = out
-            .bev
-            .iter()
+        (out.bev, map)
+    }
+
+    /// `bev` as seen after the sensor moved by `truth`.
+    fn moved_by(bev: &[BevPoint], truth: &Se2) -> Vec<BevPoint> {
+        bev.iter()
             .map(|b| BevPoint {
                 p: truth.inverse().apply(&b.p),
                 ..*b
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn recovers_a_known_motion_of_a_simulated_scan() {
+        let (bev, map) = scan_and_map();
+        // The same scan moved by a known motion must register back to it.
+        let truth = Se2::new(0.12, -0.08, 0.6f64.to_radians());
+        let moved = moved_by(&bev, &truth);
         let mut s = Vec::new();
         // The math, with every point the map answers for; then the default
         // variance gate, which on a one-scan map leaves out the thinly seen
-        // edges (fewer points, so a looser bound).
+        // edges (1.1 mm off while the gate was judged at the start only).
         let all = OdometryConfig {
             max_var: MapConfig::default().query_var_max,
             ..OdometryConfig::default()
         };
-        for (cfg, bound_m) in [(all, 1e-3), (OdometryConfig::default(), 2e-3)] {
+        for (cfg, bound_m) in [(all, 1e-3), (OdometryConfig::default(), 1e-3)] {
             let reg = register(&map, &moved, Se2::IDENTITY, 0.0, &cfg, &mut s).unwrap();
             let e = reg.pose.compose(&truth.inverse());
             eprintln!(
@@ -264,6 +293,34 @@ mod tests {
             assert!(reg.converged, "{reg:?}");
             assert!((e.x.powi(2) + e.y.powi(2)).sqrt() < bound_m, "translation error {e:?}");
             assert!(e.theta.to_degrees().abs() < 0.01, "yaw error {}", e.theta.to_degrees());
+        }
+    }
+
+    #[test]
+    fn a_start_that_lags_a_turn_still_registers() {
+        // A turn's onset: the constant-velocity prediction lags the true
+        // yaw. Judged at the prediction once, the variance gate kept the
+        // points that land on mapped structure there, not at the truth:
+        // from 2.5° behind, the registration settled 33 cm / 2° off (3.6 mm
+        // from 1.5°). Re-judged as the pose moves, it recovers the motion.
+        let (bev, map) = scan_and_map();
+        let mut s = Vec::new();
+        for yaw_deg in [1.5, 2.5] {
+            let truth = Se2::new(0.3, -0.1, f64::to_radians(yaw_deg));
+            let reg = register(
+                &map,
+                &moved_by(&bev, &truth),
+                Se2::IDENTITY,
+                0.0,
+                &OdometryConfig::default(),
+                &mut s,
+            )
+            .unwrap();
+            let e = reg.pose.compose(&truth.inverse());
+            assert!(
+                e.x.hypot(e.y) < 1e-3 && e.theta.to_degrees().abs() < 0.01,
+                "{yaw_deg}° behind: error {e:?}"
+            );
         }
     }
 }
