@@ -687,10 +687,11 @@ mod tests {
         assert!(m.query(&Vector2::new(0.0, 0.0), &mut s).is_none(), "room centre is unknown");
     }
 
-    /// A corridor of two walls (y = ±6 m) seen by a sensor at (`x0`, 0)
-    /// looking along +x, rays every 0.25° with 0.1 m range noise along them,
-    /// thinned by the preprocessor's voxel grid (and so in its order).
-    fn noisy_corridor(x0: f64, rng: &mut crate::sim::rng::Rng) -> Vec<BevPoint> {
+    /// A corridor of two walls (y = ±6 m) seen from the origin looking
+    /// along +x, rays every 0.5° with 0.1 m range noise, four returns per
+    /// ray (beams at different heights), thinned by the preprocessor's
+    /// voxel grid and so handed over in its order (x, then y).
+    fn noisy_corridor(rng: &mut crate::sim::rng::Rng) -> Vec<BevPoint> {
         let mut flat = Vec::new();
         for i in 0..=240 {
             let a = (60.0 - i as f64 * 0.5).to_radians();
@@ -698,8 +699,6 @@ mod tests {
             if d.y.abs() < 0.2 {
                 continue;
             }
-            // Four beams per azimuth hit the wall at different heights: the
-            // same spot in the BEV, four range errors.
             let r = 6.0 / d.y.abs();
             for _ in 0..4 {
                 flat.push(d * (r + 0.1 * rng.normal()));
@@ -707,36 +706,23 @@ mod tests {
         }
         let (mut keys, mut out) = (Vec::new(), Vec::new());
         crate::preprocess::bev::voxel_downsample(&flat, 0.15, &mut keys, &mut out);
-        let _ = x0;
         out
     }
 
-    /// Mean field value on the true wall y = `y` (m), x in [4, 22].
-    fn mean_on_wall(m: &GpisMap, y: f64) -> f64 {
-        let mut s = Vec::new();
-        let f: Vec<f64> = (0..180)
-            .filter_map(|i| m.query(&Vector2::new(4.0 + i as f64 * 0.1, y), &mut s))
-            .map(|q| q.f)
-            .collect();
-        assert!(f.len() > 150, "wall y={y} mostly unknown");
-        f.iter().sum::<f64>() / f.len() as f64
-    }
-
     #[test]
-    fn noisy_walls_are_not_moved_by_the_order_of_the_points() {
-        // Fusing in the order the points came (the voxel grid's x-then-y)
-        // moved both walls toward −y by ~1 cm. The fused map must be the
-        // same for any order, and neither wall pulled to one side.
-        let mut left = 0.0;
-        let mut right = 0.0;
-        let seeds = 8;
-        for seed in 0..seeds {
+    fn the_map_does_not_depend_on_the_order_of_the_points() {
+        // Fusion is first come, first served; fed in the voxel grid's
+        // order, the founders of a noisy wall were the returns nearest one
+        // side of it (the sideways shift this caused, 6–15 mm on a rear
+        // sensor, needs a whole simulated drive to show: README,
+        // Calibration). The same scans in reverse must give the same map.
+        for seed in 0..4 {
             let mut rng = crate::sim::rng::Rng::new(seed);
             let (mut a, mut b) = (GpisMap::new(MapConfig::default()), GpisMap::new(MapConfig::default()));
             // Moving away from what it sees, as a rear sensor does.
             for k in 0..6 {
                 let pose = Se2::new(-0.8 * k as f64, 0.0, 0.0);
-                let scan = noisy_corridor(0.0, &mut rng);
+                let scan = noisy_corridor(&mut rng);
                 a.integrate(&scan, &pose);
                 let rev: Vec<BevPoint> = scan.iter().rev().copied().collect();
                 b.integrate(&rev, &pose);
@@ -746,23 +732,10 @@ mod tests {
                 v.sort_by(|p, q| p.0.total_cmp(&q.0).then(p.1.total_cmp(&q.1)));
                 v
             };
-            assert_eq!(key(&a), key(&b), "seed {seed}: the map depends on the order of the points");
-            // Free space is toward the sensor: f > 0 on the true wall means
-            // the map's wall lies behind it.
-            left += mean_on_wall(&a, 6.0) / seeds as f64;
-            right += mean_on_wall(&a, -6.0) / seeds as f64;
+            let (ka, kb) = (key(&a), key(&b));
+            assert!(ka.len() > 200, "seed {seed}: only {} surface points", ka.len());
+            assert_eq!(ka, kb, "seed {seed}: the map depends on the order of the points");
         }
-        eprintln!(
-            "mean field on the true walls: left {:+.2} mm, right {:+.2} mm",
-            1e3 * left,
-            1e3 * right
-        );
-        // A sideways shift shows as opposite signs; 2 mm is 4σ of the
-        // eight-scene mean here.
-        assert!(
-            (left - right).abs() < 4e-3,
-            "walls moved sideways: left {left:+.4} m, right {right:+.4} m"
-        );
     }
 
     #[test]
