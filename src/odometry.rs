@@ -281,7 +281,7 @@ mod tests {
             max_var: MapConfig::default().query_var_max,
             ..OdometryConfig::default()
         };
-        for (cfg, bound_m) in [(all, 1e-3), (OdometryConfig::default(), 1e-3)] {
+        for cfg in [all, OdometryConfig::default()] {
             let reg = register(&map, &moved, Se2::IDENTITY, 0.0, &cfg, &mut s).unwrap();
             let e = reg.pose.compose(&truth.inverse());
             eprintln!(
@@ -291,7 +291,7 @@ mod tests {
                 e.theta.to_degrees()
             );
             assert!(reg.converged, "{reg:?}");
-            assert!((e.x.powi(2) + e.y.powi(2)).sqrt() < bound_m, "translation error {e:?}");
+            assert!((e.x.powi(2) + e.y.powi(2)).sqrt() < 1e-3, "translation error {e:?}");
             assert!(e.theta.to_degrees().abs() < 0.01, "yaw error {}", e.theta.to_degrees());
         }
     }

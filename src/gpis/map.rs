@@ -236,7 +236,7 @@ impl GpisMap {
     /// with the stored points, eviction, retraining of the touched GPs.
     pub fn integrate(&mut self, scan: &[BevPoint], pose: &Se2) {
         self.updates = self.updates.wrapping_add(1);
-        let obs = self.observe(scan);
+        let mut obs = self.observe(scan);
         let (r, t) = (pose.r(), pose.t());
         // Fusion is first come, first served: the first observation of a
         // spot founds the stored point, the ones within `min_spacing` of it
@@ -248,15 +248,13 @@ impl GpisMap {
         // (the hand-eye's range-noise yaw bias). Most certain first is an
         // order the noise's sign does not enter (ties by position: the
         // order the points came in does not matter either).
-        let mut order: Vec<usize> = (0..obs.len()).collect();
-        order.sort_unstable_by(|&a, &b| {
-            let (oa, ob) = (&obs[a], &obs[b]);
-            oa.var_pos
-                .total_cmp(&ob.var_pos)
-                .then(oa.p.x.total_cmp(&ob.p.x))
-                .then(oa.p.y.total_cmp(&ob.p.y))
+        obs.sort_unstable_by(|a, b| {
+            a.var_pos
+                .total_cmp(&b.var_pos)
+                .then(a.p.x.total_cmp(&b.p.x))
+                .then(a.p.y.total_cmp(&b.p.y))
         });
-        for o in order.iter().map(|&i| &obs[i]) {
+        for o in &obs {
             let p = r * o.p + t;
             let n = r * o.n;
             self.fuse(Obs { p, n, ..*o });
