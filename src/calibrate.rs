@@ -144,8 +144,8 @@ pub struct CalibrationResult {
 pub struct SensorData {
     /// Planar odometry trajectory (levelled frame).
     pub traj: Vec<TrajSample>,
-    /// Per-scan ground estimates.
-    pub grounds: Vec<GroundEstimate>,
+    /// Per-scan ground estimates, with their scans' stamps (ns).
+    pub grounds: Vec<(u64, GroundEstimate)>,
     /// Surface snapshots: (stamp, odometry pose, zero-level points).
     /// Shared, not copied: the daemon keeps them in its window.
     pub snapshots: Vec<(u64, Se2, std::sync::Arc<Vec<SurfacePoint>>)>,
@@ -207,7 +207,7 @@ fn run_sensor(
             ok,
         });
         if let Some(g) = u.ground {
-            run.grounds.push(g);
+            run.grounds.push((u.stamp_ns, g));
         }
         run.ground_rejected += u.ground_rejected as usize;
         let due = *next_snap.get_or_insert(sc.stamp_ns + snap_ns);
@@ -235,7 +235,7 @@ fn run_sensor(
 }
 
 /// Interpolated planar pose at `t`, from a trajectory.
-fn pose_at(traj: &[TrajSample], t: u64) -> Option<Se2> {
+pub(crate) fn pose_at(traj: &[TrajSample], t: u64) -> Option<Se2> {
     let i = traj.partition_point(|s| s.stamp_ns <= t);
     if i == 0 || i >= traj.len() {
         return None;
@@ -244,6 +244,38 @@ fn pose_at(traj: &[TrajSample], t: u64) -> Option<Se2> {
     Some(
         a.pose
             .interpolate(&b.pose, (t - a.stamp_ns) as f64 / (b.stamp_ns - a.stamp_ns) as f64),
+    )
+}
+
+/// Both sensors' attitude over the road under the vehicle (`road::solve`),
+/// when both saw ground: the vehicle's body point is the vehicle frame's
+/// origin, placed by the reference's nominal mount (a metre off changes
+/// nothing: the road bends over tens).
+fn road_vertical(
+    rs: &SensorInfo,
+    r: &SensorData,
+    t: &SensorData,
+    x: &Se2,
+    gr: &Option<GroundSummary>,
+    gt: &Option<GroundSummary>,
+) -> Option<[GroundSummary; 2]> {
+    let (gr, gt) = (gr.as_ref()?, gt.as_ref()?);
+    let origin = level_iso(gr) * rs.nominal.to_iso().inverse() * nalgebra::Point3::origin();
+    crate::road::solve(
+        &r.traj,
+        [
+            crate::road::RoadSensor {
+                grounds: &r.grounds,
+                level: gr,
+                mount: Se2::new(0.0, 0.0, 0.0),
+            },
+            crate::road::RoadSensor {
+                grounds: &t.grounds,
+                level: gt,
+                mount: *x,
+            },
+        ],
+        nalgebra::Vector2::new(origin.x, origin.y),
     )
 }
 
@@ -399,6 +431,7 @@ pub fn calibrate_pair(
             (xf, cf)
         }
     };
+    let (gr_, gt_) = road_vertical(rs, r, t, &x, &gr, &gt).map_or((gr_, gt_), |[a, b]| (a, b));
     let t_rt = compose(&x, &gr_, &gt_);
     let ex = he.map(|h| h.excitation);
     let obs = ex.map_or([false; 3], |e| e.observable);

@@ -561,7 +561,7 @@ impl Window {
         SensorData {
             predicted: traj.iter().filter(|s| !s.ok).count() as u64,
             traj,
-            grounds: self.grounds.iter().filter(|(t, _)| *t >= from_ns).map(|(_, g)| *g).collect(),
+            grounds: self.grounds.iter().filter(|(t, _)| *t >= from_ns).copied().collect(),
             // Over the span the kept ground fits cover, so the two counts compare.
             ground_rejected: {
                 let since = from_ns.max(self.grounds.first().map_or(0, |(t, _)| *t));
@@ -575,10 +575,6 @@ impl Window {
                 .collect(),
             cloud: Vec::new(),
         }
-    }
-
-    fn grounds(&self) -> Vec<GroundEstimate> {
-        self.grounds.iter().map(|(_, g)| *g).collect()
     }
 }
 
@@ -706,8 +702,8 @@ fn pair_thread(
         // it with the grounds seen so far.
         let dist = |tr: &[TrajSample]| tr.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum::<f64>();
         let (hr, ht) = monitor.histories();
-        let gr = summarize(&wr.grounds(), dist(&hr)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, rs).nominal));
-        let gt = summarize(&wt.grounds(), dist(&ht)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, ts).nominal));
+        let gr = summarize(&wr.grounds, dist(&hr)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, rs).nominal));
+        let gt = summarize(&wt.grounds, dist(&ht)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, ts).nominal));
         monitor.set_deployed(planar_of(&deployed.to_iso(), &gr, &gt));
 
         if let Some(d) = monitor.poll() {

@@ -15,6 +15,7 @@ pub mod preprocess;
 pub mod recording;
 pub mod refine;
 pub mod replay;
+pub mod road;
 pub mod scan;
 pub mod sim;
 pub mod store;

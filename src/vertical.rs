@@ -51,12 +51,12 @@ pub const GROUND_CORRELATION_M: f64 = 50.0;
 /// Median and MAD-based σ of each component. The σ divides the MAD by the
 /// square root of an effective count: the independent road patches seen,
 /// `distance_m / GROUND_CORRELATION_M` (never more than the estimates).
-pub fn summarize(est: &[GroundEstimate], distance_m: f64) -> Option<GroundSummary> {
+pub fn summarize(est: &[(u64, GroundEstimate)], distance_m: f64) -> Option<GroundSummary> {
     if est.len() < MIN_GROUND_ESTIMATES {
         return None;
     }
     let stat = |f: fn(&GroundEstimate) -> f64| {
-        let mut v: Vec<f64> = est.iter().map(f).collect();
+        let mut v: Vec<f64> = est.iter().map(|(_, g)| f(g)).collect();
         v.sort_unstable_by(f64::total_cmp);
         let med = v[v.len() / 2];
         let mut dev: Vec<f64> = v.iter().map(|x| (x - med).abs()).collect();
@@ -88,10 +88,10 @@ mod tests {
 
     #[test]
     fn median_ignores_outliers() {
-        let mut v: Vec<GroundEstimate> = (0..100)
-            .map(|i| GroundEstimate::prior(1.9 + 0.001 * (i % 7) as f64, 0.01, -0.02))
+        let mut v: Vec<(u64, GroundEstimate)> = (0..100)
+            .map(|i| (i, GroundEstimate::prior(1.9 + 0.001 * (i % 7) as f64, 0.01, -0.02)))
             .collect();
-        for g in v.iter_mut().take(20) {
+        for (_, g) in v.iter_mut().take(20) {
             g.height = 0.4;
             g.pitch = -0.07;
         }

@@ -27,9 +27,26 @@ pub struct GroundEstimate {
     /// frame (m): where the plane was seen, which says whether it is the
     /// road the vehicle drives on or the roadside.
     pub centroid: [f64; 2],
+    /// Where the ground was: the mean of the inliers in each of up to
+    /// `GROUND_SAMPLES` bins (range × azimuth) of the seen patch, in the
+    /// sensor frame. The road model (`crate::road`) stitches them along the
+    /// path; the plane above only summarises them.
+    pub samples: [[f32; 3]; GROUND_SAMPLES],
+    /// How many of `samples` are set.
+    pub n_samples: u8,
 }
 
+/// Ground samples kept per estimate: azimuth sectors × range bins.
+pub const GROUND_SAMPLES: usize = SAMPLE_SECTORS * SAMPLE_RINGS;
+const SAMPLE_SECTORS: usize = 24;
+const SAMPLE_RINGS: usize = 6;
+
 impl GroundEstimate {
+    /// The set ground samples (sensor frame).
+    pub fn samples(&self) -> &[[f32; 3]] {
+        &self.samples[..self.n_samples as usize]
+    }
+
     /// A prior with the given pose and a loose uncertainty.
     pub fn prior(height: f64, roll: f64, pitch: f64) -> Self {
         GroundEstimate {
@@ -41,6 +58,8 @@ impl GroundEstimate {
             std_pitch: 0.05,
             inliers: 0,
             centroid: [0.0; 2],
+            samples: [[0.0; 3]; GROUND_SAMPLES],
+            n_samples: 0,
         }
     }
 
@@ -253,6 +272,11 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
     if els.len() < 10 || els[els.len() * 9 / 10] - els[els.len() / 10] < MIN_ELEVATION_SPREAD {
         return None;
     }
+    let (samples, n_samples) = bin_samples(
+        pts.iter()
+            .filter(|p| (p.z - predict(&model, p)).abs() < cfg.ransac_threshold_m * 0.6),
+        &level,
+    );
     let up_level = nrm;
     let up_sensor = level.transpose() * up_level;
     let (roll, pitch) = tilt_from_up(&up_sensor);
@@ -269,7 +293,41 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         std_pitch: cov[(0, 0)].sqrt(),
         inliers: used as u32,
         centroid: centroid.map(|c| c / used as f64),
+        samples,
+        n_samples,
     })
+}
+
+/// Means of the inliers (levelled frame) per bin of an even split of their
+/// azimuth and range spans, back in the sensor frame. Means, not points: a
+/// few dozen numbers per scan carry the patch's shape (a bin is a few
+/// metres across; the road bends over tens), and bins of fewer than three
+/// points are left out.
+fn bin_samples<'a>(
+    inl: impl Iterator<Item = &'a Vector3<f64>> + Clone,
+    level: &nalgebra::Rotation3<f64>,
+) -> ([[f32; 3]; GROUND_SAMPLES], u8) {
+    let polar = |p: &Vector3<f64>| (p.y.atan2(p.x), p.x.hypot(p.y));
+    let (mut a0, mut a1, mut r0, mut r1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for p in inl.clone() {
+        let (a, r) = polar(p);
+        (a0, a1, r0, r1) = (a0.min(a), a1.max(a), r0.min(r), r1.max(r));
+    }
+    let mut acc = [[0.0f64; 4]; GROUND_SAMPLES];
+    let bin = |v: f64, lo: f64, hi: f64, n: usize| (((v - lo) / (hi - lo).max(1e-9) * n as f64) as usize).min(n - 1);
+    for p in inl {
+        let (a, r) = polar(p);
+        let k = bin(a, a0, a1, SAMPLE_SECTORS) * SAMPLE_RINGS + bin(r, r0, r1, SAMPLE_RINGS);
+        acc[k] = [acc[k][0] + p.x, acc[k][1] + p.y, acc[k][2] + p.z, acc[k][3] + 1.0];
+    }
+    let mut out = [[0.0f32; 3]; GROUND_SAMPLES];
+    let mut n = 0;
+    for a in acc.iter().filter(|a| a[3] >= 3.0) {
+        let m = level.transpose() * Vector3::new(a[0], a[1], a[2]) / a[3];
+        out[n] = [m.x as f32, m.y as f32, m.z as f32];
+        n += 1;
+    }
+    (out, n as u8)
 }
 
 #[cfg(test)]

@@ -1,0 +1,356 @@
+//! The road under the wheels: z, roll and pitch of both sensors relative to
+//! the ground the vehicle stands on, from a height field stitched along the
+//! path out of both sensors' ground samples.
+//!
+//! A sensor aimed level sees the ground only tens of metres away (27–60 m
+//! for a 32-beam unit at −4°), and one scan's fit, extrapolated to the
+//! sensor, bends with the road's profile out there: per 10 s the tilt swings
+//! by tenths of a degree, and a front and a rear sensor see different
+//! stretches of road at any instant. But the front sees the road the
+//! vehicle will stand on, and the rear the road it stood on. So:
+//!
+//! 1. place every ground sample (bin means of a scan's ground inliers, in
+//!    the sensor's levelled frame) in the reference's odometry frame with
+//!    the planar poses and the planar extrinsic X;
+//! 2. model the road as a height field H, bilinear on a grid along the
+//!    vehicle's path (the samples off the path are left out: the roadside
+//!    is not the road);
+//! 3. a sample (x, y, h) of sensor i, seen at world position w while the
+//!    vehicle's body point was at q, is linear in the unknowns:
+//!    h = Aᵢ x + Bᵢ y + Cᵢ + H(w) − H(q) − ∇H(q)·(w − q),
+//!    the sensor's plane relative to the body (A, B, C, as in
+//!    `preprocess::ground::fit`) plus the road's height above the tangent
+//!    plane under the vehicle;
+//! 4. solve (H, A₀, B₀, C₀, A₁, B₁, C₁) by sparse least squares with a weak
+//!    smoothness prior on H and a Huber reweighting.
+//!
+//! Adding a plane to H leaves every equation unchanged (that is the road's
+//! own slope, which no mount sees): a tiny ridge fixes it. What pins the
+//! mounts is that the road under the wheels must be the road both sensors
+//! saw ahead and behind.
+
+use crate::calibrate::pose_at;
+use crate::geometry::{tilt_from_up, tilt_rotation, Se2};
+use crate::handeye::pairs::TrajSample;
+use crate::preprocess::ground::GroundEstimate;
+use crate::vertical::GroundSummary;
+use faer::sparse::{SparseColMat, Triplet};
+use faer::Side;
+use nalgebra::{Vector2, Vector3};
+use std::collections::HashMap;
+
+/// Grid spacing of the height field (m): a road bends over tens of metres.
+const CELL_M: f64 = 3.0;
+/// Half-width of the corridor along the path where H is modelled (m): the
+/// lane and its neighbour.
+const CORRIDOR_M: f64 = 5.0;
+/// σ of one sample's height (m): a bin mean of a few dozen returns.
+const SIGMA_SAMPLE_M: f64 = 0.02;
+/// σ of H's second difference over one cell (m): curvature up to
+/// ~2·10⁻³ /m² passes (a 500 m vertical curve), a kerb step does not.
+const SIGMA_BEND_M: f64 = 0.02;
+/// Samples needed per sensor for an answer.
+const MIN_SAMPLES: usize = 200;
+
+/// One sensor's input to the road model.
+pub struct RoadSensor<'a> {
+    /// Stamped ground estimates (their samples are in the sensor frame).
+    pub grounds: &'a [(u64, GroundEstimate)],
+    /// The sensor's levelling over the drive (the frame the samples are
+    /// placed in; the answer is relative to it).
+    pub level: &'a GroundSummary,
+    /// Planar pose of this sensor's levelled frame in the reference's.
+    pub mount: Se2,
+}
+
+/// Solves the road model for two sensors (reference first) along the
+/// reference's trajectory, with the vehicle's body point `body` in the
+/// reference's levelled frame. Returns each sensor's height, roll and pitch
+/// over the road under the vehicle (the summaries' σ kept), or None when a
+/// sensor left too few samples on the path.
+pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f64>) -> Option<[GroundSummary; 2]> {
+    // Nodes: every grid corner within the corridor of the body's path.
+    let mut nodes: HashMap<(i64, i64), usize> = HashMap::new();
+    let reach = (CORRIDOR_M / CELL_M).ceil() as i64 + 1;
+    for s in traj.iter().filter(|s| s.ok) {
+        let q = s.pose.apply(&body);
+        let (ci, cj) = ((q.x / CELL_M).floor() as i64, (q.y / CELL_M).floor() as i64);
+        for i in ci - reach..=ci + reach + 1 {
+            for j in cj - reach..=cj + reach + 1 {
+                let d = Vector2::new(i as f64 * CELL_M, j as f64 * CELL_M) - q;
+                if d.norm() <= CORRIDOR_M + CELL_M * std::f64::consts::SQRT_2 {
+                    let n = nodes.len();
+                    nodes.entry((i, j)).or_insert(n);
+                }
+            }
+        }
+    }
+    let nh = nodes.len();
+    let n = 6 + nh;
+    // Bilinear weights of the 4 corners of w's cell (columns of H).
+    let corners = |w: &Vector2<f64>| -> Option<[(usize, f64); 4]> {
+        let (fx, fy) = (w.x / CELL_M, w.y / CELL_M);
+        let (i, j) = (fx.floor() as i64, fy.floor() as i64);
+        let (u, v) = (fx - i as f64, fy - j as f64);
+        let mut out = [(0, 0.0); 4];
+        for (k, (di, dj)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
+            let idx = *nodes.get(&(i + di, j + dj))?;
+            let wu = if di == 1 { u } else { 1.0 - u };
+            let wv = if dj == 1 { v } else { 1.0 - v };
+            out[k] = (6 + idx, wu * wv);
+        }
+        Some(out)
+    };
+    // Rows: (column, coefficient) lists and the measured height.
+    let mut rows: Vec<(heapless::Vec<(usize, f64), 27>, f64)> = Vec::new();
+    for (si, s) in sensors.iter().enumerate() {
+        let level = tilt_rotation(s.level.roll, s.level.pitch);
+        let first = rows.len();
+        for (t, g) in s.grounds {
+            let Some(pose) = pose_at(traj, *t) else { continue };
+            let q = pose.apply(&body);
+            let Some(cq) = corners(&q) else { continue };
+            // ∇H(q) by central differences one cell apart: exact on a
+            // quadratic road, where the bilinear cell's own slope is off by
+            // up to curvature × half a cell (measured: the relative pitch
+            // went from 0.06° to 0.02° off on the clean loop).
+            let mut grad_q: heapless::Vec<(usize, Vector2<f64>), 16> = heapless::Vec::new();
+            let mut all = true;
+            for (e, sgn) in [(Vector2::x(), 1.0), (Vector2::x(), -1.0), (Vector2::y(), 1.0), (Vector2::y(), -1.0)] {
+                let Some(c) = corners(&(q + sgn * CELL_M * e)) else {
+                    all = false;
+                    break;
+                };
+                for (col, a) in c {
+                    let _ = grad_q.push((col, e * (sgn * a / (2.0 * CELL_M))));
+                }
+            }
+            if !all {
+                continue;
+            }
+            let sensor_pose = pose.compose(&s.mount);
+            for p in g.samples() {
+                let p = level * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                let w = sensor_pose.apply(&Vector2::new(p.x, p.y));
+                let Some(cw) = corners(&w) else { continue };
+                let mut row: heapless::Vec<(usize, f64), 27> = heapless::Vec::new();
+                let _ = row.extend_from_slice(&[(3 * si, p.x), (3 * si + 1, p.y), (3 * si + 2, 1.0)]);
+                let mut add = |c: usize, a: f64| match row.iter_mut().find(|(k, _)| *k == c) {
+                    Some(e) => e.1 += a,
+                    None => {
+                        let _ = row.push((c, a));
+                    }
+                };
+                for (c, a) in cw {
+                    add(c, a);
+                }
+                for (c, a) in cq {
+                    add(c, -a);
+                }
+                for (c, g) in &grad_q {
+                    add(*c, -g.dot(&(w - q)));
+                }
+                rows.push((row, p.z));
+            }
+        }
+        if rows.len() - first < MIN_SAMPLES {
+            return None;
+        }
+    }
+    // Smoothness of H: second differences along both grid axes.
+    let bend_w = (SIGMA_SAMPLE_M / SIGMA_BEND_M).powi(2);
+    let mut bends: Vec<[usize; 3]> = Vec::new();
+    for (&(i, j), &k) in &nodes {
+        for (di, dj) in [(1, 0), (0, 1)] {
+            if let (Some(&a), Some(&b)) = (nodes.get(&(i - di, j - dj)), nodes.get(&(i + di, j + dj))) {
+                bends.push([6 + a, 6 + k, 6 + b]);
+            }
+        }
+    }
+    let mut weights = vec![1.0; rows.len()];
+    let mut x = vec![0.0; n];
+    for pass in 0..3 {
+        let mut ata: HashMap<(usize, usize), f64> = HashMap::with_capacity(rows.len() * 40);
+        let mut atb = vec![0.0; n];
+        let mut put = |r: usize, c: usize, v: f64| *ata.entry((r.max(c), r.min(c))).or_insert(0.0) += v;
+        for ((row, h), w) in rows.iter().zip(&weights) {
+            for (a, &(ca, va)) in row.iter().enumerate() {
+                atb[ca] += w * va * h;
+                for &(cb, vb) in &row[..=a] {
+                    put(ca, cb, w * va * vb);
+                }
+            }
+        }
+        for b in &bends {
+            let c = [1.0, -2.0, 1.0];
+            for a in 0..3 {
+                for d in 0..=a {
+                    put(b[a], b[d], bend_w * c[a] * c[d]);
+                }
+            }
+        }
+        // The gauge (a plane added to H): a ridge far below any data weight.
+        for k in 6..n {
+            put(k, k, 1e-6);
+        }
+        let trips: Vec<Triplet<usize, usize, f64>> = ata.into_iter().map(|((r, c), v)| Triplet::new(r, c, v)).collect();
+        let m = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trips).ok()?;
+        let llt = m.sp_cholesky(Side::Lower).ok()?;
+        let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| atb[i]);
+        let sol = faer::linalg::solvers::Solve::solve(&llt, &rhs);
+        x = (0..n).map(|i| sol[(i, 0)]).collect();
+        if pass == 2 {
+            break;
+        }
+        // Huber weights at 2 σ of the residuals' robust spread.
+        let res: Vec<f64> = rows
+            .iter()
+            .map(|(row, h)| h - row.iter().map(|&(c, v)| v * x[c]).sum::<f64>())
+            .collect();
+        let mut a: Vec<f64> = res.iter().map(|r| r.abs()).collect();
+        a.sort_unstable_by(f64::total_cmp);
+        let k = 2.0 * (1.4826 * a[a.len() / 2]).max(1e-3);
+        weights = res.iter().map(|r| if r.abs() <= k { 1.0 } else { k / r.abs() }).collect();
+    }
+    if x.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    Some([0, 1].map(|si| {
+        let (a, b, c) = (x[3 * si], x[3 * si + 1], x[3 * si + 2]);
+        let l = &sensors[si].level;
+        let v = Vector3::new(-a, -b, 1.0);
+        let up = tilt_rotation(l.roll, l.pitch).transpose() * (v / v.norm());
+        let (roll, pitch) = tilt_from_up(&up);
+        GroundSummary {
+            height: -c / v.norm(),
+            roll,
+            pitch,
+            ..**l
+        }
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::iso_from_xyzrpy;
+    use crate::sim::scene::Ground;
+    use nalgebra::{Isometry3, Point3};
+
+    /// A front and a rear sensor (seeing the ground only 27–60 m away) on a
+    /// vehicle that circles over an undulating road: the road model must
+    /// give both mounts' height and tilt over the road under the wheels,
+    /// where each scan's own view of the ground is tilted by up to 0.4°.
+    #[test]
+    fn recovers_both_mounts_over_an_undulating_road() {
+        let road = Ground {
+            sx: 0.01,
+            sy: -0.005,
+            amp: 0.15,
+            wavelength: 120.0,
+        };
+        let deg = f64::to_radians;
+        let mounts = [
+            iso_from_xyzrpy(1.6, 0.0, 1.9, 0.0, deg(0.3), 0.0),
+            iso_from_xyzrpy(-1.2, 0.05, 1.88, deg(0.3), deg(-0.2), deg(179.2)),
+        ];
+        // The vehicle on the road at time t: a 60 m circle at 10 m/s.
+        let vehicle = |t: f64| -> Isometry3<f64> {
+            let a = t * 10.0 / 60.0;
+            let (x, y, yaw) = (60.0 * a.cos(), 60.0 * a.sin(), a + std::f64::consts::FRAC_PI_2);
+            let (gx, gy) = road.grad(x, y);
+            let (along, left) = (gx * yaw.cos() + gy * yaw.sin(), -gx * yaw.sin() + gy * yaw.cos());
+            iso_from_xyzrpy(x, y, road.z(x, y), left.atan(), -along.atan(), yaw)
+        };
+        let mut traj = Vec::new();
+        let mut grounds: [Vec<(u64, GroundEstimate)>; 2] = [Vec::new(), Vec::new()];
+        for k in 0..600 {
+            let t = k as f64 * 0.1;
+            let stamp = (t * 1e9) as u64;
+            let v = vehicle(t);
+            let front = v * mounts[0];
+            let (_, _, yaw_f) = front.rotation.euler_angles();
+            traj.push(TrajSample {
+                stamp_ns: stamp,
+                pose: Se2::new(front.translation.x, front.translation.y, yaw_f),
+                cov: nalgebra::Matrix3::identity() * 1e-6,
+                ok: true,
+            });
+            for (si, m) in mounts.iter().enumerate() {
+                let s = v * m;
+                let (_, _, yaw) = s.rotation.euler_angles();
+                let mut g = GroundEstimate::prior(0.0, 0.0, 0.0);
+                for r in (27..=60).step_by(3) {
+                    for az in (-60..=60).step_by(10) {
+                        let a = yaw + deg(az as f64);
+                        let (x, y) = (s.translation.x + r as f64 * a.cos(), s.translation.y + r as f64 * a.sin());
+                        let p = s.inverse() * Point3::new(x, y, road.z(x, y));
+                        if (g.n_samples as usize) < g.samples.len() {
+                            g.samples[g.n_samples as usize] = [p.x as f32, p.y as f32, p.z as f32];
+                            g.n_samples += 1;
+                        }
+                    }
+                }
+                grounds[si].push((stamp, g));
+            }
+        }
+        // Levelling a little off the truth (as a drive's median would be).
+        let level = |h: f64, r: f64, p: f64| GroundSummary {
+            height: h,
+            roll: deg(r),
+            pitch: deg(p),
+            std_height: 0.01,
+            std_roll: 1e-3,
+            std_pitch: 1e-3,
+            n: 600,
+            centroid: [40.0, 0.0],
+        };
+        let (lf, lr) = (level(1.92, 0.1, 0.2), level(1.86, 0.4, -0.35));
+        let rel = mounts[0].inverse() * mounts[1];
+        let (_, _, yaw) = rel.rotation.euler_angles();
+        let x = Se2::new(rel.translation.x, rel.translation.y, yaw);
+        let body = Vector2::new(-1.6, 0.0);
+        let out = solve(
+            &traj,
+            [
+                RoadSensor {
+                    grounds: &grounds[0],
+                    level: &lf,
+                    mount: Se2::new(0.0, 0.0, 0.0),
+                },
+                RoadSensor {
+                    grounds: &grounds[1],
+                    level: &lr,
+                    mount: x,
+                },
+            ],
+            body,
+        )
+        .expect("enough samples on the path");
+        for (g, (h, r, p)) in out.iter().zip([(1.9, 0.0, 0.3), (1.88, 0.3, -0.2)]) {
+            assert!((g.height - h).abs() < 0.003, "{g:?}");
+            assert!(
+                (g.roll.to_degrees() - r).abs() < 0.01 && (g.pitch.to_degrees() - p).abs() < 0.01,
+                "{g:?}"
+            );
+        }
+        // Without its samples a sensor gives no answer.
+        let none = solve(
+            &traj,
+            [
+                RoadSensor {
+                    grounds: &grounds[0],
+                    level: &lf,
+                    mount: Se2::new(0.0, 0.0, 0.0),
+                },
+                RoadSensor {
+                    grounds: &[],
+                    level: &lr,
+                    mount: x,
+                },
+            ],
+            body,
+        );
+        assert!(none.is_none());
+    }
+}
