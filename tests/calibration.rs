@@ -104,6 +104,38 @@ fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
 }
 
 #[test]
+fn vertical_follows_the_road_under_the_wheels() {
+    // The sparse suburb (seed 4) and the figure-eight (seed 3): both sensors
+    // see the ground only 27–60 m away, where the undulating road tilts by
+    // tenths of a degree. Medians of per-scan fits were 0.12° off in pitch
+    // (sparse) and 2.2 cm in z (figure-eight); the road model (`road.rs`)
+    // measured 0.013° / 1.9 mm and 0.002° / 0.3 mm. Held to the targets.
+    for (name, path, density, seed) in [("calsparse", PathKind::Loop, 0.3, 4), ("calf8", PathKind::FigureEight, 1.0, 3)] {
+        let mut o = SimOptions {
+            path,
+            seed,
+            ..SimOptions::default()
+        };
+        o.scene.density = density;
+        let d = drive(name, &o);
+        let r = run(d.path(), Method::Full);
+        let (_, _, delta) = errors(d.path(), &r);
+        eprintln!("{name}: {delta:?}, std {:?}", r.std);
+        let ob = r.details.observable;
+        assert!(ob.z && ob.roll && ob.pitch, "{name}: {ob:?}");
+        assert!(delta.z.abs() <= 0.02, "{name}: z error {}", delta.z);
+        assert!(delta.roll_deg.abs() <= 0.1 && delta.pitch_deg.abs() <= 0.1, "{name}: {delta:?}");
+        assert!(
+            delta.z.abs() <= 3.0 * r.std.z
+                && delta.roll_deg.abs() <= 3.0 * r.std.roll_deg
+                && delta.pitch_deg.abs() <= 3.0 * r.std.pitch_deg,
+            "{name}: {delta:?} vs {:?}",
+            r.std
+        );
+    }
+}
+
+#[test]
 fn answer_does_not_depend_on_the_start() {
     let near = run(loop_recording().path(), Method::Full);
     let mut o = SimOptions::default();
