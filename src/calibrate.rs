@@ -247,6 +247,12 @@ pub(crate) fn pose_at(traj: &[TrajSample], t: u64) -> Option<Se2> {
     )
 }
 
+/// Whether a track's ground lock is trusted: the track's median locks onto
+/// the plane most fits agree on; when most disagree with it, it is not.
+fn lock_trusted(d: &SensorData) -> bool {
+    d.grounds.len() >= d.ground_rejected
+}
+
 /// Both sensors' attitude over the road under the vehicle (`road::solve`),
 /// when both saw ground: the vehicle's body point is the vehicle frame's
 /// origin, placed by the reference's nominal mount (a metre off changes
@@ -259,6 +265,11 @@ fn road_vertical(
     gr: &Option<GroundSummary>,
     gt: &Option<GroundSummary>,
 ) -> Option<[GroundSummary; 2]> {
+    // An untrusted lock levelled the samples by a wrong plane; the
+    // summaries stand (and the vertical is flagged).
+    if !(lock_trusted(r) && lock_trusted(t)) {
+        return None;
+    }
     let (gr, gt) = (gr.as_ref()?, gt.as_ref()?);
     let origin = level_iso(gr) * rs.nominal.to_iso().inverse() * nalgebra::Point3::origin();
     crate::road::solve(
@@ -575,8 +586,7 @@ fn observability(
     // the track's median locks onto the plane most of them agree on. When
     // most fits disagree with the lock, the lock is not to be trusted, and
     // the spread of the ones it accepted says nothing.
-    let trusted = |d: &SensorData| d.grounds.len() >= d.ground_rejected;
-    let ground_ok = ground_on_path.0 && ground_on_path.1 && trusted(r) && trusted(t);
+    let ground_ok = ground_on_path.0 && ground_on_path.1 && lock_trusted(r) && lock_trusted(t);
     // The vertical DoF count as determined when both sensors saw ground and
     // the drive's road patches pin them to 5 cm / 0.2° (their spread over
     // the drive is the error a bending road puts into a far-seen plane).
@@ -594,7 +604,7 @@ fn observability(
     // 1°: a roadside plane) levels well enough; one beyond it does not.
     let sane = |d: &SensorData, g: &Option<GroundSummary>, nominal: &PoseDeg| {
         let n = nominal_ground(nominal);
-        trusted(d)
+        lock_trusted(d)
             || g.is_none_or(|g| {
                 (g.height - n.height).abs() <= 0.3
                     && (g.roll - n.roll).abs().to_degrees() <= 1.0
