@@ -22,7 +22,7 @@
 //!    `preprocess::ground::fit`) plus the road's height above the tangent
 //!    plane under the vehicle;
 //! 4. solve (H, A₀, B₀, C₀, A₁, B₁, C₁) by sparse least squares with a weak
-//!    smoothness prior on H and a Huber reweighting.
+//!    smoothness prior on H, reweighted with a Cauchy loss.
 //!
 //! Adding a plane to H leaves every equation unchanged (that is the road's
 //! own slope, which no mount sees): a tiny ridge fixes it. What pins the
@@ -37,7 +37,7 @@ use crate::vertical::GroundSummary;
 use faer::sparse::{SparseColMat, Triplet};
 use faer::Side;
 use nalgebra::{Vector2, Vector3};
-use std::collections::HashMap;
+use rustc_hash::FxHashMap;
 
 /// Grid spacing of the height field (m): a road bends over tens of metres.
 const CELL_M: f64 = 3.0;
@@ -49,6 +49,14 @@ const SIGMA_SAMPLE_M: f64 = 0.02;
 /// σ of H's second difference over one cell (m): curvature up to
 /// ~2·10⁻³ /m² passes (a 500 m vertical curve), a kerb step does not.
 const SIGMA_BEND_M: f64 = 0.02;
+/// Least-squares passes: the first unweighted, then reweighted (Cauchy).
+/// A redescending loss, not Huber: bins of a car's sill or a kerb sit
+/// centimetres above the road on one side of the path, and even at Huber's
+/// linear weight they bend the whole field into a bowl, which reads as
+/// both sensors pitched towards their view (measured: one 0.1 m-noise
+/// drive 0.12° off with Huber, 0.005° with Cauchy; the weights settle in
+/// about five passes).
+const PASSES: usize = 6;
 /// Samples needed per sensor for an answer.
 const MIN_SAMPLES: usize = 200;
 
@@ -70,7 +78,7 @@ pub struct RoadSensor<'a> {
 /// sensor left too few samples on the path.
 pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f64>) -> Option<[GroundSummary; 2]> {
     // Nodes: every grid corner within the corridor of the body's path.
-    let mut nodes: HashMap<(i64, i64), usize> = HashMap::new();
+    let mut nodes: FxHashMap<(i64, i64), usize> = FxHashMap::default();
     let reach = (CORRIDOR_M / CELL_M).ceil() as i64 + 1;
     for s in traj.iter().filter(|s| s.ok) {
         let q = s.pose.apply(&body);
@@ -169,8 +177,9 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     }
     let mut weights = vec![1.0; rows.len()];
     let mut x = vec![0.0; n];
-    for pass in 0..3 {
-        let mut ata: HashMap<(usize, usize), f64> = HashMap::with_capacity(rows.len() * 40);
+    for pass in 0..PASSES {
+        let mut ata: FxHashMap<(usize, usize), f64> = FxHashMap::default();
+        ata.reserve(rows.len() * 4);
         let mut atb = vec![0.0; n];
         let mut put = |r: usize, c: usize, v: f64| *ata.entry((r.max(c), r.min(c))).or_insert(0.0) += v;
         for ((row, h), w) in rows.iter().zip(&weights) {
@@ -199,10 +208,10 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
         let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| atb[i]);
         let sol = faer::linalg::solvers::Solve::solve(&llt, &rhs);
         x = (0..n).map(|i| sol[(i, 0)]).collect();
-        if pass == 2 {
+        if pass + 1 == PASSES {
             break;
         }
-        // Huber weights at 2 σ of the residuals' robust spread.
+        // Cauchy weights at 2 σ of the residuals' robust spread.
         let res: Vec<f64> = rows
             .iter()
             .map(|(row, h)| h - row.iter().map(|&(c, v)| v * x[c]).sum::<f64>())
@@ -210,7 +219,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
         let mut a: Vec<f64> = res.iter().map(|r| r.abs()).collect();
         a.sort_unstable_by(f64::total_cmp);
         let k = 2.0 * (1.4826 * a[a.len() / 2]).max(1e-3);
-        weights = res.iter().map(|r| if r.abs() <= k { 1.0 } else { k / r.abs() }).collect();
+        weights = res.iter().map(|r| 1.0 / (1.0 + (r / k).powi(2))).collect();
     }
     if x.iter().any(|v| !v.is_finite()) {
         return None;

@@ -272,11 +272,12 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
     if els.len() < 10 || els[els.len() * 9 / 10] - els[els.len() / 10] < MIN_ELEVATION_SPREAD {
         return None;
     }
-    let (samples, n_samples) = bin_samples(
-        pts.iter()
-            .filter(|p| (p.z - predict(&model, p)).abs() < cfg.ransac_threshold_m * 0.6),
-        &level,
-    );
+    let inl: Vec<(Vector3<f64>, f64)> = pts
+        .iter()
+        .map(|p| (*p, p.z - predict(&model, p)))
+        .filter(|(_, r)| r.abs() < cfg.ransac_threshold_m * 0.6)
+        .collect();
+    let (samples, n_samples) = bin_samples(&inl, &level);
     let up_level = nrm;
     let up_sensor = level.transpose() * up_level;
     let (roll, pitch) = tilt_from_up(&up_sensor);
@@ -298,32 +299,47 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
     })
 }
 
-/// Means of the inliers (levelled frame) per bin of an even split of their
-/// azimuth and range spans, back in the sensor frame. Means, not points: a
-/// few dozen numbers per scan carry the patch's shape (a bin is a few
-/// metres across; the road bends over tens), and bins of fewer than three
-/// points are left out.
-fn bin_samples<'a>(
-    inl: impl Iterator<Item = &'a Vector3<f64>> + Clone,
-    level: &nalgebra::Rotation3<f64>,
-) -> ([[f32; 3]; GROUND_SAMPLES], u8) {
+/// Ground samples from the inliers (levelled frame, with their residual
+/// to the fitted surface): per bin of an even split of their azimuth and
+/// range spans, the mean of the points within 2.5 σ (robust) of the bin's
+/// median residual, back in the sensor frame. Means, not points: a few
+/// dozen numbers per scan carry the patch's shape (a bin is a few metres
+/// across; the road bends over tens). Trimmed per bin, because what shares
+/// the fit's ±6 cm band with the road (kerbs, low vegetation, a car's
+/// sill) sits above it, and a bias common to the far bins reads as the
+/// road bending (`crate::road`). Bins of fewer than three points are left
+/// out.
+fn bin_samples(inl: &[(Vector3<f64>, f64)], level: &nalgebra::Rotation3<f64>) -> ([[f32; 3]; GROUND_SAMPLES], u8) {
     let polar = |p: &Vector3<f64>| (p.y.atan2(p.x), p.x.hypot(p.y));
     let (mut a0, mut a1, mut r0, mut r1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for p in inl.clone() {
+    for (p, _) in inl {
         let (a, r) = polar(p);
         (a0, a1, r0, r1) = (a0.min(a), a1.max(a), r0.min(r), r1.max(r));
     }
-    let mut acc = [[0.0f64; 4]; GROUND_SAMPLES];
     let bin = |v: f64, lo: f64, hi: f64, n: usize| (((v - lo) / (hi - lo).max(1e-9) * n as f64) as usize).min(n - 1);
-    for p in inl {
-        let (a, r) = polar(p);
-        let k = bin(a, a0, a1, SAMPLE_SECTORS) * SAMPLE_RINGS + bin(r, r0, r1, SAMPLE_RINGS);
-        acc[k] = [acc[k][0] + p.x, acc[k][1] + p.y, acc[k][2] + p.z, acc[k][3] + 1.0];
-    }
+    // (bin, residual, index), sorted: each bin's residuals are a run.
+    let mut keyed: Vec<(usize, f64, usize)> = inl
+        .iter()
+        .enumerate()
+        .map(|(i, (p, r))| {
+            let (a, rr) = polar(p);
+            (bin(a, a0, a1, SAMPLE_SECTORS) * SAMPLE_RINGS + bin(rr, r0, r1, SAMPLE_RINGS), *r, i)
+        })
+        .collect();
+    keyed.sort_unstable_by(|x, y| x.0.cmp(&y.0).then(x.1.total_cmp(&y.1)));
     let mut out = [[0.0f32; 3]; GROUND_SAMPLES];
     let mut n = 0;
-    for a in acc.iter().filter(|a| a[3] >= 3.0) {
-        let m = level.transpose() * Vector3::new(a[0], a[1], a[2]) / a[3];
+    for run in keyed.chunk_by(|x, y| x.0 == y.0).filter(|r| r.len() >= 3) {
+        let med = run[run.len() / 2].1;
+        let mut d: Vec<f64> = run.iter().map(|x| (x.1 - med).abs()).collect();
+        d.sort_unstable_by(f64::total_cmp);
+        let gate = (2.5 * 1.4826 * d[d.len() / 2]).max(0.005);
+        let (mut sum, mut cnt) = (Vector3::zeros(), 0.0);
+        for x in run.iter().filter(|x| (x.1 - med).abs() <= gate) {
+            sum += inl[x.2].0;
+            cnt += 1.0;
+        }
+        let m = level.transpose() * sum / cnt;
         out[n] = [m.x as f32, m.y as f32, m.z as f32];
         n += 1;
     }
