@@ -249,7 +249,9 @@ mod tests {
     /// A front and a rear sensor (seeing the ground only 27–60 m away) on a
     /// vehicle that circles over an undulating road: the road model must
     /// give both mounts' height and tilt over the road under the wheels,
-    /// where each scan's own view of the ground is tilted by up to 0.4°.
+    /// where each scan's own view of the ground is tilted by up to 0.4°, and
+    /// with a seventh of the samples raised 5 cm (plain least squares, one
+    /// pass, fails this: 0.3° in pitch).
     #[test]
     fn recovers_both_mounts_over_an_undulating_road() {
         let road = Ground {
@@ -273,7 +275,7 @@ mod tests {
         };
         let mut traj = Vec::new();
         let mut grounds: [Vec<(u64, GroundEstimate)>; 2] = [Vec::new(), Vec::new()];
-        for k in 0..600 {
+        for k in 0..600i32 {
             let t = k as f64 * 0.1;
             let stamp = (t * 1e9) as u64;
             let v = vehicle(t);
@@ -289,11 +291,13 @@ mod tests {
                 let s = v * m;
                 let (_, _, yaw) = s.rotation.euler_angles();
                 let mut g = GroundEstimate::prior(0.0, 0.0, 0.0);
-                for r in (27..=60).step_by(3) {
-                    for az in (-60..=60).step_by(10) {
+                for r in (27..=60i32).step_by(3) {
+                    for az in (-60..=60i32).step_by(10) {
                         let a = yaw + deg(az as f64);
                         let (x, y) = (s.translation.x + r as f64 * a.cos(), s.translation.y + r as f64 * a.sin());
-                        let p = s.inverse() * Point3::new(x, y, road.z(x, y));
+                        // One bin in seven is a car's sill or a kerb, 5 cm up.
+                        let clutter = if (k + r + az) % 7 == 0 { 0.05 } else { 0.0 };
+                        let p = s.inverse() * Point3::new(x, y, road.z(x, y) + clutter);
                         if (g.n_samples as usize) < g.samples.len() {
                             g.samples[g.n_samples as usize] = [p.x as f32, p.y as f32, p.z as f32];
                             g.n_samples += 1;

@@ -301,8 +301,8 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
 
 /// Ground samples from the inliers (levelled frame, with their residual
 /// to the fitted surface): per bin of an even split of their azimuth and
-/// range spans, the mean of the points within 2.5 σ (robust) of the bin's
-/// median residual, back in the sensor frame. Means, not points: a few
+/// range spans, the mean of the points within 2.5 σ (robust, over the
+/// patch) of the bin's median residual, back in the sensor frame. Means, not points: a few
 /// dozen numbers per scan carry the patch's shape (a bin is a few metres
 /// across; the road bends over tens). Trimmed per bin, because what shares
 /// the fit's ±6 cm band with the road (kerbs, low vegetation, a car's
@@ -327,17 +327,36 @@ fn bin_samples(inl: &[(Vector3<f64>, f64)], level: &nalgebra::Rotation3<f64>) ->
         })
         .collect();
     keyed.sort_unstable_by(|x, y| x.0.cmp(&y.0).then(x.1.total_cmp(&y.1)));
+    // The gate is the noise of the whole patch (most bins are only road), not
+    // of the bin: a bin that is 40 % kerb has a MAD of centimetres.
+    let mut dev: Vec<f64> = inl.iter().map(|(_, r)| *r).collect();
+    dev.sort_unstable_by(f64::total_cmp);
+    let med_all = dev.get(dev.len() / 2).copied().unwrap_or(0.0);
+    for d in dev.iter_mut() {
+        *d = (*d - med_all).abs();
+    }
+    dev.sort_unstable_by(f64::total_cmp);
+    let gate = (2.5 * 1.4826 * dev.get(dev.len() / 2).copied().unwrap_or(0.0)).max(0.005);
     let mut out = [[0.0f32; 3]; GROUND_SAMPLES];
     let mut n = 0;
     for run in keyed.chunk_by(|x, y| x.0 == y.0).filter(|r| r.len() >= 3) {
-        let med = run[run.len() / 2].1;
-        let mut d: Vec<f64> = run.iter().map(|x| (x.1 - med).abs()).collect();
-        d.sort_unstable_by(f64::total_cmp);
-        let gate = (2.5 * 1.4826 * d[d.len() / 2]).max(0.005);
+        // Centre on the bin's median, then on the median of what the gate
+        // kept (the residuals of a run are sorted).
+        let mut c = run[run.len() / 2].1;
+        for _ in 0..2 {
+            let kept: Vec<f64> = run.iter().map(|x| x.1).filter(|r| (r - c).abs() <= gate).collect();
+            if kept.is_empty() {
+                break;
+            }
+            c = kept[kept.len() / 2];
+        }
         let (mut sum, mut cnt) = (Vector3::zeros(), 0.0);
-        for x in run.iter().filter(|x| (x.1 - med).abs() <= gate) {
+        for x in run.iter().filter(|x| (x.1 - c).abs() <= gate) {
             sum += inl[x.2].0;
             cnt += 1.0;
+        }
+        if cnt < 3.0 {
+            continue;
         }
         let m = level.transpose() * sum / cnt;
         out[n] = [m.x as f32, m.y as f32, m.z as f32];
@@ -349,6 +368,33 @@ fn bin_samples(inl: &[(Vector3<f64>, f64)], level: &nalgebra::Rotation3<f64>) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn samples_lie_on_the_ground_despite_a_kerb_in_the_band() {
+        // Level ground 1.9 m below, seen 27–60 m out; in one sector a band
+        // of returns 4 cm up (a kerb, a car's sill): inside the fit's ±6 cm
+        // band, so a plain bin mean would sit ~1 cm up there.
+        let mut rng = Rng::new(3);
+        let mut pts = Vec::new();
+        for _ in 0..4000 {
+            let (r, a) = (rng.range(27.0, 60.0), rng.range(-1.0, 1.0));
+            let up = if a > 0.6 && rng.uniform() < 0.3 { 0.04 } else { 0.0 };
+            pts.push(Vector3::new(r * a.cos(), r * a.sin(), -1.9 + up + 0.005 * rng.normal()));
+        }
+        let g = fit(&pts, &GroundEstimate::prior(1.9, 0.0, 0.0), &GroundConfig::default(), 1).unwrap();
+        assert!(g.n_samples as usize > GROUND_SAMPLES / 2, "{}", g.n_samples);
+        // Each sample within noise (a bin of a few points: 8 mm), and those
+        // beside the kerb on average within 2 mm.
+        let mut side = Vec::new();
+        for s in g.samples() {
+            assert!((s[2] as f64 + 1.9).abs() < 0.008, "{s:?}");
+            if (s[1] as f64).atan2(s[0] as f64) > 0.6 {
+                side.push(s[2] as f64 + 1.9);
+            }
+        }
+        let mean = side.iter().sum::<f64>() / side.len() as f64;
+        assert!(side.len() > 10 && mean.abs() < 0.002, "{mean} over {}", side.len());
+    }
 
     #[test]
     fn recovers_tilted_plane_with_clutter() {
