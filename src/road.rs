@@ -54,7 +54,7 @@ const SIGMA_BEND_M: f64 = 0.02;
 /// centimetres above the road on one side of the path, and even at Huber's
 /// linear weight they bend the whole field into a bowl, which reads as
 /// both sensors pitched towards their view (measured: one 0.1 m-noise
-/// drive 0.12° off with Huber, 0.005° with Cauchy; the weights settle in
+/// drive 0.12° off with Huber, 0.006° with Cauchy; the weights settle in
 /// about five passes).
 const PASSES: usize = 6;
 /// Samples needed per sensor for an answer.
@@ -109,8 +109,10 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
         }
         Some(out)
     };
-    // Rows: (column, coefficient) lists and the measured height.
-    let mut rows: Vec<(heapless::Vec<(usize, f64), 27>, f64)> = Vec::new();
+    // Rows: (column, coefficient) lists and the measured height; single
+    // precision (≤ 27 terms, 224 bytes a row: the daemon's window holds up
+    // to 512 scans a sensor), accumulated in double.
+    let mut rows: Vec<(heapless::Vec<(u32, f32), 27>, f32)> = Vec::new();
     for (si, s) in sensors.iter().enumerate() {
         let level = tilt_rotation(s.level.roll, s.level.pitch);
         let first = rows.len();
@@ -120,8 +122,8 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
             let Some(cq) = corners(&q) else { continue };
             // ∇H(q) by central differences one cell apart: exact on a
             // quadratic road, where the bilinear cell's own slope is off by
-            // up to curvature × half a cell (measured: the relative pitch
-            // went from 0.06° to 0.02° off on the clean loop).
+            // up to curvature × half a cell (measured on the clean loop: the
+            // relative pitch 0.087° → 0.062° off, with 48 samples a scan).
             let mut grad_q: heapless::Vec<(usize, Vector2<f64>), 16> = heapless::Vec::new();
             let mut all = true;
             for (e, sgn) in [(Vector2::x(), 1.0), (Vector2::x(), -1.0), (Vector2::y(), 1.0), (Vector2::y(), -1.0)] {
@@ -141,12 +143,13 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
                 let p = level * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
                 let w = sensor_pose.apply(&Vector2::new(p.x, p.y));
                 let Some(cw) = corners(&w) else { continue };
-                let mut row: heapless::Vec<(usize, f64), 27> = heapless::Vec::new();
-                let _ = row.extend_from_slice(&[(3 * si, p.x), (3 * si + 1, p.y), (3 * si + 2, 1.0)]);
-                let mut add = |c: usize, a: f64| match row.iter_mut().find(|(k, _)| *k == c) {
-                    Some(e) => e.1 += a,
+                let mut row: heapless::Vec<(u32, f32), 27> = heapless::Vec::new();
+                let (c0, x0, y0) = (3 * si as u32, p.x as f32, p.y as f32);
+                let _ = row.extend_from_slice(&[(c0, x0), (c0 + 1, y0), (c0 + 2, 1.0)]);
+                let mut add = |c: usize, a: f64| match row.iter_mut().find(|(k, _)| *k as usize == c) {
+                    Some(e) => e.1 += a as f32,
                     None => {
-                        let _ = row.push((c, a));
+                        let _ = row.push((c as u32, a as f32));
                     }
                 };
                 for (c, a) in cw {
@@ -158,7 +161,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
                 for (c, g) in &grad_q {
                     add(*c, -g.dot(&(w - q)));
                 }
-                rows.push((row, p.z));
+                rows.push((row, p.z as f32));
             }
         }
         if rows.len() - first < MIN_SAMPLES {
@@ -184,9 +187,10 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
         let mut put = |r: usize, c: usize, v: f64| *ata.entry((r.max(c), r.min(c))).or_insert(0.0) += v;
         for ((row, h), w) in rows.iter().zip(&weights) {
             for (a, &(ca, va)) in row.iter().enumerate() {
-                atb[ca] += w * va * h;
+                let (ca, va) = (ca as usize, va as f64);
+                atb[ca] += w * va * *h as f64;
                 for &(cb, vb) in &row[..=a] {
-                    put(ca, cb, w * va * vb);
+                    put(ca, cb as usize, w * va * vb as f64);
                 }
             }
         }
@@ -214,7 +218,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
         // Cauchy weights at 2 σ of the residuals' robust spread.
         let res: Vec<f64> = rows
             .iter()
-            .map(|(row, h)| h - row.iter().map(|&(c, v)| v * x[c]).sum::<f64>())
+            .map(|(row, h)| *h as f64 - row.iter().map(|&(c, v)| v as f64 * x[c as usize]).sum::<f64>())
             .collect();
         let mut a: Vec<f64> = res.iter().map(|r| r.abs()).collect();
         a.sort_unstable_by(f64::total_cmp);
