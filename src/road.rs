@@ -75,7 +75,7 @@ pub struct RoadSensor<'a> {
 /// reference's trajectory, with the vehicle's body point `body` in the
 /// reference's levelled frame. Returns each sensor's height, roll and pitch
 /// over the road under the vehicle (the summaries' σ kept), or None when a
-/// sensor left too few samples on the path.
+/// sensor left too few samples on the path or the drive was too short.
 pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f64>) -> Option<[GroundSummary; 2]> {
     // Nodes: every grid corner within the corridor of the body's path.
     let mut nodes: FxHashMap<(i64, i64), usize> = FxHashMap::default();
@@ -92,6 +92,24 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
                 }
             }
         }
+    }
+    // The model stands on the road the vehicle drove over after (or
+    // before) seeing it: a drive shorter than twice the typical ground
+    // range leaves most samples beyond its ends, and the bowl direction
+    // unpinned (the 17 m KITTI split: 0.6° in pitch, against 0.16° for the
+    // medians). Then the summaries stand.
+    let travelled: f64 = traj.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum();
+    let mut ranges: Vec<f32> = sensors
+        .iter()
+        .flat_map(|s| s.grounds.iter().flat_map(|(_, g)| g.samples().iter().map(|p| p[0].hypot(p[1]))))
+        .collect();
+    if ranges.is_empty() {
+        return None;
+    }
+    let mid = ranges.len() / 2;
+    let (_, median_range, _) = ranges.select_nth_unstable_by(mid, f32::total_cmp);
+    if travelled < 2.0 * *median_range as f64 {
+        return None;
     }
     let nh = nodes.len();
     let n = 6 + nh;
@@ -369,5 +387,23 @@ mod tests {
             body,
         );
         assert!(none.is_none());
+        // Nor does a drive shorter than twice the ground's range (50 m).
+        let short = solve(
+            &traj[..50],
+            [
+                RoadSensor {
+                    grounds: &grounds[0],
+                    level: &lf,
+                    mount: Se2::new(0.0, 0.0, 0.0),
+                },
+                RoadSensor {
+                    grounds: &grounds[1],
+                    level: &lr,
+                    mount: x,
+                },
+            ],
+            body,
+        );
+        assert!(short.is_none());
     }
 }
