@@ -345,23 +345,20 @@ mod tests {
         let (_, _, yaw) = rel.rotation.euler_angles();
         let x = Se2::new(rel.translation.x, rel.translation.y, yaw);
         let body = Vector2::new(-1.6, 0.0);
-        let out = solve(
-            &traj,
-            [
-                RoadSensor {
-                    grounds: &grounds[0],
-                    level: &lf,
-                    mount: Se2::new(0.0, 0.0, 0.0),
-                },
-                RoadSensor {
-                    grounds: &grounds[1],
-                    level: &lr,
-                    mount: x,
-                },
-            ],
-            body,
-        )
-        .expect("enough samples on the path");
+        let run = |traj: &[TrajSample], rear: &[(u64, GroundEstimate)]| {
+            let front = RoadSensor {
+                grounds: &grounds[0],
+                level: &lf,
+                mount: Se2::new(0.0, 0.0, 0.0),
+            };
+            let rear = RoadSensor {
+                grounds: rear,
+                level: &lr,
+                mount: x,
+            };
+            solve(traj, [front, rear], body)
+        };
+        let out = run(&traj, &grounds[1]).expect("enough samples on the path");
         for (g, (h, r, p)) in out.iter().zip([(1.9, 0.0, 0.3), (1.88, 0.3, -0.2)]) {
             assert!((g.height - h).abs() < 0.003, "{g:?}");
             assert!(
@@ -370,40 +367,8 @@ mod tests {
             );
         }
         // Without its samples a sensor gives no answer.
-        let none = solve(
-            &traj,
-            [
-                RoadSensor {
-                    grounds: &grounds[0],
-                    level: &lf,
-                    mount: Se2::new(0.0, 0.0, 0.0),
-                },
-                RoadSensor {
-                    grounds: &[],
-                    level: &lr,
-                    mount: x,
-                },
-            ],
-            body,
-        );
-        assert!(none.is_none());
+        assert!(run(&traj, &[]).is_none());
         // Nor does a drive shorter than twice the ground's range (50 m).
-        let short = solve(
-            &traj[..50],
-            [
-                RoadSensor {
-                    grounds: &grounds[0],
-                    level: &lf,
-                    mount: Se2::new(0.0, 0.0, 0.0),
-                },
-                RoadSensor {
-                    grounds: &grounds[1],
-                    level: &lr,
-                    mount: x,
-                },
-            ],
-            body,
-        );
-        assert!(short.is_none());
+        assert!(run(&traj[..50], &grounds[1]).is_none());
     }
 }
