@@ -6,6 +6,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::{iso_from_xyzrpy, se2_of_iso, tilt_rotation, PoseDeg, Se2};
 use crate::gpis::cell::SurfacePoint;
+use crate::handeye::pairs::travelled;
 use crate::handeye::{motion_pairs, solve, Excitation, HandEyeConfig, HandEyeSolution, PairConfig, PairStats, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
 use crate::recording::Recording;
@@ -423,7 +424,6 @@ pub fn calibrate_pair(
         )));
     }
     let nominal = rs.nominal.to_iso().inverse() * ts.nominal.to_iso();
-    let travelled = |tr: &[TrajSample]| tr.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum::<f64>();
     let (gr, gt) = (summarize(&r.grounds, travelled(&r.traj)), summarize(&t.grounds, travelled(&t.traj)));
     let gr_ = gr.unwrap_or_else(|| nominal_ground(&rs.nominal));
     let gt_ = gt.unwrap_or_else(|| nominal_ground(&ts.nominal));

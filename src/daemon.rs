@@ -22,6 +22,7 @@ use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
 use crate::gpis::cell::SurfacePoint;
 use crate::handeye::drift::{chi2_quantile, chi2_survival};
+use crate::handeye::pairs::travelled;
 use crate::handeye::TrajSample;
 use crate::ipc::{self, messages as msg};
 use crate::monitor::{PairMonitor, HISTORY};
@@ -700,10 +701,9 @@ fn pair_thread(
         }
         // The planar extrinsic under test lives in levelled frames: re-level
         // it with the grounds seen so far.
-        let dist = |tr: &[TrajSample]| tr.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum::<f64>();
         let (hr, ht) = monitor.histories();
-        let gr = summarize(&wr.grounds, dist(&hr)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, rs).nominal));
-        let gt = summarize(&wt.grounds, dist(&ht)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, ts).nominal));
+        let gr = summarize(&wr.grounds, travelled(&hr)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, rs).nominal));
+        let gt = summarize(&wt.grounds, travelled(&ht)).unwrap_or_else(|| nominal_ground(&info(&deployed_sensors, ts).nominal));
         monitor.set_deployed(planar_of(&deployed.to_iso(), &gr, &gt));
 
         if let Some(d) = monitor.poll() {

@@ -31,7 +31,7 @@
 
 use crate::calibrate::pose_at;
 use crate::geometry::{tilt_from_up, tilt_rotation, Se2};
-use crate::handeye::pairs::TrajSample;
+use crate::handeye::pairs::{travelled, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
 use crate::vertical::GroundSummary;
 use faer::sparse::{SparseColMat, Triplet};
@@ -98,7 +98,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     // range leaves most samples beyond its ends, and the bowl direction
     // unpinned (the 17 m KITTI split: 0.6° in pitch, against 0.16° for the
     // medians). Then the summaries stand.
-    let travelled: f64 = traj.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum();
+    let driven = travelled(traj);
     let mut ranges: Vec<f32> = sensors
         .iter()
         .flat_map(|s| s.grounds.iter().flat_map(|(_, g)| g.samples().iter().map(|p| p[0].hypot(p[1]))))
@@ -108,7 +108,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     }
     let mid = ranges.len() / 2;
     let (_, median_range, _) = ranges.select_nth_unstable_by(mid, f32::total_cmp);
-    if travelled < 2.0 * *median_range as f64 {
+    if driven < 2.0 * *median_range as f64 {
         return None;
     }
     let nh = nodes.len();

@@ -18,6 +18,11 @@ pub struct TrajSample {
     pub ok: bool,
 }
 
+/// Distance travelled along a trajectory (m).
+pub fn travelled(traj: &[TrajSample]) -> f64 {
+    traj.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum()
+}
+
 /// A pair of simultaneous relative motions.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MotionPair {
