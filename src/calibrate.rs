@@ -254,6 +254,25 @@ fn lock_trusted(d: &SensorData) -> bool {
     d.grounds.len() >= d.ground_rejected
 }
 
+/// The σ of a ground the track's lock is not trusted on: at least its
+/// distance from the nominal mount. Most fits disagreed with the lock, so
+/// the data cannot say whether the lock or the nominal is the ground; the
+/// vertical is flagged, and its σ says by how much it may be off (seed 8
+/// at 0.1 m range noise: a front lock 1.88 m and 3.5° off, σ 8 cm and
+/// 0.23° before).
+fn undecided_spread(d: &SensorData, g: GroundSummary, nominal: &PoseDeg) -> GroundSummary {
+    if lock_trusted(d) {
+        return g;
+    }
+    let n = nominal_ground(nominal);
+    GroundSummary {
+        std_height: g.std_height.max((g.height - n.height).abs()),
+        std_roll: g.std_roll.max((g.roll - n.roll).abs()),
+        std_pitch: g.std_pitch.max((g.pitch - n.pitch).abs()),
+        ..g
+    }
+}
+
 /// Both sensors' attitude over the road under the vehicle (`road::solve`),
 /// when both saw ground: the vehicle's body point is the vehicle frame's
 /// origin, placed by the reference's nominal mount (a metre off changes
@@ -444,6 +463,7 @@ pub fn calibrate_pair(
     };
     let (gr_, gt_) = road_vertical(rs, r, t, &x, &gr, &gt).map_or((gr_, gt_), |[a, b]| (a, b));
     let t_rt = compose(&x, &gr_, &gt_);
+    let (gr_, gt_) = (undecided_spread(r, gr_, &rs.nominal), undecided_spread(t, gt_, &ts.nominal));
     let ex = he.map(|h| h.excitation);
     let obs = ex.map_or([false; 3], |e| e.observable);
     let (observable, ground_on_path) = observability(rs, ts, r, t, &gr, &gt, &obs);

@@ -104,6 +104,34 @@ fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
 }
 
 #[test]
+fn a_lock_on_a_wrong_plane_is_flagged_and_its_sigma_covers_it() {
+    // Seed 8 at 0.1 m range noise: the front's ground lock settles on a
+    // plane 1.9 m and 3.5° off, and most later fits disagree with it. The
+    // vertical and x, y must be flagged, and the vertical's σ must say how
+    // far off it may be (it was 8 cm and 0.23°: the spread of the fits the
+    // wrong lock accepted).
+    let d = drive(
+        "callock",
+        &SimOptions {
+            range_noise: 0.1,
+            seed: 8,
+            ..SimOptions::default()
+        },
+    );
+    let r = run(d.path(), Method::Full);
+    let (_, _, delta) = errors(d.path(), &r);
+    eprintln!("seed 8: {:?}, {delta:?}, std {:?}", r.details.observable, r.std);
+    let o = r.details.observable;
+    assert_eq!(r.status, Status::InsufficientExcitation, "{:?}", r.details);
+    assert!(!o.x && !o.y && !o.z && !o.roll && !o.pitch, "{o:?}");
+    assert!(
+        delta.z.abs() <= 3.0 * r.std.z && delta.roll_deg.abs() <= 3.0 * r.std.roll_deg && delta.pitch_deg.abs() <= 3.0 * r.std.pitch_deg,
+        "{delta:?} vs {:?}",
+        r.std
+    );
+}
+
+#[test]
 fn vertical_follows_the_road_under_the_wheels() {
     // The sparse suburb (seed 4) and the figure-eight (seed 3): both sensors
     // see the ground only 27–60 m away, where the undulating road tilts by
