@@ -264,13 +264,20 @@ fn undecided_spread(d: &SensorData, g: GroundSummary, nominal: &PoseDeg) -> Grou
     if lock_trusted(d) {
         return g;
     }
-    let n = nominal_ground(nominal);
+    let [dh, dr, dp] = off_nominal(&g, nominal);
     GroundSummary {
-        std_height: g.std_height.max((g.height - n.height).abs()),
-        std_roll: g.std_roll.max((g.roll - n.roll).abs()),
-        std_pitch: g.std_pitch.max((g.pitch - n.pitch).abs()),
+        std_height: g.std_height.max(dh),
+        std_roll: g.std_roll.max(dr),
+        std_pitch: g.std_pitch.max(dp),
         ..g
     }
+}
+
+/// How far a ground summary is from the nominal mount's: |height (m)|,
+/// |roll (rad)|, |pitch (rad)|.
+fn off_nominal(g: &GroundSummary, nominal: &PoseDeg) -> [f64; 3] {
+    let n = nominal_ground(nominal);
+    [(g.height - n.height).abs(), (g.roll - n.roll).abs(), (g.pitch - n.pitch).abs()]
 }
 
 /// Both sensors' attitude over the road under the vehicle (`road::solve`),
@@ -623,12 +630,10 @@ fn observability(
     // An untrusted lock within a mount's tolerance of the nominal (0.3 m,
     // 1°: a roadside plane) levels well enough; one beyond it does not.
     let sane = |d: &SensorData, g: &Option<GroundSummary>, nominal: &PoseDeg| {
-        let n = nominal_ground(nominal);
         lock_trusted(d)
             || g.is_none_or(|g| {
-                (g.height - n.height).abs() <= 0.3
-                    && (g.roll - n.roll).abs().to_degrees() <= 1.0
-                    && (g.pitch - n.pitch).abs().to_degrees() <= 1.0
+                let [dh, dr, dp] = off_nominal(&g, nominal);
+                dh <= 0.3 && dr.to_degrees() <= 1.0 && dp.to_degrees() <= 1.0
             })
     };
     let levelled = sane(r, gr, &rs.nominal) && sane(t, gt, &ts.nominal);

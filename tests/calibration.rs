@@ -28,6 +28,18 @@ fn drive(name: &str, o: &SimOptions) -> common::TempDir {
     d
 }
 
+/// The default loop with 0.1 m range noise, for a seed.
+fn noisy_drive(name: &str, seed: u64) -> common::TempDir {
+    drive(
+        name,
+        &SimOptions {
+            range_noise: 0.1,
+            seed,
+            ..SimOptions::default()
+        },
+    )
+}
+
 fn run(dir: &std::path::Path, method: Method) -> CalibrationResult {
     let rec = Recording::open(dir).unwrap();
     calibrate(&rec, &CalibrationConfig::default(), method, &|_| {}).unwrap().remove(0)
@@ -82,14 +94,7 @@ fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
     // 3 cm / 0.05° (measured 1.6 cm / 0.021°), and to the reported σ. Yaw
     // was 0.063° while the map's fusion moved noisy walls sideways (six
     // scenes: 0.045–0.087°, all one sign; now within ±0.031°).
-    let d = drive(
-        "calnoise",
-        &SimOptions {
-            range_noise: 0.1,
-            seed: 6,
-            ..SimOptions::default()
-        },
-    );
+    let d = noisy_drive("calnoise", 6);
     let r = run(d.path(), Method::Full);
     assert_eq!(r.status, Status::Converged, "{:?}", r.details);
     let (planar, yaw, delta) = errors(d.path(), &r);
@@ -110,14 +115,7 @@ fn a_lock_on_a_wrong_plane_is_flagged_and_its_sigma_covers_it() {
     // vertical and x, y must be flagged, and the vertical's σ must say how
     // far off it may be (it was 8 cm and 0.23°: the spread of the fits the
     // wrong lock accepted).
-    let d = drive(
-        "callock",
-        &SimOptions {
-            range_noise: 0.1,
-            seed: 8,
-            ..SimOptions::default()
-        },
-    );
+    let d = noisy_drive("callock", 8);
     let r = run(d.path(), Method::Full);
     let (_, _, delta) = errors(d.path(), &r);
     eprintln!("seed 8: {:?}, {delta:?}, std {:?}", r.details.observable, r.std);
