@@ -220,7 +220,7 @@ fn run_sensor(
         if want_cloud && ok {
             // The bev-icp baseline's raw accumulated cloud, thinned by a 0.2 m voxel set.
             for b in track.last_bev() {
-                let q = u.pose.apply(&b.p);
+                let q = u.scan_pose.apply(&b.p);
                 if voxels.insert(((q.x * 5.0).floor() as i64, (q.y * 5.0).floor() as i64)) {
                     run.cloud.push(q);
                 }
@@ -690,4 +690,45 @@ fn pca_normals(cloud: &[nalgebra::Vector2<f64>]) -> Vec<Option<nalgebra::Vector2
             Some(e.eigenvectors.column(i).into_owned())
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_untrusted_lock_gets_a_sigma_that_covers_the_nominal() {
+        // A lock 1.9 m and 3.5° below the nominal with a tight spread: most
+        // fits disagreed with it, so its σ must reach the nominal.
+        let nominal = PoseDeg {
+            z: 1.9,
+            ..PoseDeg::default()
+        };
+        let g = GroundSummary {
+            height: 0.02,
+            roll: 0.0,
+            pitch: -3.5f64.to_radians(),
+            std_height: 0.08,
+            std_roll: 0.001,
+            std_pitch: 0.004,
+            n: 200,
+            centroid: [30.0, 0.0],
+        };
+        let fits = |n: usize| (0..n as u64).map(|k| (k, GroundEstimate::prior(0.02, 0.0, -0.06))).collect();
+        let untrusted = SensorData {
+            grounds: fits(200),
+            ground_rejected: 400,
+            ..SensorData::default()
+        };
+        let s = undecided_spread(&untrusted, g, &nominal);
+        assert!(s.std_height >= 1.88 && s.std_pitch >= 3.5f64.to_radians() - 1e-12, "{s:?}");
+        assert_eq!((s.height, s.pitch), (g.height, g.pitch));
+        // Trusted: the data's own spread stands.
+        let trusted = SensorData {
+            grounds: fits(400),
+            ground_rejected: 200,
+            ..SensorData::default()
+        };
+        assert_eq!(undecided_spread(&trusted, g, &nominal), g);
+    }
 }

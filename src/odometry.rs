@@ -95,12 +95,15 @@ pub struct Registration {
 
 /// Registers `scan` (levelled sensor frame) against `map` starting from `init`.
 /// `None` when too few points see the field.
-/// `prior_weight` scales the information of the prediction prior: 1 for a
+/// The prior sits at `prior_at` (the motion prediction; a recovery starts
+/// from its ICP pose but stays held to the prediction where the scan says
+/// nothing). `prior_weight` scales its information: 1 for a
 /// constant-velocity prediction, 0 when there is no velocity yet.
 pub fn register(
     map: &GpisMap,
     scan: &[BevPoint],
     init: Se2,
+    prior_at: Se2,
     prior_weight: f64,
     cfg: &OdometryConfig,
     scratch: &mut Vec<f64>,
@@ -196,9 +199,9 @@ pub fn register(
         // degenerate direction (a corridor, a sparse scene) from wandering.
         let s2 = (cost / wsum).max(1e-5);
         let dp = Vector3::new(
-            pose.x - init.x,
-            pose.y - init.y,
-            crate::geometry::wrap_angle(pose.theta - init.theta),
+            pose.x - prior_at.x,
+            pose.y - prior_at.y,
+            crate::geometry::wrap_angle(pose.theta - prior_at.theta),
         );
         let a = h / s2 + prior;
         let b = g / s2 + prior * dp;
@@ -282,7 +285,7 @@ mod tests {
             ..OdometryConfig::default()
         };
         for cfg in [all, OdometryConfig::default()] {
-            let reg = register(&map, &moved, Se2::IDENTITY, 0.0, &cfg, &mut s).unwrap();
+            let reg = register(&map, &moved, Se2::IDENTITY, Se2::IDENTITY, 0.0, &cfg, &mut s).unwrap();
             let e = reg.pose.compose(&truth.inverse());
             eprintln!(
                 "known-motion error (max_var {}): {:.4} mm, {:.5} deg, {reg:?}",
@@ -310,6 +313,7 @@ mod tests {
             let reg = register(
                 &map,
                 &moved_by(&bev, &truth),
+                Se2::IDENTITY,
                 Se2::IDENTITY,
                 0.0,
                 &OdometryConfig::default(),

@@ -75,8 +75,12 @@ pub enum PoseSource {
 pub struct TrackUpdate {
     /// Scan stamp (ns).
     pub stamp_ns: u64,
-    /// Planar pose of the levelled sensor frame in the odometry frame.
+    /// Planar pose of the levelled sensor frame in the odometry frame, at
+    /// the scan's stamp.
     pub pose: Se2,
+    /// The pose at the time the scan's de-skewed BEV points are expressed
+    /// at (the middle of the sweep; `pose` for scans without point times).
+    pub scan_pose: Se2,
     /// Its covariance (x, y, yaw).
     pub cov: Matrix3<f64>,
     /// This scan's ground estimate, when the ground was seen.
@@ -128,13 +132,19 @@ pub struct SensorTrack {
     scratch: Preprocessed,
     qbuf: Vec<f64>,
     pose: Se2,
-    /// Body-frame velocity (vx, vy, ω) per second.
+    /// The pose at the last scan's reference time (see `TrackUpdate::scan_pose`).
+    scan_pose: Se2,
+    /// That reference time, in seconds after the last stamp.
+    last_t_ref: f64,
+    /// Body-frame velocity (vx, vy, ω) per second, between the last two
+    /// scans' reference times: the motion prediction and the next de-skew.
     vel: Vector3<f64>,
-    /// The smoothed velocity used to de-skew.
-    deskew_vel: Vector3<f64>,
     last_stamp: Option<u64>,
     last_map_stamp: Option<u64>,
+    /// Where the ground is searched for: the nominal mounting, never the
+    /// lock (see step 4 of `process`).
     prior: GroundEstimate,
+    /// The levelling attitude: the median of the recent accepted fits.
     level: GroundEstimate,
     level0: Option<GroundEstimate>,
     counters: TrackCounters,
@@ -157,13 +167,22 @@ pub struct SensorTrack {
 /// Consecutive unregistered scans after which the map restarts.
 const LOST_RESET_SCANS: u32 = 5;
 
+/// How far a recovered pose may sit from the motion prediction beyond
+/// what `MAX_ACCEL` explains (m): the prediction's own error at a turn's
+/// onset (a 2.8 m lever × a yaw-rate step of 40°/s over 0.1 s is 0.2 m).
+const RECOVERY_SLACK_M: f64 = 0.3;
+
+/// A road vehicle's acceleration bound (m/s², about 1 g).
+const MAX_ACCEL: f64 = 10.0;
+
 /// Ground estimates in the levelling median.
 const GROUND_WINDOW: usize = 15;
 
 impl SensorTrack {
     /// A track for a sensor mounted at `nominal` (its pose in the vehicle
-    /// frame), which gives the first ground prior: the vehicle frame's
-    /// origin is taken to be on the ground.
+    /// frame), which says where to search for the ground: the vehicle
+    /// frame's origin is taken to be on the ground (the search widens when
+    /// it finds none there).
     pub fn new(name: &str, nominal: &PoseDeg, cfg: TrackConfig) -> Self {
         let prior = GroundEstimate::prior(nominal.z, nominal.roll_deg.to_radians(), nominal.pitch_deg.to_radians());
         SensorTrack {
@@ -173,8 +192,9 @@ impl SensorTrack {
             scratch: Preprocessed::default(),
             qbuf: Vec::new(),
             pose: Se2::IDENTITY,
+            scan_pose: Se2::IDENTITY,
+            last_t_ref: 0.0,
             vel: Vector3::zeros(),
-            deskew_vel: Vector3::zeros(),
             last_stamp: None,
             last_map_stamp: None,
             prior,
@@ -204,7 +224,12 @@ impl SensorTrack {
         // No velocity before the second scan is registered: "de-skewing" the
         // second scan with zero motion would let the map restart below from
         // a skewed scan, which every later, de-skewed scan then disagrees with.
-        let deskew = (dt > 0.0 && dt < 0.5 && self.counters.scans >= 2).then_some(self.deskew_vel);
+        // The raw last velocity, not a low-passed one: with scans de-skewed
+        // to mid-sweep (see `Preprocessor::run`) its error no longer feeds
+        // back into the pose it is measured from. Measured on four timed
+        // drives: half the drift of a 0.3 low-pass, whose lag in turns was
+        // the error (the same gain at the sweep's start diverged).
+        let deskew = (dt > 0.0 && dt < 0.5 && self.counters.scans >= 2).then_some(self.vel);
         let mut pre = std::mem::take(&mut self.scratch);
         let res = self.pre.run(scan, &self.prior, &self.level, deskew, &mut pre);
         self.counters.invalid_points.merge(&pre.drops);
@@ -217,7 +242,12 @@ impl SensorTrack {
 
         // 1. Predict with constant velocity; 2. register on the field.
         let mut reg_info = (0, 0);
-        let pred = self.pose.compose(&Se2::new(self.vel.x * dt, self.vel.y * dt, self.vel.z * dt));
+        // Poses are estimated at each scan's reference time (mid-sweep when
+        // de-skewed), so the step runs between those times.
+        let step = dt + pre.t_ref - self.last_t_ref;
+        let pred = self
+            .scan_pose
+            .compose(&Se2::new(self.vel.x * step, self.vel.y * step, self.vel.z * step));
         // The first map of a sensor with per-point times was built before
         // any velocity was known, i.e. from skewed scans (0.8 m across the
         // cut at 8 m/s); a de-skewed scan registered on it lands off by up
@@ -248,7 +278,7 @@ impl SensorTrack {
         } else {
             // No velocity yet (the second scan, or after a gap): no prior.
             let pw = if self.counters.scans <= 2 || dt >= 1.0 { 0.0 } else { 1.0 };
-            let mut reg = register(&self.map, &pre.bev, pred, pw, &self.cfg.odometry, &mut self.qbuf);
+            let mut reg = register(&self.map, &pre.bev, pred, pred, pw, &self.cfg.odometry, &mut self.qbuf);
             let frac = |r: &Option<crate::odometry::Registration>| r.map_or(0.0, |r| r.inliers as f64 / pre.bev.len().max(1) as f64);
             // Before the first velocity estimate the prediction is a guess: use the wide basin too.
             if frac(&reg) < 0.6 * self.quality || self.counters.scans <= 2 {
@@ -257,8 +287,24 @@ impl SensorTrack {
                 self.counters.recoveries += 1;
                 let src: Vec<nalgebra::Vector2<f64>> = pre.bev.iter().step_by((pre.bev.len() / 600).max(1)).map(|b| b.p).collect();
                 if let Some(c) = self.surface.align(&src, None, pred, &[3.0, 2.0, 1.2, 0.7, 0.4], 4, 0.2) {
-                    let again = register(&self.map, &pre.bev, c.pose, pw, &self.cfg.odometry, &mut self.qbuf);
-                    if frac(&again) > frac(&reg) {
+                    let again = register(&self.map, &pre.bev, c.pose, pred, pw, &self.cfg.odometry, &mut self.qbuf);
+                    // A few more inliers are not enough far from the motion
+                    // prediction: where new structure enters a sparse view, a
+                    // pose a metre off can explain a little more of the scan
+                    // than the right one (measured: a rear track jumped from
+                    // −8 to +2.8 m/s in one scan on 0.34 against 0.29 of its
+                    // points, and oscillated for a second). Within what a
+                    // hard manoeuvre explains (1 g over the interval, plus
+                    // the prediction's slack) more is enough; beyond it the
+                    // recovery must explain twice as much (a track whose
+                    // field registration failed outright recovers on 0.4–1.0
+                    // against 0–0.2).
+                    let near = |r: &crate::odometry::Registration| {
+                        let d = pred.inverse().compose(&r.pose);
+                        pw == 0.0 || d.x.hypot(d.y) <= RECOVERY_SLACK_M + 0.5 * MAX_ACCEL * dt * dt
+                    };
+                    let (fa, fr) = (frac(&again), frac(&reg));
+                    if fa > fr && again.as_ref().is_some_and(|a| near(a) || fa >= 2.0 * fr) {
                         reg = again;
                     }
                 }
@@ -278,26 +324,30 @@ impl SensorTrack {
                 }
             }
         };
-        // 3. Motion model.
-        if dt > 0.0 && dt < 1.0 {
-            let d = self.pose.inverse().compose(&pose);
-            self.vel = Vector3::new(d.x, d.y, d.theta) / dt;
-            // De-skewing with the raw last step closes a loop: a yaw error
-            // becomes a yaw-rate error that turns the next scan the other
-            // way (measured: a growing oscillation on a rear sensor). A
-            // low-passed velocity breaks it, at some lag in turns.
-            self.deskew_vel = if self.counters.scans <= 2 {
-                self.vel
-            } else {
-                self.deskew_vel * 0.7 + self.vel * 0.3
-            };
+        // 3. Motion model, between the scans' reference times.
+        if dt > 0.0 && dt < 1.0 && step > 0.0 {
+            let d = self.scan_pose.inverse().compose(&pose);
+            self.vel = Vector3::new(d.x, d.y, d.theta) / step;
         } else {
             self.vel = Vector3::zeros();
         }
+        let scan_pose = pose;
+        // The pose at the stamp, back along the velocity just measured (not
+        // the de-skew's: that would feed its error back into the track).
+        let pose = scan_pose.compose(&Se2::new(-self.vel.x * pre.t_ref, -self.vel.y * pre.t_ref, -self.vel.z * pre.t_ref));
+        self.scan_pose = scan_pose;
+        self.last_t_ref = pre.t_ref;
         self.pose = pose;
         // 4. Ground: a rigid mount moves slowly, so the levelling attitude
         // is the median of the recent estimates; once it is established, an
         // estimate far from it (a roof, a ramp, a single ring) is rejected.
+        // The search itself (candidate and RANSAC gates) stays centred on
+        // the nominal mounting. Centred on the lock, it let the lock walk:
+        // a sensor that sees the ground only from 27 m out fits planes
+        // that scatter by ±0.3 m / ±1.5°, each lower fit moved the gates
+        // down, and the lock ended on the bottom ring's cone through the
+        // sensor (measured: 1.9 m → 0.3 m and −3.3° over 60 s, most fits
+        // "agreeing"). Fits from a fixed search are independent of the lock.
         let mut ground = pre.ground;
         if ground.is_none() && self.ground_window.is_empty() {
             // Still no ground after a while: the nominal height may not be
@@ -335,8 +385,14 @@ impl SensorTrack {
                 };
                 if self.level0.is_none() && self.ground_window.len() >= GROUND_WINDOW {
                     self.level0 = Some(self.level);
+                    // A search that had to widen to find any ground (the
+                    // nominal z is not the height over it) recentres, once,
+                    // on what it found.
+                    if self.no_ground > 20 {
+                        self.prior.height = self.level.height;
+                        self.prior.std_height = GroundEstimate::prior(0.0, 0.0, 0.0).std_height;
+                    }
                 }
-                self.prior = self.level;
                 self.ground_rejections = 0;
             } else {
                 self.counters.ground_outliers += 1;
@@ -363,7 +419,7 @@ impl SensorTrack {
         let starved = (reg_info.0 as usize) < self.cfg.min_map_inliers && since >= self.cfg.map_update_min_interval_s;
         let due = since >= self.cfg.map_update_interval_s - 1e-6 || starved;
         if due && (source != PoseSource::Predicted || self.map.is_empty()) {
-            self.map.integrate(&pre.bev, &pose);
+            self.map.integrate(&pre.bev, &scan_pose);
             let sp = self.map.surface_points(0.1, 1);
             self.surface = Target::new(sp.iter().map(|s| s.p).collect(), sp.iter().map(|s| s.n).collect());
             self.last_map_stamp = Some(stamp_ns);
@@ -373,6 +429,7 @@ impl SensorTrack {
         let upd = TrackUpdate {
             stamp_ns,
             pose,
+            scan_pose,
             cov,
             ground,
             ground_rejected,

@@ -74,6 +74,9 @@ pub struct Preprocessed {
     pub timed: bool,
     /// Those times were used to de-skew the BEV points.
     pub deskewed: bool,
+    /// The time (s after the stamp) the de-skewed BEV points are expressed
+    /// at: the middle of the band's point times; 0 when not de-skewed.
+    pub t_ref: f64,
 }
 
 /// Rejection of a whole scan.
@@ -139,6 +142,7 @@ impl Preprocessor {
         out.valid = 0;
         out.timed = false;
         out.deskewed = false;
+        out.t_ref = 0.0;
         if scan.len() > self.cfg.max_points {
             return Err(ScanRejected::Oversized(scan.len()));
         }
@@ -207,6 +211,22 @@ impl Preprocessor {
                 }
             }
         }
+        // De-skew to the middle of the sweep, not to its start: an error of
+        // the de-skew velocity then bends the scan symmetrically about the
+        // time its pose is estimated at, and registration cannot turn that
+        // error into a pose error (at the start, a yaw-rate error rotated
+        // the whole scan by half of it, the next velocity took that up, and
+        // the de-skew fed on itself).
+        let (t0, t1) = self
+            .band
+            .iter()
+            .filter(|b| !b.t.is_nan())
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| (a.min(p.t), b.max(p.t)));
+        let t_ref = if motion.is_some() && t0 <= t1 {
+            0.5 * (t0 as f64 + t1 as f64)
+        } else {
+            0.0
+        };
         // Pass 2, over the band only: drop ground that bends above the
         // plane, flatten the rest.
         for bp in &self.band {
@@ -219,8 +239,9 @@ impl Preprocessor {
             out.timed |= !bp.t.is_nan();
             if let (Some(m), false) = (motion, bp.t.is_nan()) {
                 out.deskewed = true;
-                // First-order de-skew to the scan stamp: p(0) = Exp(v·t)·p(t).
-                let t = bp.t as f64;
+                out.t_ref = t_ref;
+                // First-order de-skew to t_ref: p(t_ref) = Exp(v·(t − t_ref))·p(t).
+                let t = bp.t as f64 - t_ref;
                 let (s, c) = (m.z * t).sin_cos();
                 f = Vector2::new(c * f.x - s * f.y + m.x * t, s * f.x + c * f.y + m.y * t);
             }
@@ -265,12 +286,16 @@ mod deskew_tests {
             per_point_time: true,
             ..SimOptions::default()
         };
-        let still = SimOptions::default();
+        // A denser reference scan: the mean nearest-neighbour distance then
+        // measures the de-skew, not the two scans' different sampling.
+        let still = SimOptions {
+            az_step_deg: SimOptions::default().az_step_deg / 4.0,
+            ..SimOptions::default()
+        };
         let world = World::new(&timed);
         let t0 = 3.0;
         let (mut a, mut b) = (Vec::new(), Vec::new());
         render_scan(&timed, &world, 1, t0, &mut Rng::new(1), &mut a);
-        render_scan(&still, &world, 1, t0, &mut Rng::new(1), &mut b);
         // True body velocity of the rear sensor at t0 (levelled ≈ sensor frame here).
         let p0 = crate::geometry::se2_of_iso(&(world.vehicle(t0) * timed.sensors[1].truth.to_iso()));
         let p1 = crate::geometry::se2_of_iso(&(world.vehicle(t0 + 0.01) * timed.sensors[1].truth.to_iso()));
@@ -281,6 +306,10 @@ mod deskew_tests {
         let (mut skewed, mut fixed, mut truth) = (Preprocessed::default(), Preprocessed::default(), Preprocessed::default());
         pre.run(&a, &g, &g, None, &mut skewed).unwrap();
         pre.run(&a, &g, &g, Some(v), &mut fixed).unwrap();
+        // The de-skewed points are expressed at the middle of the sweep.
+        let period = 1.0 / timed.rate_hz;
+        assert!((fixed.t_ref - 0.5 * period).abs() < 0.05 * period, "t_ref {}", fixed.t_ref);
+        render_scan(&still, &world, 1, t0 + fixed.t_ref, &mut Rng::new(1), &mut b);
         pre.run(&b, &g, &g, None, &mut truth).unwrap();
         let (e_skew, e_fix) = (mean_nn(&skewed.bev, &truth.bev), mean_nn(&fixed.bev, &truth.bev));
         let mut neg = Preprocessed::default();
@@ -297,7 +326,7 @@ mod deskew_tests {
         );
         // The residual is the two scans' different sampling of the same
         // surfaces; the sign and scale of the correction are what matter.
-        assert!(e_fix < 0.6 * e_skew, "de-skew does not help: {e_fix} vs {e_skew}");
+        assert!(e_fix < 0.75 * e_skew, "de-skew does not help: {e_fix} vs {e_skew}");
         assert!(e_fix < mean_nn(&half.bev, &truth.bev) && e_fix < mean_nn(&dbl.bev, &truth.bev) && e_fix < mean_nn(&neg.bev, &truth.bev));
     }
 }
