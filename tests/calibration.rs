@@ -316,3 +316,31 @@ fn a_sensor_that_sees_one_wall_gives_degenerate_scene() {
         assert!(e.delta.yaw_deg.abs() <= 3.0 * r.std.yaw_deg, "{:?} vs {:?}", e.delta, r.std);
     }
 }
+
+#[test]
+fn swept_scans_never_give_a_confident_wrong_lever_arm() {
+    // Per-point times, motion during the sweep, seed 9: the rear track
+    // turns 0.4 % short in the turns (de-skew with the last scan's
+    // velocity lags the yaw rate), and the hand-eye read 11 cm of lever arm
+    // from it at a σ of 1.8 cm (6σ, "converged"). The disagreement in
+    // rotation now enters the σ: x, y flagged or within 3σ.
+    let o = SimOptions {
+        per_point_time: true,
+        seed: 9,
+        ..SimOptions::default()
+    };
+    let d = drive("calswept", &o);
+    let r = run(d.path(), Method::Full);
+    let (_, _, delta) = errors(d.path(), &r);
+    eprintln!("swept seed 9: {:?}, {delta:?}, std {:?}", r.details.observable, r.std);
+    let o = r.details.observable;
+    assert!(
+        delta.x.abs() <= 3.0 * r.std.x && delta.y.abs() <= 3.0 * r.std.y,
+        "{delta:?} vs {:?}",
+        r.std
+    );
+    assert!(
+        o.yaw && delta.yaw_deg.abs() <= 0.05 && delta.yaw_deg.abs() <= 3.0 * r.std.yaw_deg,
+        "{delta:?}"
+    );
+}

@@ -329,6 +329,27 @@ mod tests {
     }
 
     #[test]
+    fn a_track_that_turns_short_widens_the_lever_arm_sigma() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let exact = synth(&x, true, 0.005, 3);
+        let s0 = solve(&exact, &x, &HandEyeConfig::default()).unwrap();
+        assert!(s0.excitation.rotation_bias_m < 1e-9, "{:?}", s0.excitation);
+        // The target's rotations 0.4 % short, as a swept-scan track in turns.
+        let short: Vec<MotionPair> = exact
+            .iter()
+            .map(|p| MotionPair {
+                b: Se2::new(p.b.x, p.b.y, p.b.theta * 0.996),
+                ..*p
+            })
+            .collect();
+        let s1 = solve(&short, &x, &HandEyeConfig::default()).unwrap();
+        let b = s1.excitation.rotation_bias_m;
+        // Mean chord 8 m: 0.4 % of the turn over it is 8 m × 0.004 = 3.2 cm.
+        assert!((0.025..0.04).contains(&b), "{b}");
+        assert!(s1.cov[(0, 0)] >= s0.cov[(0, 0)] + 0.9 * b * b, "{:?} vs {:?}", s1.cov, s0.cov);
+    }
+
+    #[test]
     fn straight_driving_determines_yaw_only() {
         let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
         let nominal = Se2::new(-2.5, -0.15, 177f64.to_radians());
