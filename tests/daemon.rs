@@ -146,11 +146,24 @@ fn state(dir: &Path) -> DaemonState {
     selfcal::daemon::read_state(&dir.join("store")).unwrap().expect("no state saved")
 }
 
+/// The daemons of the tests that replay against the wall clock for a
+/// minute or more take this in turn: on 2 cores, the demo beside the
+/// ten-minute replay let the pair thread fall behind the replay, and the
+/// knock's alert came 23 s of drive after it instead of 16 s (the demo's
+/// own criterion is 20 s).
+static WALL_CLOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn wall_clock() -> std::sync::MutexGuard<'static, ()> {
+    WALL_CLOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 #[test]
 fn demo_converges_and_alerts_the_knock() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("demo");
+    // The speed `selfcal demo` runs at.
     let out = Command::new(EXE)
-        .args(["demo", "--speed", "4", "--dir"])
+        .args(["demo", "--speed", "3", "--dir"])
         .arg(tmp.path().join("demo"))
         .output()
         .unwrap();
@@ -395,6 +408,7 @@ fn bad_scans_over_ipc_are_counted_drops() {
 /// 6× so the test takes about two minutes.
 #[test]
 fn ten_minutes_without_drift_give_no_alert() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("tenmin");
     let o = SimOptions {
         duration_s: 600.0,
@@ -415,6 +429,7 @@ fn ten_minutes_without_drift_give_no_alert() {
 /// store's lock).
 #[test]
 fn two_pairs_applying_keep_each_others_versions() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("threepairs");
     let o = SimOptions {
         duration_s: 40.0,

@@ -218,7 +218,7 @@ pub fn solve(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option
     // optimistic (never deflate: a good fit does not make the data better).
     let scale = chi2_dof.max(1.0) * cfg.variance_inflation.max(1.0);
     let unscaled = (h + prior).try_inverse()?;
-    let bias = rotation_bias(pairs);
+    let bias = rotation_bias(pairs, cfg.variance_inflation);
     let mut cov = unscaled * scale;
     cov[(0, 0)] += bias * bias;
     cov[(1, 1)] += bias * bias;
@@ -274,20 +274,29 @@ const TURN_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
 /// track whose turns of mean angle θ̄ over mean chords L̄ err by δθ̄ bends
 /// its arcs by about L̄·δθ̄, which (R_A − I) t_X, of size ≈ θ̄, turns into
 /// L̄·δθ̄/θ̄ of x, y. Measured on eight drives: it tracks the error of the
-/// swept-scan drives (52–75 mm against 43–111 mm) and stays at 4–17 mm
+/// swept-scan drives (50–73 mm against 43–111 mm) and stays at 0–16 mm
 /// on the others.
-fn rotation_bias(pairs: &[MotionPair]) -> f64 {
-    let (mut n, mut d, mut l, mut th) = (0usize, 0.0, 0.0, 0.0);
+/// The mean's square less its variance estimates the bias's square (a
+/// short window's few turns disagree by chance: that part is noise, already
+/// in the residuals; overlapping pairs count `overlap` times).
+fn rotation_bias(pairs: &[MotionPair], overlap: f64) -> f64 {
+    let (mut n, mut d, mut d2, mut l, mut th) = (0usize, 0.0, 0.0, 0.0, 0.0);
     for p in pairs.iter().filter(|p| p.a.theta.abs() > TURN_RAD) {
+        let e = wrap_angle(p.b.theta - p.a.theta) * p.a.theta.signum();
         n += 1;
-        d += wrap_angle(p.b.theta - p.a.theta) * p.a.theta.signum();
+        d += e;
+        d2 += e * e;
         l += p.a.t().norm();
         th += p.a.theta.abs();
     }
-    if n == 0 {
+    if n < 2 {
         return 0.0;
     }
-    (d / n as f64).abs() * l / th
+    let nf = n as f64;
+    let mean = d / nf;
+    let sd = ((d2 - nf * mean * mean) / (nf - 1.0)).max(0.0).sqrt();
+    let se = sd / (nf / overlap.max(1.0)).sqrt();
+    (mean * mean - se * se).max(0.0).sqrt() * l / th
 }
 
 #[cfg(test)]
