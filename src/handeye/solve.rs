@@ -276,9 +276,12 @@ const TURN_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
 /// L̄·δθ̄/θ̄ of x, y. Measured on eight drives: it tracks the error of the
 /// swept-scan drives (50–73 mm against 43–111 mm) and stays at 0–16 mm
 /// on the others.
-/// The mean's square less its variance estimates the bias's square (a
-/// short window's few turns disagree by chance: that part is noise, already
-/// in the residuals; overlapping pairs count `overlap` times).
+/// Counted only when the mean is two of its standard errors from zero, and
+/// then its square less its variance estimates the bias's square: a short
+/// window's few turns disagree by chance, and that part is noise, already
+/// in the residuals (overlapping pairs count `overlap` times). Without the
+/// significance test the daemon's 30–50 s windows picked up 1–2 cm of it,
+/// and the demo's knock alert slid from 16 s to 23 s.
 fn rotation_bias(pairs: &[MotionPair], overlap: f64) -> f64 {
     let (mut n, mut d, mut d2, mut l, mut th) = (0usize, 0.0, 0.0, 0.0, 0.0);
     for p in pairs.iter().filter(|p| p.a.theta.abs() > TURN_RAD) {
@@ -296,7 +299,10 @@ fn rotation_bias(pairs: &[MotionPair], overlap: f64) -> f64 {
     let mean = d / nf;
     let sd = ((d2 - nf * mean * mean) / (nf - 1.0)).max(0.0).sqrt();
     let se = sd / (nf / overlap.max(1.0)).sqrt();
-    (mean * mean - se * se).max(0.0).sqrt() * l / th
+    if mean.abs() < 2.0 * se {
+        return 0.0;
+    }
+    (mean * mean - se * se).sqrt() * l / th
 }
 
 #[cfg(test)]
