@@ -131,7 +131,6 @@ pub struct SensorTrack {
     map: GpisMap,
     scratch: Preprocessed,
     qbuf: Vec<f64>,
-    pose: Se2,
     /// The pose at the last scan's reference time (see `TrackUpdate::scan_pose`).
     scan_pose: Se2,
     /// That reference time, in seconds after the last stamp.
@@ -191,7 +190,6 @@ impl SensorTrack {
             map: GpisMap::new(cfg.map),
             scratch: Preprocessed::default(),
             qbuf: Vec::new(),
-            pose: Se2::IDENTITY,
             scan_pose: Se2::IDENTITY,
             last_t_ref: 0.0,
             vel: Vector3::zeros(),
@@ -337,7 +335,6 @@ impl SensorTrack {
         let pose = scan_pose.compose(&Se2::new(-self.vel.x * pre.t_ref, -self.vel.y * pre.t_ref, -self.vel.z * pre.t_ref));
         self.scan_pose = scan_pose;
         self.last_t_ref = pre.t_ref;
-        self.pose = pose;
         // 4. Ground: a rigid mount moves slowly, so the levelling attitude
         // is the median of the recent estimates; once it is established, an
         // estimate far from it (a roof, a ramp, a single ring) is rejected.
