@@ -46,9 +46,14 @@ fn run(dir: &std::path::Path, method: Method) -> CalibrationResult {
 }
 
 fn errors(dir: &std::path::Path, r: &CalibrationResult) -> (f64, f64, PoseDeg) {
+    errors_of(dir, r, "front", "rear")
+}
+
+/// Planar error, |yaw error| and the per-DoF error of `r` for the named pair.
+fn errors_of(dir: &std::path::Path, r: &CalibrationResult, reference: &str, target: &str) -> (f64, f64, PoseDeg) {
     let rec = Recording::open(dir).unwrap();
     let gt = rec.ground_truth().unwrap().unwrap();
-    let truth = gt.extrinsic["front"].to_iso().inverse() * gt.extrinsic["rear"].to_iso();
+    let truth = gt.extrinsic[reference].to_iso().inverse() * gt.extrinsic[target].to_iso();
     let e = selfcal::eval::calibration_errors(&r.extrinsic.to_iso(), &truth, &[]);
     (e.planar_m, e.delta.yaw_deg.abs(), e.delta)
 }
@@ -309,11 +314,8 @@ fn a_sensor_that_sees_one_wall_gives_degenerate_scene() {
     let o = r.details.observable;
     assert!(!(o.x || o.y || o.z || o.roll || o.pitch), "{o:?}");
     if r.status == Status::InsufficientExcitation && o.yaw {
-        let rec = Recording::open(d.path()).unwrap();
-        let gt = rec.ground_truth().unwrap().unwrap();
-        let truth = gt.extrinsic["left"].to_iso().inverse() * gt.extrinsic["right"].to_iso();
-        let e = selfcal::eval::calibration_errors(&r.extrinsic.to_iso(), &truth, &[]);
-        assert!(e.delta.yaw_deg.abs() <= 3.0 * r.std.yaw_deg, "{:?} vs {:?}", e.delta, r.std);
+        let (_, yaw, delta) = errors_of(d.path(), &r, "left", "right");
+        assert!(yaw <= 3.0 * r.std.yaw_deg, "{delta:?} vs {:?}", r.std);
     }
 }
 
