@@ -1,6 +1,7 @@
 //! Per-scan cost of the sensor pipeline (preprocess + odometry + amortised
 //! map update), on simulated 32-beam scans and on the real 120k-point scans
-//! of `shared/data/kitti-straight-22`. Run: `cargo bench --bench pipeline`.
+//! of `shared/data/kitti-straight-22`; the simulated scans also with
+//! per-point times (de-skewed). Run: `cargo bench --bench pipeline`.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use selfcal::geometry::PoseDeg;
@@ -42,10 +43,15 @@ fn bench_sequence(c: &mut Criterion, name: &str, scans: &[(u64, Vec<Point>)], no
     });
 }
 
-fn sim32(c: &mut Criterion) {
-    let o = SimOptions::default();
+/// Simulated 32-beam scans of the default loop; `swept` gives the points
+/// their sweep times, so the track de-skews them (and runs its second pass).
+fn sim32_scans(swept: bool) -> (SimOptions, Vec<(u64, Vec<Point>)>) {
+    let o = SimOptions {
+        per_point_time: swept,
+        ..SimOptions::default()
+    };
     let world = World::new(&o);
-    let scans: Vec<(u64, Vec<Point>)> = (0..300)
+    let scans = (0..300)
         .map(|i| {
             let t = i as f64 * 0.1;
             let mut pts = Vec::new();
@@ -53,9 +59,17 @@ fn sim32(c: &mut Criterion) {
             (selfcal::sim::stamp_ns(t), pts)
         })
         .collect();
-    let n = scans.iter().map(|s| s.1.len()).sum::<usize>() / scans.len();
-    eprintln!("sim32: {n} points per scan on average");
-    bench_sequence(c, &format!("track/sim32_{}k", n / 1000), &scans, o.sensors[0].nominal, 20);
+    (o, scans)
+}
+
+fn sim32(c: &mut Criterion) {
+    for swept in [false, true] {
+        let (o, scans) = sim32_scans(swept);
+        let n = scans.iter().map(|s| s.1.len()).sum::<usize>() / scans.len();
+        eprintln!("sim32: {n} points per scan on average");
+        let name = format!("track/sim32_{}k{}", n / 1000, if swept { "_swept" } else { "" });
+        bench_sequence(c, &name, &scans, o.sensors[0].nominal, 20);
+    }
 }
 
 fn kitti(c: &mut Criterion) {

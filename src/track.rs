@@ -322,6 +322,40 @@ impl SensorTrack {
                 }
             }
         };
+        // 2b. Second pass for swept scans: the de-skew used the last
+        // velocity, which lags this sweep by a scan and a half; in a turn's
+        // entry that bends the scan, and the bend becomes odometry error
+        // (a rear track turned 0.4 % short, and the hand-eye read it as
+        // lever arm). The pose just found gives this scan's own velocity
+        // (half a scan of lag): de-skew again with it and register from
+        // there. Measured on four swept drives: rear drift 0.13–0.24 % →
+        // 0.07–0.19 %, front 0.07–0.09 % → 0.04–0.06 %. A third pass did
+        // not help (two of the four drifted more), and each costs a
+        // registration (about 1 ms on a 32-beam scan).
+        let (mut pose, mut cov) = (pose, cov);
+        if let (Some(v0), PoseSource::Registered, false) = (deskew, source, restart) {
+            if pre.deskewed && step > 0.0 {
+                let d = self.scan_pose.inverse().compose(&pose);
+                let v = Vector3::new(d.x, d.y, d.theta) / step;
+                // What the new velocity moves a point at the sweep's end
+                // (half a period away, 50 m out): below a few millimetres,
+                // the registration's own precision, a second pass cannot
+                // change the pose.
+                let dv = v - v0;
+                let shift = 0.5 * dt * (dv.x.hypot(dv.y) + 50.0 * dv.z.abs());
+                if shift > 0.003 {
+                    self.pre.redeskew(v, &mut pre);
+                    let again = register(&self.map, &pre.bev, pose, pred, 1.0, &self.cfg.odometry, &mut self.qbuf);
+                    if let Some(r) = again.filter(|r| r.inliers as f64 >= 0.9 * reg_info.0 as f64) {
+                        reg_info = (r.inliers as u32, r.iterations);
+                        (pose, cov) = (r.pose, r.cov);
+                    } else {
+                        // The map must get the points the pose was found with.
+                        self.pre.redeskew(v0, &mut pre);
+                    }
+                }
+            }
+        }
         // 3. Motion model, between the scans' reference times.
         if dt > 0.0 && dt < 1.0 && step > 0.0 {
             let d = self.scan_pose.inverse().compose(&pose);

@@ -322,10 +322,12 @@ fn a_sensor_that_sees_one_wall_gives_degenerate_scene() {
 #[test]
 fn swept_scans_never_give_a_confident_wrong_lever_arm() {
     // Per-point times, motion during the sweep, seed 9: the rear track
-    // turns 0.4 % short in the turns (de-skew with the last scan's
+    // turned 0.4 % short in the turns (de-skew with the last scan's
     // velocity lags the yaw rate), and the hand-eye read 11 cm of lever arm
     // from it at a σ of 1.8 cm (6σ, "converged"). The disagreement in
-    // rotation now enters the σ: x, y flagged or within 3σ.
+    // rotation enters the σ, and the track's second de-skew pass (with the
+    // scan's own velocity) removes most of the lag: converged, within the
+    // clean drive's targets (with a margin) and 3σ.
     let o = SimOptions {
         per_point_time: true,
         seed: 9,
@@ -341,6 +343,8 @@ fn swept_scans_never_give_a_confident_wrong_lever_arm() {
         "{delta:?} vs {:?}",
         r.std
     );
+    assert_eq!(r.status, Status::Converged, "{:?}", r.details);
+    assert!(delta.x.hypot(delta.y) <= 0.02, "{delta:?}");
     assert!(
         o.yaw && delta.yaw_deg.abs() <= 0.05 && delta.yaw_deg.abs() <= 3.0 * r.std.yaw_deg,
         "{delta:?}"

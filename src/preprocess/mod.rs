@@ -227,8 +227,39 @@ impl Preprocessor {
         } else {
             0.0
         };
-        // Pass 2, over the band only: drop ground that bends above the
-        // plane, flatten the rest.
+        self.flatten(motion, t_ref, out);
+        if out.valid == 0 {
+            return Err(ScanRejected::Empty);
+        }
+        self.seq += 1;
+        // Deterministic thinning keeps RANSAC bounded on dense sensors.
+        let cap = gc.max_candidates.max(1) as usize;
+        if self.cands.len() > cap {
+            let stride = self.cands.len().div_ceil(cap);
+            let mut k = 0;
+            self.cands.retain(|_| {
+                k += 1;
+                (k - 1) % stride == 0
+            });
+        }
+        out.ground = ground::fit(&self.cands, prior, &gc, self.seq);
+        Ok(())
+    }
+
+    /// De-skews the last scan's BEV points again, with another velocity:
+    /// the band and the local ground are kept from `run`, the ground
+    /// estimate in `out` is left as it was. For the track's second pass,
+    /// with the velocity the scan's own pose gives (see `SensorTrack`).
+    pub fn redeskew(&mut self, motion: Vector3<f64>, out: &mut Preprocessed) {
+        if out.deskewed {
+            self.flatten(Some(motion), out.t_ref, out);
+        }
+    }
+
+    /// Pass 2, over the band only: drops ground that bends above the
+    /// plane, de-skews and flattens the rest, voxelises it into `out.bev`.
+    fn flatten(&mut self, motion: Option<Vector3<f64>>, t_ref: f64, out: &mut Preprocessed) {
+        self.flat.clear();
         for bp in &self.band {
             let m = self.local_min[bp.cell as usize] as f64;
             let h = bp.h as f64;
@@ -247,23 +278,7 @@ impl Preprocessor {
             }
             self.flat.push(f);
         }
-        if out.valid == 0 {
-            return Err(ScanRejected::Empty);
-        }
-        self.seq += 1;
-        // Deterministic thinning keeps RANSAC bounded on dense sensors.
-        let cap = gc.max_candidates.max(1) as usize;
-        if self.cands.len() > cap {
-            let stride = self.cands.len().div_ceil(cap);
-            let mut k = 0;
-            self.cands.retain(|_| {
-                k += 1;
-                (k - 1) % stride == 0
-            });
-        }
-        out.ground = ground::fit(&self.cands, prior, &gc, self.seq);
         bev::voxel_downsample(&self.flat, self.cfg.voxel_m, &mut self.keys, &mut out.bev);
-        Ok(())
     }
 }
 
