@@ -271,10 +271,10 @@ impl Preprocessor {
             if let (Some(m), false) = (motion, bp.t.is_nan()) {
                 out.deskewed = true;
                 out.t_ref = t_ref;
-                // First-order de-skew to t_ref: p(t_ref) = Exp(v·(t − t_ref))·p(t).
+                // De-skew to t_ref: p(t_ref) = Exp(v·(t − t_ref))·p(t).
                 let t = bp.t as f64 - t_ref;
-                let (s, c) = (m.z * t).sin_cos();
-                f = Vector2::new(c * f.x - s * f.y + m.x * t, s * f.x + c * f.y + m.y * t);
+                let e = crate::geometry::Se2::exp(m.x * t, m.y * t, m.z * t);
+                f = e.apply(&f);
             }
             self.flat.push(f);
         }
