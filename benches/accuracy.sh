@@ -36,10 +36,15 @@ sim slow --speed 3
 sim fast --speed 15
 sim b64 --beams 64
 sim ppt --per-point-time
+sim ppt9 --per-point-time --seed 9
+sim pptnoisy --per-point-time --noise 0.05 --dropout 0.05 --seed 2
+sim pptnoisy10 --per-point-time --noise 0.1 --seed 6
+sim pptsparse --per-point-time --density 0.3 --seed 4
+sim pptf8 --per-point-time --path figure-eight --seed 3
 sim seed9 --seed 9
 sim seed11 --seed 11 --noise 0.03
 echo "== other rigs and drives (every target against the reference; status, observability, errors)"
-for r in three leftright fov360 slow fast b64 ppt seed9 seed11; do
+for r in three leftright fov360 slow fast b64 ppt ppt9 pptnoisy pptnoisy10 pptsparse pptf8 seed9 seed11; do
   echo "-- $r"
   "$B" calibrate "$W/$r" --out "$W/$r.json" | grep -E "→|observable" || true
   "$B" eval "$W/$r" "$W/$r.json" | grep -E "→|error" | tr -s ' '
