@@ -516,3 +516,22 @@ fn velocity(from: &Se2, to: &Se2, step: f64) -> Vector3<f64> {
     let (vx, vy, w) = from.inverse().compose(to).log();
     Vector3::new(vx, vy, w) / step
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_velocity_of_a_turn_is_its_twist() {
+        // 8 m/s at 26°/s for 0.1 s: an arc. The chord over it has a
+        // sideways part of v·θ/2 (0.19 m/s); the twist has none.
+        let v = Vector3::new(8.0, 0.0, 26f64.to_radians());
+        let from = Se2::new(3.0, -2.0, 0.7);
+        let to = from.compose(&Se2::exp(v.x * 0.1, v.y * 0.1, v.z * 0.1));
+        let got = velocity(&from, &to, 0.1);
+        assert!((got - v).norm() < 1e-9, "{got:?}");
+        // And the de-skew's exponential carries it back: a round trip.
+        let back = from.compose(&Se2::exp(got.x * 0.1, got.y * 0.1, got.z * 0.1));
+        assert!((back.x - to.x).abs() < 1e-12 && (back.y - to.y).abs() < 1e-12 && (back.theta - to.theta).abs() < 1e-12);
+    }
+}
