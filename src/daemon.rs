@@ -657,6 +657,19 @@ fn pair_thread(
     let mut pending_dofs = [false; 6];
     let mut partially_applied = false;
     let mut epoch_from = 0u64;
+    // The window's estimates without the hand-eye's block jackknife: until
+    // a change is confirmed, a window straddles it, and blocks before and
+    // after a knock disagree by the knock. The jackknife would report that
+    // as noise and leave the knocked DoF undetermined (measured: the demo's
+    // knock alerted 40 s after it instead of 16 s, and not applied); the
+    // drift test and the epochs are what handle a change here.
+    let window_cal = crate::calibrate::CalibrationConfig {
+        handeye: crate::handeye::HandEyeConfig {
+            jackknife_blocks: 0,
+            ..cfg.calibration.handeye
+        },
+        ..cfg.calibration
+    };
     let margin_ns = (cfg.daemon.change_margin_s.max(0.0) * 1e9) as u64;
     let min_apply_ns = (cfg.daemon.min_apply_s.max(1.0) * 1e9) as u64;
     let mut last_alert_at: Option<Instant> = None;
@@ -740,7 +753,7 @@ fn pair_thread(
                     &info(&deployed_sensors, ts),
                     &r,
                     &t,
-                    &cfg.calibration,
+                    &window_cal,
                     Method::Full,
                 ) {
                     Ok(res) => {

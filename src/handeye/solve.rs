@@ -35,6 +35,9 @@ pub struct HandEyeConfig {
     /// 0.25 s each scan interval enters 4 pairs, which the solver would
     /// otherwise count as 4 independent observations.
     pub variance_inflation: f64,
+    /// Blocks of the jackknife that the reported σ must cover (fewer than
+    /// 3: off).
+    pub jackknife_blocks: usize,
 }
 
 impl Default for HandEyeConfig {
@@ -49,6 +52,7 @@ impl Default for HandEyeConfig {
             lever_m: 1.0,
             min_pairs: 5,
             variance_inflation: 4.0,
+            jackknife_blocks: 10,
         }
     }
 }
@@ -147,8 +151,80 @@ pub fn closed_form(pairs: &[MotionPair], nominal: &Se2) -> Option<Se2> {
     Some(Se2::new(tx, ty, theta))
 }
 
-/// Solves for X from `pairs`, starting from the closed form (or `nominal`).
+/// Solves for X from `pairs`, starting from the closed form (or `nominal`),
+/// with the reported σ at least what a block jackknife over the drive
+/// shows (see `widen_by_jackknife`).
 pub fn solve(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandEyeSolution> {
+    let mut sol = fit(pairs, nominal, cfg)?;
+    if let Some(jk) = block_jackknife(pairs, &sol, cfg) {
+        widen_by_jackknife(&mut sol, &jk, cfg);
+    }
+    Some(sol)
+}
+
+/// Delete-one-block jackknife covariance of the fit (Künsch 1989; Efron &
+/// Tibshirani, *An Introduction to the Bootstrap*, §11.5): the pairs,
+/// in time order, fall into `cfg.jackknife_blocks` contiguous blocks; the
+/// fit is repeated without each, and the spread of those fits, times
+/// (n − 1)/n, estimates the full fit's covariance. Blocks of seconds keep
+/// what the information matrix assumes away: errors correlated along the
+/// drive (a track slipping for a while) and tails the Huber kernel keeps.
+/// `None` with fewer than 3 blocks or when a block's fit fails.
+fn block_jackknife(pairs: &[MotionPair], sol: &HandEyeSolution, cfg: &HandEyeConfig) -> Option<Matrix3<f64>> {
+    let nb = cfg.jackknife_blocks;
+    if nb < 3 || pairs.len() < nb * cfg.min_pairs {
+        return None;
+    }
+    let (t0, t1) = (pairs.first()?.t0_ns, pairs.last()?.t0_ns + 1);
+    let block = |p: &MotionPair| ((p.t0_ns.saturating_sub(t0)) as u128 * nb as u128 / (t1 - t0) as u128) as usize;
+    let mut xs = Vec::with_capacity(nb);
+    let mut keep = Vec::with_capacity(pairs.len());
+    for b in 0..nb {
+        keep.clear();
+        keep.extend(pairs.iter().filter(|p| block(p) != b).copied());
+        let f = fit(&keep, &sol.x, cfg)?;
+        // About the full fit's yaw, so a wrap cannot split the spread.
+        xs.push(Vector3::new(f.x.x, f.x.y, sol.x.theta + wrap_angle(f.x.theta - sol.x.theta)));
+    }
+    let n = xs.len() as f64;
+    let m = xs.iter().sum::<Vector3<f64>>() / n;
+    Some(xs.iter().map(|x| (x - m) * (x - m).transpose()).sum::<Matrix3<f64>>() * ((n - 1.0) / n))
+}
+
+/// Widens the reported σ of each DoF to at least the jackknife's, keeping
+/// the correlations (C ← D·C·D with D diagonal, so C stays positive
+/// definite), and re-judges what the data determined with the widened σ.
+/// Never narrows: on a well-modelled drive the information (inflated for
+/// the pairs' overlap) is the larger, and the jackknife of ten blocks is
+/// itself uncertain by about a quarter. Measured: on the clean loop the
+/// jackknife is 0.1–0.2 of the reported σ; on a sparse suburb whose front
+/// track slips for seconds (8.6 % drift) it is 1.5× in yaw, where the yaw
+/// was 3.2σ off.
+fn widen_by_jackknife(sol: &mut HandEyeSolution, jk: &Matrix3<f64>, cfg: &HandEyeConfig) {
+    let f = Vector3::from_fn(|i, _| {
+        let (c, j) = (sol.cov[(i, i)], jk[(i, i)]);
+        if c > 0.0 && j > c {
+            (j / c).sqrt()
+        } else {
+            1.0
+        }
+    });
+    let d = Matrix3::from_diagonal(&f);
+    sol.cov = d * sol.cov * d;
+    let e = &mut sol.excitation;
+    for i in 0..3 {
+        e.sigma[i] *= f[i];
+    }
+    e.observable = [
+        e.sigma[0] < cfg.observable_sigma_m,
+        e.sigma[1] < cfg.observable_sigma_m,
+        e.sigma[2] < cfg.observable_sigma_deg,
+    ];
+}
+
+/// The robust weighted fit behind `solve`, with the information-matrix
+/// covariance only.
+fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandEyeSolution> {
     if pairs.len() < cfg.min_pairs {
         return None;
     }
@@ -362,6 +438,42 @@ mod tests {
         // Mean chord 8 m: 0.4 % of the turn over it is 8 m × 0.004 = 3.2 cm.
         assert!((0.025..0.04).contains(&b), "{b}");
         assert!(s1.cov[(0, 0)] >= s0.cov[(0, 0)] + 0.9 * b * b, "{:?} vs {:?}", s1.cov, s0.cov);
+    }
+
+    #[test]
+    fn a_track_that_slips_for_a_while_widens_the_sigma_to_the_jackknife() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let cfg = HandEyeConfig::default();
+        let mut pairs = synth(&x, true, 0.005, 4);
+        // For a tenth of the drive the target track slips sideways by 5 cm
+        // per pair, each pair within the Huber threshold of its σ (the
+        // information matrix sees independent 5 mm noise, not this).
+        for p in &mut pairs[60..72] {
+            p.b = Se2::new(p.b.x, p.b.y + 0.05, p.b.theta);
+        }
+        let plain = fit(&pairs, &x, &cfg).unwrap();
+        let s = solve(&pairs, &x, &cfg).unwrap();
+        assert_eq!(s.x, plain.x, "the jackknife changes the σ, not the estimate");
+        let jk = block_jackknife(&pairs, &plain, &cfg).unwrap();
+        for i in 0..3 {
+            assert!(s.cov[(i, i)] >= plain.cov[(i, i)] * (1.0 - 1e-12), "never narrower");
+            assert!(s.cov[(i, i)] >= jk[(i, i)] * (1.0 - 1e-9), "{} vs {}", s.cov[(i, i)], jk[(i, i)]);
+        }
+        let e = Vector3::new(s.x.x - x.x, s.x.y - x.y, wrap_angle(s.x.theta - x.theta));
+        let widened = (0..3).any(|i| s.cov[(i, i)] > 1.5 * plain.cov[(i, i)]);
+        assert!(widened, "{} vs {}", s.cov, plain.cov);
+        for i in 0..3 {
+            assert!(
+                e[i].abs() <= 3.0 * s.cov[(i, i)].sqrt(),
+                "DoF {i}: {} vs σ {}",
+                e[i],
+                s.cov[(i, i)].sqrt()
+            );
+        }
+        // And a clean drive keeps its σ: the jackknife is the smaller there.
+        let clean = synth(&x, true, 0.005, 4);
+        let (a, b) = (fit(&clean, &x, &cfg).unwrap(), solve(&clean, &x, &cfg).unwrap());
+        assert_eq!(a.cov, b.cov);
     }
 
     #[test]
