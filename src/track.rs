@@ -328,10 +328,11 @@ impl SensorTrack {
         // (a rear track turned 0.4 % short, and the hand-eye read it as
         // lever arm). The pose just found gives this scan's own velocity
         // (half a scan of lag): de-skew again with it and register from
-        // there. Measured on four swept drives: rear drift 0.13–0.24 % →
-        // 0.07–0.19 %, front 0.07–0.09 % → 0.04–0.06 %. A third pass did
-        // not help (two of the four drifted more), and each costs a
-        // registration (about 1 ms on a 32-beam scan).
+        // there. Measured on four swept drives, with the chord velocity of
+        // the time (see `velocity`): rear drift 0.13–0.24 % → 0.07–0.19 %,
+        // front 0.07–0.09 % → 0.04–0.06 %. A third pass did not help (two
+        // of the four drifted more), and each costs a registration (about
+        // 1 ms on a 32-beam scan).
         let (mut pose, mut cov) = (pose, cov);
         if let (Some(v0), PoseSource::Registered, false) = (deskew, source, restart) {
             if pre.deskewed && step > 0.0 {
