@@ -350,3 +350,31 @@ fn swept_scans_never_give_a_confident_wrong_lever_arm() {
         "{delta:?}"
     );
 }
+
+#[test]
+fn a_front_track_that_slips_gets_a_sigma_that_covers_its_yaw() {
+    // Sparse suburb, seed 43: the front track slips for seconds (8.6 %
+    // drift) on pairs the rotation gate passes, and the information
+    // matrix counted their errors as independent: yaw 0.096° off at σ
+    // 0.030° (3.2σ, "converged"). The block jackknife widens the σ to
+    // 0.051°. Every determined planar DoF within 3σ, and the sparse
+    // targets held.
+    let mut o = SimOptions {
+        seed: 43,
+        ..SimOptions::default()
+    };
+    o.scene.density = 0.3;
+    let d = drive("calslip", &o);
+    let r = run(d.path(), Method::Full);
+    let (planar, yaw, delta) = errors(d.path(), &r);
+    eprintln!("sparse seed 43: {:?}, {delta:?}, std {:?}", r.status, r.std);
+    let ob = r.details.observable;
+    for (determined, e, s) in [
+        (ob.x, delta.x, r.std.x),
+        (ob.y, delta.y, r.std.y),
+        (ob.yaw, delta.yaw_deg, r.std.yaw_deg),
+    ] {
+        assert!(!determined || e.abs() <= 3.0 * s, "{e} vs σ {s}: {delta:?} vs {:?}", r.std);
+    }
+    assert!(planar <= 0.05 && yaw <= 0.2, "{delta:?}");
+}
