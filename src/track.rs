@@ -243,9 +243,7 @@ impl SensorTrack {
         // Poses are estimated at each scan's reference time (mid-sweep when
         // de-skewed), so the step runs between those times.
         let step = dt + pre.t_ref - self.last_t_ref;
-        let pred = self
-            .scan_pose
-            .compose(&Se2::exp(self.vel.x * step, self.vel.y * step, self.vel.z * step));
+        let pred = self.scan_pose.compose(&along(&self.vel, step));
         // The first map of a sensor with per-point times was built before
         // any velocity was known, i.e. from skewed scans (0.8 m across the
         // cut at 8 m/s); a de-skewed scan registered on it lands off by up
@@ -365,7 +363,7 @@ impl SensorTrack {
         let scan_pose = pose;
         // The pose at the stamp, back along the velocity just measured (not
         // the de-skew's: that would feed its error back into the track).
-        let pose = scan_pose.compose(&Se2::exp(-self.vel.x * pre.t_ref, -self.vel.y * pre.t_ref, -self.vel.z * pre.t_ref));
+        let pose = scan_pose.compose(&along(&self.vel, -pre.t_ref));
         self.scan_pose = scan_pose;
         self.last_t_ref = pre.t_ref;
         // 4. Ground: a rigid mount moves slowly, so the levelling attitude
@@ -518,6 +516,12 @@ fn velocity(from: &Se2, to: &Se2, step: f64) -> Vector3<f64> {
     Vector3::new(vx, vy, w) / step
 }
 
+/// The motion a body velocity (vx, vy, ω) makes in `t` seconds (negative:
+/// back in time): the SE(2) exponential, `velocity`'s inverse.
+fn along(v: &Vector3<f64>, t: f64) -> Se2 {
+    Se2::exp(v.x * t, v.y * t, v.z * t)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -528,11 +532,11 @@ mod tests {
         // sideways part of v·θ/2 (0.19 m/s); the twist has none.
         let v = Vector3::new(8.0, 0.0, 26f64.to_radians());
         let from = Se2::new(3.0, -2.0, 0.7);
-        let to = from.compose(&Se2::exp(v.x * 0.1, v.y * 0.1, v.z * 0.1));
+        let to = from.compose(&along(&v, 0.1));
         let got = velocity(&from, &to, 0.1);
         assert!((got - v).norm() < 1e-9, "{got:?}");
         // And the de-skew's exponential carries it back: a round trip.
-        let back = from.compose(&Se2::exp(got.x * 0.1, got.y * 0.1, got.z * 0.1));
+        let back = from.compose(&along(&got, 0.1));
         assert!((back.x - to.x).abs() < 1e-12 && (back.y - to.y).abs() < 1e-12 && (back.theta - to.theta).abs() < 1e-12);
     }
 }

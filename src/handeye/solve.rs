@@ -215,11 +215,16 @@ fn widen_by_jackknife(sol: &mut HandEyeSolution, jk: &Matrix3<f64>, cfg: &HandEy
     for i in 0..3 {
         e.sigma[i] *= f[i];
     }
-    e.observable = [
-        e.sigma[0] < cfg.observable_sigma_m,
-        e.sigma[1] < cfg.observable_sigma_m,
-        e.sigma[2] < cfg.observable_sigma_deg,
-    ];
+    e.observable = determined(&e.sigma, cfg);
+}
+
+/// Which of x, y, yaw a σ (m, m, deg) counts as determined.
+fn determined(sigma: &[f64; 3], cfg: &HandEyeConfig) -> [bool; 3] {
+    [
+        sigma[0] < cfg.observable_sigma_m,
+        sigma[1] < cfg.observable_sigma_m,
+        sigma[2] < cfg.observable_sigma_deg,
+    ]
 }
 
 /// The robust weighted fit behind `solve`, with the information-matrix
@@ -320,11 +325,7 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
         lambda_min: lmin.max(0.0),
         condition: if lmin > 0.0 { lmax / lmin } else { f64::INFINITY },
         sigma,
-        observable: [
-            sigma[0] < cfg.observable_sigma_m,
-            sigma[1] < cfg.observable_sigma_m,
-            sigma[2] < cfg.observable_sigma_deg,
-        ],
+        observable: determined(&sigma, cfg),
         rotation_bias_m: bias,
     };
     Some(HandEyeSolution {
