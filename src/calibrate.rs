@@ -455,7 +455,7 @@ pub fn calibrate_pair(
     let gt_ = gt.unwrap_or_else(|| nominal_ground(&ts.nominal));
     let x_nominal = planar_of(&nominal, &gr_, &gt_);
 
-    let (pairs, pstats) = motion_pairs(&r.traj, &t.traj, &cfg.pairs);
+    let (pairs, pstats) = motion_pairs(&r.traj, &t.traj, x_nominal.t().norm(), &cfg.pairs);
     let he = solve(&pairs, &x_nominal, &cfg.handeye);
     let (mut refinement, mut snapshots) = ("not run", 0);
     let (x, cov) = match (method, &he) {

@@ -576,9 +576,10 @@ fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
             );
         }
         out!(
-            "  pairs {} ({} rejected by the rotation gate, {} beyond a car's grip, {} unregistered)",
+            "  pairs {} ({} rejected by the rotation gate, {} by the length gate, {} beyond a car's grip, {} unregistered)",
             r.details.pairs.pairs,
             r.details.pairs.rotation_rejected,
+            r.details.pairs.length_rejected,
             r.details.pairs.implausible,
             r.details.pairs.unregistered
         );

@@ -145,7 +145,12 @@ impl PairMonitor {
         let window = |h: &HistoryBuf<TrajSample, HISTORY>| -> Vec<TrajSample> {
             h.oldest_ordered().filter(|s| s.stamp_ns >= from).copied().collect()
         };
-        let (pairs, stats) = motion_pairs(&window(&self.reference), &window(&self.target), &self.cfg.pairs);
+        let (pairs, stats) = motion_pairs(
+            &window(&self.reference),
+            &window(&self.target),
+            self.deployed.t().norm(),
+            &self.cfg.pairs,
+        );
         let test = self.detector.test(&pairs, &self.deployed, &self.cfg.handeye)?;
         Some(Decision {
             stamp_ns: now,

@@ -277,7 +277,9 @@ impl SensorTrack {
             let mut reg = register(&self.map, &pre.bev, pred, pred, pw, &self.cfg.odometry, &mut self.qbuf);
             let frac = |r: &Option<crate::odometry::Registration>| r.map_or(0.0, |r| r.inliers as f64 / pre.bev.len().max(1) as f64);
             // Before the first velocity estimate the prediction is a guess: use the wide basin too.
-            if frac(&reg) < 0.6 * self.quality || self.counters.scans <= 2 {
+            // A registration that failed outright needs it most (after a map
+            // restart the quality is 0, and "below 0.6 of it" never held).
+            if reg.is_none() || frac(&reg) < 0.6 * self.quality || self.counters.scans <= 2 {
                 // Lost the field's basin (a sharp change of yaw rate, a gap):
                 // a wide-basin ICP on the map's surface points, then the field again.
                 self.counters.recoveries += 1;
@@ -315,7 +317,13 @@ impl SensorTrack {
                 }
                 None => {
                     self.counters.predicted += 1;
-                    self.lost += 1;
+                    // A scan with too few points to register says nothing
+                    // about the map (open land, a blocked view): only a
+                    // scan that could have registered and did not counts
+                    // toward restarting the map.
+                    if pre.bev.len() >= 2 * self.cfg.odometry.min_points {
+                        self.lost += 1;
+                    }
                     (pred, Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.01)), PoseSource::Predicted)
                 }
             }

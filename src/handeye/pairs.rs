@@ -1,6 +1,6 @@
 //! Motion pairs: both trajectories interpolated at common key times (the
 //! sensors need not share stamps), relative motions over a fixed interval,
-//! rotation-consistency gate.
+//! rotation- and length-consistency gates.
 
 use crate::geometry::{rot2, wrap_angle, Se2};
 use nalgebra::Matrix3;
@@ -67,6 +67,15 @@ pub struct PairConfig {
     /// driven at 15 m/s through corners at 1.9 g: 1 s pairs through them
     /// off by 0.2–0.5 m, which bent x, y by 7 cm at a σ of 2 cm.
     pub max_lateral_accel: f64,
+    /// Pairs whose translation lengths differ by more than a rigid rig
+    /// allows are rejected: ‖t_A‖ − ‖t_B‖ is at most ‖(R_A − I)·t_X‖ =
+    /// 2·|sin(θ_A/2)|·‖t_X‖ for any X, plus this many σ of the two
+    /// translations (0 = no gate). On a straight the lengths must agree
+    /// whatever X is: a track that slides along a featureless road fails it.
+    pub length_gate_sigma: f64,
+    /// How much longer than the nominal the lever arm ‖t_X‖ may be, in the
+    /// length gate's bound (m).
+    pub lever_margin_m: f64,
 }
 
 impl Default for PairConfig {
@@ -80,6 +89,8 @@ impl Default for PairConfig {
             min_sigma_m: 0.01,
             drift_per_m: 0.002,
             max_lateral_accel: 12.0,
+            length_gate_sigma: 5.0,
+            lever_margin_m: 1.0,
         }
     }
 }
@@ -97,6 +108,8 @@ pub struct PairStats {
     pub still: usize,
     /// Rejected: a step beyond `max_lateral_accel` inside the interval.
     pub implausible: usize,
+    /// Rejected by the length gate (translations no rigid rig explains).
+    pub length_rejected: usize,
 }
 
 /// Interpolates a trajectory at `t` (ns); `None` outside it or across a
@@ -126,8 +139,9 @@ fn relative(a: &(Se2, Matrix3<f64>), b: &(Se2, Matrix3<f64>), floor: f64) -> (Se
     (m, cov, a.1[(2, 2)] + b.1[(2, 2)])
 }
 
-/// Builds motion pairs from the reference and target trajectories.
-pub fn motion_pairs(reference: &[TrajSample], target: &[TrajSample], cfg: &PairConfig) -> (Vec<MotionPair>, PairStats) {
+/// Builds motion pairs from the reference and target trajectories;
+/// `lever_m` is the nominal ‖t_X‖ (the length gate's bound grows with it).
+pub fn motion_pairs(reference: &[TrajSample], target: &[TrajSample], lever_m: f64, cfg: &PairConfig) -> (Vec<MotionPair>, PairStats) {
     let mut out = Vec::new();
     let mut st = PairStats::default();
     let (Some(r0), Some(t0)) = (reference.first(), target.first()) else {
@@ -141,7 +155,7 @@ pub fn motion_pairs(reference: &[TrajSample], target: &[TrajSample], cfg: &PairC
     let hard = hard_steps(reference, cfg.max_lateral_accel);
     for interval in [cfg.interval_s, cfg.long_interval_s] {
         if interval > 0.0 {
-            pairs_at(reference, target, &hard, cfg, interval, start, end, &mut out, &mut st);
+            pairs_at(reference, target, &hard, lever_m, cfg, interval, start, end, &mut out, &mut st);
         }
     }
     st.pairs = out.len();
@@ -170,6 +184,7 @@ fn pairs_at(
     reference: &[TrajSample],
     target: &[TrajSample],
     hard: &[u32],
+    lever_m: f64,
     cfg: &PairConfig,
     interval: f64,
     start: u64,
@@ -203,6 +218,15 @@ fn pairs_at(
         if wrap_angle(a.theta - b.theta).abs() > cfg.rotation_gate_deg.to_radians() {
             st.rotation_rejected += 1;
             continue;
+        }
+        if cfg.length_gate_sigma > 0.0 {
+            let lever = lever_m.abs() + cfg.lever_margin_m;
+            let sigma = (cov_ta.trace() + cov_tb.trace()).sqrt();
+            let bound = 2.0 * (0.5 * a.theta).sin().abs() * lever + cfg.length_gate_sigma * sigma;
+            if (a.t().norm() - b.t().norm()).abs() > bound {
+                st.length_rejected += 1;
+                continue;
+            }
         }
         let (i, j) = (
             reference.partition_point(|s| s.stamp_ns <= t - step),
@@ -248,7 +272,7 @@ mod tests {
             long_interval_s: 0.0,
             ..PairConfig::default()
         };
-        let (pairs, st) = motion_pairs(&traj, &traj, &cfg);
+        let (pairs, st) = motion_pairs(&traj, &traj, 0.0, &cfg);
         // 1 s pairs every 0.25 s: those whose interval holds the step go.
         assert!((4..=5).contains(&st.implausible), "{st:?}");
         assert_eq!(pairs.len() + st.implausible, 36, "{st:?}");
@@ -256,7 +280,40 @@ mod tests {
             max_lateral_accel: 20.0,
             ..cfg
         };
-        assert_eq!(motion_pairs(&traj, &traj, &lenient).1.implausible, 0);
+        assert_eq!(motion_pairs(&traj, &traj, 0.0, &lenient).1.implausible, 0);
+    }
+
+    #[test]
+    fn pairs_whose_lengths_no_rigid_rig_explains_are_rejected() {
+        // 8 m/s straight; the target's track slides 1 m ahead over 0.3 s
+        // (a featureless road) and stays there: only the pairs across the
+        // slide have lengths that differ, whatever X is.
+        let mk = |slide: bool| -> Vec<TrajSample> {
+            (0..100)
+                .map(|i| {
+                    let extra = if slide { ((i as f64 - 50.0) / 3.0).clamp(0.0, 1.0) } else { 0.0 };
+                    TrajSample {
+                        stamp_ns: 1_000_000_000 + i * 100_000_000,
+                        pose: Se2::new(0.8 * i as f64 + extra, 0.0, 0.0),
+                        cov: Matrix3::identity() * 1e-6,
+                        ok: true,
+                    }
+                })
+                .collect()
+        };
+        let cfg = PairConfig {
+            long_interval_s: 0.0,
+            ..PairConfig::default()
+        };
+        let (pairs, st) = motion_pairs(&mk(false), &mk(true), 2.8, &cfg);
+        // 1 s pairs every 0.25 s; those that hold part of the slide go.
+        assert!((4..=6).contains(&st.length_rejected), "{st:?}");
+        assert_eq!(pairs.len() + st.length_rejected, 36, "{st:?}");
+        let off = PairConfig {
+            length_gate_sigma: 0.0,
+            ..cfg
+        };
+        assert_eq!(motion_pairs(&mk(false), &mk(true), 2.8, &off).1.length_rejected, 0);
     }
 
     #[test]
@@ -282,8 +339,10 @@ mod tests {
         let tgt = mk(0.037, &|t| {
             x.inverse().compose(&ref_at(0.037).inverse()).compose(&ref_at(t)).compose(&x)
         });
-        let (pairs, st) = motion_pairs(&r, &tgt, &PairConfig::default());
+        let (pairs, st) = motion_pairs(&r, &tgt, x.t().norm(), &PairConfig::default());
         assert!(pairs.len() > 30, "{st:?}");
+        // A rigid rig on a circle: every length agrees with some X.
+        assert_eq!(st.length_rejected, 0, "{st:?}");
         for p in &pairs {
             let lhs = p.a.compose(&x);
             let rhs = x.compose(&p.b);

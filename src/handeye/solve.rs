@@ -4,7 +4,8 @@
 //! ∂r/∂t_X = R_A − I and ∂r/∂θ_X = −R(θ_X) J₂ t_B. Its covariance is
 //! Σ = Σ_tA + (R_A J₂ t_X) σ²_θA (·)ᵀ + R_X Σ_tB R_Xᵀ. A closed-form SVD
 //! start (the stacked system [R_A − I, −K(t_B)] (t, c, s) = −t_A), then
-//! Gauss–Newton with Huber weights on the Mahalanobis norm and a weak prior
+//! Gauss–Newton with Huber weights on the Mahalanobis norm (the threshold
+//! scaled to the residuals' robust scale) and a weak prior
 //! at the nominal extrinsic, which only decides the DoF the motion did not.
 
 use super::pairs::MotionPair;
@@ -15,7 +16,9 @@ use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
 #[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct HandEyeConfig {
-    /// Huber threshold on the Mahalanobis norm of a pair's residual.
+    /// Huber threshold on the Mahalanobis norm of a pair's residual, in
+    /// units of the residuals' own robust scale (their median norm over a
+    /// 2-D standard normal's, re-estimated as the fit settles).
     pub huber: f64,
     /// Gauss–Newton iterations at most.
     pub max_iterations: u32,
@@ -227,6 +230,25 @@ fn determined(sigma: &[f64; 3], cfg: &HandEyeConfig) -> [bool; 3] {
     ]
 }
 
+/// Robust scale of the pairs' Mahalanobis residual norms at `x`: the median
+/// norm over its value for a 2-D standard normal (√(2 ln 2)), so 1 when the
+/// pair covariances are right.
+fn residual_scale(pairs: &[MotionPair], x: &Se2) -> f64 {
+    let mut d: Vec<f64> = pairs
+        .iter()
+        .filter_map(|p| {
+            let (r, _, cov) = pair_terms(p, x);
+            cov.try_inverse().map(|w| (r.transpose() * w * r)[0].sqrt())
+        })
+        .collect();
+    if d.is_empty() {
+        return 1.0;
+    }
+    let mid = d.len() / 2;
+    let (_, med, _) = d.select_nth_unstable_by(mid, f64::total_cmp);
+    (*med / (2.0 * std::f64::consts::LN_2).sqrt()).max(1e-3)
+}
+
 /// The robust weighted fit behind `solve`, with the information-matrix
 /// covariance only.
 fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandEyeSolution> {
@@ -239,60 +261,70 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
         cfg.prior_sigma_m.powi(-2),
         cfg.prior_sigma_deg.to_radians().powi(-2),
     ));
-    let eval = |x: &Se2| -> (Matrix3<f64>, Vector3<f64>, f64, f64, usize) {
+    let eval = |x: &Se2, c: f64| -> (Matrix3<f64>, Vector3<f64>, f64, f64, usize) {
         let (mut h, mut g, mut cost, mut chi2, mut inl) = (Matrix3::zeros(), Vector3::zeros(), 0.0, 0.0, 0usize);
         for p in pairs {
             let (r, j, cov) = pair_terms(p, x);
             let Some(w) = cov.try_inverse() else { continue };
             let d2 = (r.transpose() * w * r)[0];
             let d = d2.sqrt();
-            let hw = if d <= cfg.huber {
+            let hw = if d <= c {
                 inl += 1;
                 1.0
             } else {
-                cfg.huber / d
+                c / d
             };
             h += j.transpose() * w * j * hw;
             g += j.transpose() * w * r * hw;
-            cost += if d <= cfg.huber {
-                d2
-            } else {
-                2.0 * cfg.huber * d - cfg.huber * cfg.huber
-            };
+            cost += if d <= c { d2 } else { 2.0 * c * d - c * c };
             chi2 += hw * d2;
         }
         (h, g, cost, chi2, inl)
     };
     let dp = |x: &Se2| Vector3::new(x.x - nominal.x, x.y - nominal.y, wrap_angle(x.theta - nominal.theta));
-    let total = |x: &Se2| {
+    let total = |x: &Se2, c: f64| {
         let e = dp(x);
-        eval(x).2 + (e.transpose() * prior * e)[0]
+        eval(x, c).2 + (e.transpose() * prior * e)[0]
     };
-    let mut cost = total(&x);
-    for _ in 0..cfg.max_iterations {
-        let (h, g, ..) = eval(&x);
-        let e = dp(&x);
-        let step = -((h + prior).try_inverse()? * (g + prior * e));
-        // Halve the step until the robust cost decreases (Gauss–Newton with
-        // a line search; the residual is linear in t, so this is rare).
-        let mut s = 1.0;
-        let mut improved = false;
-        for _ in 0..8 {
-            let cand = Se2::new(x.x + s * step.x, x.y + s * step.y, x.theta + s * step.z);
-            let c = total(&cand);
-            if c <= cost {
-                x = cand;
-                cost = c;
-                improved = true;
-                break;
-            }
-            s *= 0.5;
-        }
-        if !improved || Vector3::new(step.x, step.y, step.z).norm() < 1e-9 {
+    // The Huber threshold is set in units of the residuals' own robust
+    // scale, re-estimated from each fit until it settles: the closed-form
+    // start sits in the outliers' pull, and so does its scale. The pair
+    // covariances carry floors that make a clean drive's residuals a tenth
+    // of their σ; a threshold of 3σ there let a track that slid sideways
+    // for seconds (pairs 5–15σ off, one sign) pull the yaw with half weight.
+    let mut c = f64::INFINITY;
+    for _ in 0..10 {
+        let next = cfg.huber * residual_scale(pairs, &x);
+        if (next - c).abs() < 0.05 * c {
             break;
         }
+        c = next;
+        let mut cost = total(&x, c);
+        for _ in 0..cfg.max_iterations {
+            let (h, g, ..) = eval(&x, c);
+            let e = dp(&x);
+            let step = -((h + prior).try_inverse()? * (g + prior * e));
+            // Halve the step until the robust cost decreases (Gauss–Newton
+            // with a line search; the residual is linear in t, so this is rare).
+            let mut s = 1.0;
+            let mut improved = false;
+            for _ in 0..8 {
+                let cand = Se2::new(x.x + s * step.x, x.y + s * step.y, x.theta + s * step.z);
+                let k = total(&cand, c);
+                if k <= cost {
+                    x = cand;
+                    cost = k;
+                    improved = true;
+                    break;
+                }
+                s *= 0.5;
+            }
+            if !improved || Vector3::new(step.x, step.y, step.z).norm() < 1e-9 {
+                break;
+            }
+        }
     }
-    let (h, _, _, chi2, inl) = eval(&x);
+    let (h, _, _, chi2, inl) = eval(&x, c);
     let dof = (2 * pairs.len()) as f64 - 3.0;
     let chi2_dof = chi2 / dof.max(1.0);
     // Inflate by the residual scale when the odometry covariances were
@@ -439,6 +471,35 @@ mod tests {
         // Mean chord 8 m: 0.4 % of the turn over it is 8 m × 0.004 = 3.2 cm.
         assert!((0.025..0.04).contains(&b), "{b}");
         assert!(s1.cov[(0, 0)] >= s0.cov[(0, 0)] + 0.9 * b * b, "{:?} vs {:?}", s1.cov, s0.cov);
+    }
+
+    #[test]
+    fn a_track_that_slides_sideways_for_a_while_does_not_pull_the_yaw() {
+        // Residuals a tenth of the pairs' σ (the odometry floors), and 18
+        // consecutive pairs whose target slid 0.25 m sideways (a track on a
+        // featureless stretch): 6σ each, all one sign. A Huber threshold of
+        // 3σ gave them half weight and the yaw moved 0.13°; in units of the
+        // residuals' own scale they are clipped to a twentieth.
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let floor = Matrix2::identity() * 0.03f64.powi(2);
+        let pairs: Vec<MotionPair> = synth(&x, true, 0.003, 5)
+            .into_iter()
+            .enumerate()
+            .map(|(k, p)| MotionPair {
+                b: if (40..58).contains(&k) {
+                    p.b.compose(&Se2::new(0.0, 0.25, 0.0))
+                } else {
+                    p.b
+                },
+                cov_ta: floor,
+                cov_tb: floor,
+                ..p
+            })
+            .collect();
+        let s = solve(&pairs, &x, &HandEyeConfig::default()).unwrap();
+        let yaw = wrap_angle(s.x.theta - x.theta).to_degrees();
+        assert!(yaw.abs() < 0.03, "yaw {yaw}°");
+        assert!((s.x.t() - x.t()).norm() < 0.02, "{:?}", s.x);
     }
 
     #[test]
