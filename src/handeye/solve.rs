@@ -18,7 +18,8 @@ use nalgebra::{DMatrix, DVector, Matrix2, Matrix2x3, Matrix3, Vector2, Vector3};
 pub struct HandEyeConfig {
     /// Huber threshold on the Mahalanobis norm of a pair's residual, in
     /// units of the residuals' own robust scale (their median norm over a
-    /// 2-D standard normal's, re-estimated as the fit settles).
+    /// 2-D standard normal's, re-estimated as the fit settles) when that is
+    /// below 1.
     pub huber: f64,
     /// Gauss–Newton iterations at most.
     pub max_iterations: u32,
@@ -294,7 +295,10 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
     // for seconds (pairs 5–15σ off, one sign) pull the yaw with half weight.
     let mut c = f64::INFINITY;
     for _ in 0..10 {
-        let next = cfg.huber * residual_scale(pairs, &x);
+        // Only ever tightened: residuals larger than their covariances say
+        // (a broken track) keep the threshold at `huber` σ, as the χ²
+        // bound on divergence assumes.
+        let next = cfg.huber * residual_scale(pairs, &x).min(1.0);
         if (next - c).abs() < 0.05 * c {
             break;
         }
