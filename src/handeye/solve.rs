@@ -231,10 +231,17 @@ fn determined(sigma: &[f64; 3], cfg: &HandEyeConfig) -> [bool; 3] {
     ]
 }
 
+/// Fewer pairs than this: the median of their norms is no scale (a 2 s
+/// drive has 5), and the pair covariances are taken at their word.
+const MIN_PAIRS_FOR_SCALE: usize = 30;
+
 /// Robust scale of the pairs' Mahalanobis residual norms at `x`: the median
 /// norm over its value for a 2-D standard normal (√(2 ln 2)), so 1 when the
 /// pair covariances are right.
 fn residual_scale(pairs: &[MotionPair], x: &Se2) -> f64 {
+    if pairs.len() < MIN_PAIRS_FOR_SCALE {
+        return 1.0;
+    }
     let mut d: Vec<f64> = pairs
         .iter()
         .filter_map(|p| {
