@@ -19,7 +19,7 @@ pub struct HandEyeConfig {
     /// Huber threshold on the Mahalanobis norm of a pair's residual, in
     /// units of the residuals' own robust scale (their median norm over a
     /// 2-D standard normal's, re-estimated as the fit settles) when that is
-    /// below 1.
+    /// below 1 and there are at least 30 pairs.
     pub huber: f64,
     /// Gauss–Newton iterations at most.
     pub max_iterations: u32,
