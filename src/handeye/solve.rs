@@ -119,6 +119,15 @@ fn pair_terms(p: &MotionPair, x: &Se2) -> (Vector2<f64>, Matrix2x3<f64>, Matrix2
     (r, j, cov)
 }
 
+/// `pair_terms` with the covariance inverted: residual, Jacobian, weight
+/// matrix and squared Mahalanobis norm; `None` for a singular covariance.
+fn whitened(p: &MotionPair, x: &Se2) -> Option<(Vector2<f64>, Matrix2x3<f64>, Matrix2<f64>, f64)> {
+    let (r, j, cov) = pair_terms(p, x);
+    let w = cov.try_inverse()?;
+    let d2 = (r.transpose() * w * r)[0];
+    Some((r, j, w, d2))
+}
+
 /// Closed-form start: least squares on (t_x, t_y, c, s) by SVD; `None`
 /// when the system is degenerate in yaw.
 pub fn closed_form(pairs: &[MotionPair], nominal: &Se2) -> Option<Se2> {
@@ -242,13 +251,7 @@ fn residual_scale(pairs: &[MotionPair], x: &Se2) -> f64 {
     if pairs.len() < MIN_PAIRS_FOR_SCALE {
         return 1.0;
     }
-    let mut d: Vec<f64> = pairs
-        .iter()
-        .filter_map(|p| {
-            let (r, _, cov) = pair_terms(p, x);
-            cov.try_inverse().map(|w| (r.transpose() * w * r)[0].sqrt())
-        })
-        .collect();
+    let mut d: Vec<f64> = pairs.iter().filter_map(|p| whitened(p, x).map(|(.., d2)| d2.sqrt())).collect();
     if d.is_empty() {
         return 1.0;
     }
@@ -272,9 +275,7 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
     let eval = |x: &Se2, c: f64| -> (Matrix3<f64>, Vector3<f64>, f64, f64, usize) {
         let (mut h, mut g, mut cost, mut chi2, mut inl) = (Matrix3::zeros(), Vector3::zeros(), 0.0, 0.0, 0usize);
         for p in pairs {
-            let (r, j, cov) = pair_terms(p, x);
-            let Some(w) = cov.try_inverse() else { continue };
-            let d2 = (r.transpose() * w * r)[0];
+            let Some((r, j, w, d2)) = whitened(p, x) else { continue };
             let d = d2.sqrt();
             let hw = if d <= c {
                 inl += 1;
@@ -489,7 +490,7 @@ mod tests {
         // Residuals a tenth of the pairs' σ (the odometry floors), and 18
         // consecutive pairs whose target slid 0.25 m sideways (a track on a
         // featureless stretch): 6σ each, all one sign. A Huber threshold of
-        // 3σ gave them half weight and the yaw moved 0.13°; in units of the
+        // 3σ gave them half weight and the yaw moved 0.16°; in units of the
         // residuals' own scale they are clipped to a twentieth.
         let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
         let floor = Matrix2::identity() * 0.03f64.powi(2);
