@@ -119,13 +119,11 @@ fn pair_terms(p: &MotionPair, x: &Se2) -> (Vector2<f64>, Matrix2x3<f64>, Matrix2
     (r, j, cov)
 }
 
-/// `pair_terms` with the covariance inverted: residual, Jacobian, weight
-/// matrix and squared Mahalanobis norm; `None` for a singular covariance.
-fn whitened(p: &MotionPair, x: &Se2) -> Option<(Vector2<f64>, Matrix2x3<f64>, Matrix2<f64>, f64)> {
-    let (r, j, cov) = pair_terms(p, x);
+/// Weight matrix and squared Mahalanobis norm of a pair's residual `r` of
+/// covariance `cov`; `None` for a singular covariance.
+fn whitened(r: &Vector2<f64>, cov: &Matrix2<f64>) -> Option<(Matrix2<f64>, f64)> {
     let w = cov.try_inverse()?;
-    let d2 = (r.transpose() * w * r)[0];
-    Some((r, j, w, d2))
+    Some((w, (r.transpose() * w * r)[0]))
 }
 
 /// Closed-form start: least squares on (t_x, t_y, c, s) by SVD; `None`
@@ -251,7 +249,13 @@ fn residual_scale(pairs: &[MotionPair], x: &Se2) -> f64 {
     if pairs.len() < MIN_PAIRS_FOR_SCALE {
         return 1.0;
     }
-    let mut d: Vec<f64> = pairs.iter().filter_map(|p| whitened(p, x).map(|(.., d2)| d2.sqrt())).collect();
+    let mut d: Vec<f64> = pairs
+        .iter()
+        .filter_map(|p| {
+            let (r, _, cov) = pair_terms(p, x);
+            whitened(&r, &cov).map(|(_, d2)| d2.sqrt())
+        })
+        .collect();
     if d.is_empty() {
         return 1.0;
     }
@@ -275,7 +279,8 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
     let eval = |x: &Se2, c: f64| -> (Matrix3<f64>, Vector3<f64>, f64, f64, usize) {
         let (mut h, mut g, mut cost, mut chi2, mut inl) = (Matrix3::zeros(), Vector3::zeros(), 0.0, 0.0, 0usize);
         for p in pairs {
-            let Some((r, j, w, d2)) = whitened(p, x) else { continue };
+            let (r, j, cov) = pair_terms(p, x);
+            let Some((w, d2)) = whitened(&r, &cov) else { continue };
             let d = d2.sqrt();
             let hw = if d <= c {
                 inl += 1;
