@@ -9,6 +9,7 @@ pub mod gpis;
 pub mod handeye;
 pub mod icp;
 pub mod ipc;
+pub mod kinematics;
 pub mod monitor;
 pub mod odometry;
 pub mod preprocess;

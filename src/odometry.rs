@@ -13,6 +13,7 @@
 
 use crate::geometry::Se2;
 use crate::gpis::map::GpisMap;
+use crate::kinematics::StepPrior;
 use crate::preprocess::bev::BevPoint;
 use nalgebra::{Matrix3, Vector3};
 
@@ -99,12 +100,16 @@ pub struct Registration {
 /// from its ICP pose but stays held to the prediction where the scan says
 /// nothing). `prior_weight` scales its information: 1 for a
 /// constant-velocity prediction, 0 when there is no velocity yet.
+/// `kinematic` adds the vehicle's no-sideways-slip prior on the step (see
+/// `kinematics`); the returned covariance leaves it out.
+#[allow(clippy::too_many_arguments)]
 pub fn register(
     map: &GpisMap,
     scan: &[BevPoint],
     init: Se2,
     prior_at: Se2,
     prior_weight: f64,
+    kinematic: Option<&StepPrior>,
     cfg: &OdometryConfig,
     scratch: &mut Vec<f64>,
 ) -> Option<Registration> {
@@ -203,15 +208,29 @@ pub fn register(
             pose.y - prior_at.y,
             crate::geometry::wrap_angle(pose.theta - prior_at.theta),
         );
-        let a = h / s2 + prior;
-        let b = g / s2 + prior * dp;
-        let a_inv = a.try_inverse()?;
-        let delta = -(a_inv * b);
+        let measured = h / s2 + prior;
+        let (mut a, mut b) = (measured, g / s2 + prior * dp);
+        if let Some(k) = kinematic {
+            // One scalar residual, its gradient by central differences of
+            // the exact step twist (cheap against the scan's hundreds).
+            let r0 = k.residual(&pose);
+            let e = 1e-6;
+            let d = |dx: f64, dy: f64, dt: f64| {
+                (k.residual(&Se2::new(pose.x + dx, pose.y + dy, pose.theta + dt))
+                    - k.residual(&Se2::new(pose.x - dx, pose.y - dy, pose.theta - dt)))
+                    / (2.0 * e)
+            };
+            let j = Vector3::new(d(e, 0.0, 0.0), d(0.0, e, 0.0), d(0.0, 0.0, e));
+            let iv = k.sigma_m.powi(-2);
+            a += j * j.transpose() * iv;
+            b += j * (r0 * iv);
+        }
+        let delta = -(a.try_inverse()? * b);
         pose = Se2::new(pose.x + delta.x, pose.y + delta.y, pose.theta + delta.z);
         let step = Vector3::new(delta.x, delta.y, 10.0 * delta.z).norm();
         let reg = Registration {
             pose,
-            cov: a_inv,
+            cov: measured.try_inverse()?,
             iterations: it,
             points: n,
             rmse: (cost / wsum).sqrt(),
@@ -285,7 +304,7 @@ mod tests {
             ..OdometryConfig::default()
         };
         for cfg in [all, OdometryConfig::default()] {
-            let reg = register(&map, &moved, Se2::IDENTITY, Se2::IDENTITY, 0.0, &cfg, &mut s).unwrap();
+            let reg = register(&map, &moved, Se2::IDENTITY, Se2::IDENTITY, 0.0, None, &cfg, &mut s).unwrap();
             let e = reg.pose.compose(&truth.inverse());
             eprintln!(
                 "known-motion error (max_var {}): {:.4} mm, {:.5} deg, {reg:?}",
@@ -316,6 +335,7 @@ mod tests {
                 Se2::IDENTITY,
                 Se2::IDENTITY,
                 0.0,
+                None,
                 &OdometryConfig::default(),
                 &mut s,
             )

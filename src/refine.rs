@@ -128,7 +128,7 @@ fn align(
         ..OdometryConfig::default()
     };
     let mut scratch = Vec::new();
-    let reg = register(&field, &pts, c_icp, c_icp, 0.0, &ocfg, &mut scratch)?;
+    let reg = register(&field, &pts, c_icp, c_icp, 0.0, None, &ocfg, &mut scratch)?;
     if reg.inliers < cfg.min_points {
         return None;
     }

@@ -6,6 +6,7 @@
 use crate::geometry::{iso_from_xyzrpy, iso_of_se2, tilt_rotation, PoseDeg, Se2};
 use crate::gpis::map::{GpisMap, MapConfig, MapStats};
 use crate::icp::Target;
+use crate::kinematics::{KinematicConfig, KinematicModel};
 use crate::odometry::{register, OdometryConfig};
 use crate::preprocess::ground::GroundEstimate;
 use crate::preprocess::{PreprocessConfig, Preprocessed, Preprocessor, ScanRejected};
@@ -28,6 +29,8 @@ pub struct TrackConfig {
     pub min_map_inliers: usize,
     /// ...but not more often than this (s).
     pub map_update_min_interval_s: f64,
+    /// The vehicle's no-sideways-slip prior, learned from the track.
+    pub kinematic: KinematicConfig,
 }
 
 impl Default for TrackConfig {
@@ -39,6 +42,7 @@ impl Default for TrackConfig {
             map_update_interval_s: 1.0,
             min_map_inliers: 300,
             map_update_min_interval_s: 0.2,
+            kinematic: KinematicConfig::default(),
         }
     }
 }
@@ -153,6 +157,8 @@ pub struct SensorTrack {
     quality: f64,
     /// Consecutive scans without a registration.
     lost: u32,
+    /// The last scan's pose was registered (not predicted, not a restart).
+    last_registered: bool,
     /// The map holds de-skewed scans only (or the sensor has no point times).
     map_deskewed: bool,
     /// Scans without a ground estimate before the first one.
@@ -161,6 +167,8 @@ pub struct SensorTrack {
     ground_rejections: u32,
     /// Recent accepted ground estimates.
     ground_window: heapless::HistoryBuf<GroundEstimate, GROUND_WINDOW>,
+    /// How this sensor moves with the vehicle (sideways per forward, per yaw rate).
+    kinematic: KinematicModel,
 }
 
 /// Consecutive unregistered scans after which the map restarts.
@@ -203,9 +211,11 @@ impl SensorTrack {
             quality: 0.0,
             ground_window: heapless::HistoryBuf::new(),
             lost: 0,
+            last_registered: false,
             map_deskewed: false,
             no_ground: 0,
             ground_rejections: 0,
+            kinematic: KinematicModel::new(cfg.kinematic),
             cfg,
         }
     }
@@ -240,6 +250,8 @@ impl SensorTrack {
 
         // 1. Predict with constant velocity; 2. register on the field.
         let mut reg_info = (0, 0);
+        let mut kin = None;
+        let recoveries = self.counters.recoveries;
         // Poses are estimated at each scan's reference time (mid-sweep when
         // de-skewed), so the step runs between those times.
         let step = dt + pre.t_ref - self.last_t_ref;
@@ -274,7 +286,24 @@ impl SensorTrack {
         } else {
             // No velocity yet (the second scan, or after a gap): no prior.
             let pw = if self.counters.scans <= 2 || dt >= 1.0 { 0.0 } else { 1.0 };
-            let mut reg = register(&self.map, &pre.bev, pred, pred, pw, &self.cfg.odometry, &mut self.qbuf);
+            // The prior holds a step from a pose the scans placed: after a
+            // predicted one, the pose to recover to is off by what the
+            // prediction missed, sideways too, and the prior would hold
+            // the recovery back (measured: a sparse front blind for a
+            // second in a turn lost its map, 4.6 → 28 % drift).
+            kin = (pw > 0.0 && self.last_registered)
+                .then(|| self.kinematic.prior(self.scan_pose, step, &self.vel))
+                .flatten();
+            let mut reg = register(
+                &self.map,
+                &pre.bev,
+                pred,
+                pred,
+                pw,
+                kin.as_ref(),
+                &self.cfg.odometry,
+                &mut self.qbuf,
+            );
             let frac = |r: &Option<crate::odometry::Registration>| r.map_or(0.0, |r| r.inliers as f64 / pre.bev.len().max(1) as f64);
             // Before the first velocity estimate the prediction is a guess: use the wide basin too.
             // A registration that failed outright needs it most (after a map
@@ -285,7 +314,9 @@ impl SensorTrack {
                 self.counters.recoveries += 1;
                 let src: Vec<nalgebra::Vector2<f64>> = pre.bev.iter().step_by((pre.bev.len() / 600).max(1)).map(|b| b.p).collect();
                 if let Some(c) = self.surface.align(&src, None, pred, &[3.0, 2.0, 1.2, 0.7, 0.4], 4, 0.2) {
-                    let again = register(&self.map, &pre.bev, c.pose, pred, pw, &self.cfg.odometry, &mut self.qbuf);
+                    // Without the kinematic prior: a recovery is a jump the
+                    // steps before it did not make.
+                    let again = register(&self.map, &pre.bev, c.pose, pred, pw, None, &self.cfg.odometry, &mut self.qbuf);
                     // A few more inliers are not enough far from the motion
                     // prediction: where new structure enters a sparse view, a
                     // pose a metre off can explain a little more of the scan
@@ -351,7 +382,16 @@ impl SensorTrack {
                 let shift = 0.5 * dt * (dv.x.hypot(dv.y) + 50.0 * dv.z.abs());
                 if shift > 0.003 {
                     self.pre.redeskew(v, &mut pre);
-                    let again = register(&self.map, &pre.bev, pose, pred, 1.0, &self.cfg.odometry, &mut self.qbuf);
+                    let again = register(
+                        &self.map,
+                        &pre.bev,
+                        pose,
+                        pred,
+                        1.0,
+                        kin.as_ref(),
+                        &self.cfg.odometry,
+                        &mut self.qbuf,
+                    );
                     if let Some(r) = again.filter(|r| r.inliers as f64 >= 0.9 * reg_info.0 as f64) {
                         reg_info = (r.inliers as u32, r.iterations);
                         (pose, cov) = (r.pose, r.cov);
@@ -365,9 +405,21 @@ impl SensorTrack {
         // 3. Motion model, between the scans' reference times.
         if dt > 0.0 && dt < 1.0 && step > 0.0 {
             self.vel = velocity(&self.scan_pose, &pose, step);
+            // Only a step the scan pinned down teaches how the sensor moves
+            // with the vehicle: not the wide-basin recovery's, not a
+            // predicted or restarted one.
+            if source == PoseSource::Registered
+                && !restart
+                && self.counters.recoveries == recoveries
+                && reg_info.0 > 0
+                && self.last_registered
+            {
+                self.kinematic.learn(&self.vel, step);
+            }
         } else {
             self.vel = Vector3::zeros();
         }
+        self.last_registered = source == PoseSource::Registered && !restart && reg_info.0 > 0;
         let scan_pose = pose;
         // The pose at the stamp, back along the velocity just measured (not
         // the de-skew's: that would feed its error back into the track).

@@ -53,7 +53,7 @@ fn mean_lateral_error(seed: u64) -> (f64, usize) {
         if map_scan {
             map.integrate(&out.bev, &truth);
         } else if k > 50 {
-            let r = register(&map, &out.bev, truth, truth, 0.0, &cfg, &mut q).expect("registers");
+            let r = register(&map, &out.bev, truth, truth, 0.0, None, &cfg, &mut q).expect("registers");
             sum += truth.inverse().compose(&r.pose).y;
             n += 1;
         }

@@ -49,3 +49,26 @@ fn noisy_loop_meets_target() {
     // Target with 0.05 m range noise: ≤ 0.6 %.
     check(0.05, 2, &["front", "rear"], 0.6, 0.3, None);
 }
+
+#[test]
+fn a_slow_drive_past_one_long_wall_does_not_slide_along_it() {
+    // At 3 m/s (a 180 m loop) the front sees one long wall and a few trees
+    // for seconds; held only by the constant-velocity prediction, its track
+    // slid along the wall at up to 3 m/s sideways (19 % drift over 10–100 m
+    // segments, 14.6° yaw RMS over 1 s). The vehicle's learned
+    // no-sideways-slip prior holds it (0.9 %).
+    let dir = common::TempDir::new("odoslow");
+    let o = SimOptions {
+        speed: 3.0,
+        ..SimOptions::default()
+    };
+    simulate(&o, dir.path()).unwrap();
+    let rec = Recording::open(dir.path()).unwrap();
+    let est = common::run_odometry(&rec, "front");
+    let gt = tum::read(&dir.path().join("front.tum")).unwrap();
+    let e = odometry_errors(&est, &gt);
+    eprintln!("slow front: {e:?}");
+    assert!(e.segments > 300, "{e:?}");
+    assert!(e.trans_pct <= 3.0, "relative translation {:.3} %", e.trans_pct);
+    assert!(e.yaw_rms_1s_deg <= 1.5, "1 s yaw RMS {:.3}°", e.yaw_rms_1s_deg);
+}
