@@ -115,11 +115,14 @@ struct Fit {
 
 /// Steps turning slower than this are straight (rad/s, about 1°/s)...
 const STRAIGHT_RAD_S: f64 = 0.02;
-/// ...and faster than this teach the lever (rad/s, about 3°/s): the yaw
-/// rate has to dominate its own noise, or the regression learns the
-/// registration's yaw–sideways error correlation instead (a lever of
-/// −24 m on a straight drive, the distance to the scan's structure).
-const TURN_RAD_S: f64 = 0.05;
+/// ...and faster than this teach the lever (rad/s, about 9°/s; a city
+/// turn is 10–30°/s): the yaw rate has to dominate its own noise, or the
+/// regression learns the registration's yaw–sideways error correlation
+/// instead. A registration's yaw error pivots it about the scan's
+/// structure, tens of metres out: from every step of a sparse drive, the
+/// lever came out −24 m; from steps above 3°/s, −19 m on another sparse
+/// front whose yaw rate scatters by ±3°/s on straights.
+const TURN_RAD_S: f64 = 0.15;
 /// The lever's σ before any turn (m): a sensor within a few metres of
 /// the rear axle.
 const LEVER_PRIOR_M: f64 = 5.0;

@@ -167,7 +167,7 @@ pub struct SensorTrack {
     ground_rejections: u32,
     /// Recent accepted ground estimates.
     ground_window: heapless::HistoryBuf<GroundEstimate, GROUND_WINDOW>,
-    /// How this sensor moves with the vehicle (sideways per forward, per yaw rate).
+    /// How this sensor moves with the vehicle (its sideways axis, its lever).
     kinematic: KinematicModel,
 }
 
@@ -407,13 +407,12 @@ impl SensorTrack {
             self.vel = velocity(&self.scan_pose, &pose, step);
             // Only a step the scan pinned down teaches how the sensor moves
             // with the vehicle: not the wide-basin recovery's, not a
-            // predicted or restarted one.
-            if source == PoseSource::Registered
-                && !restart
-                && self.counters.recoveries == recoveries
-                && reg_info.0 > 0
-                && self.last_registered
-            {
+            // predicted or restarted one, not one that explains less than
+            // half of its scan (a sparse front's registration that put
+            // 34 of 155 points on the field turned at −25°/s for a step,
+            // and taught the lever that).
+            let explained = reg_info.0 as usize >= (pre.bev.len() / 2).max(3 * self.cfg.odometry.min_points);
+            if source == PoseSource::Registered && !restart && self.counters.recoveries == recoveries && explained && self.last_registered {
                 self.kinematic.learn(&self.vel, step);
             }
         } else {
