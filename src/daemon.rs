@@ -650,7 +650,8 @@ fn pair_thread(
     let (mut wr, mut wt) = (Window::default(), Window::default());
     let mut last_test: Option<(f64, f64)> = None;
     let mut next_refit_ns = 0u64;
-    let mut positive_refits = 0u32;
+    // Since when every refit has seen a drift the motion test does not cover.
+    let mut positive_since: Option<u64> = None;
     let mut segment_from: Option<u64> = None;
     let mut pending_apply = false;
     // DoF an alert found changed that no post-change estimate has determined yet.
@@ -825,15 +826,21 @@ fn pair_thread(
                                 pending_apply = false;
                                 partially_applied = false;
                                 segment_from = None;
-                                positive_refits = 0;
+                                positive_since = None;
                                 monitor.reset_suspicion();
                             }
                         } else {
                             // A confirmation is the refinement agreeing with the
-                            // motion test, or two refits in a row seeing the same
-                            // drift on DoF the motion test does not cover.
-                            positive_refits = if drifted { positive_refits + 1 } else { 0 };
-                            let confirmed = drifted && (d.suspect || positive_refits >= 2);
+                            // motion test, or every refit over a whole history
+                            // (51.2 s) seeing a drift on DoF the motion test does
+                            // not cover. Two refits in a row were not enough:
+                            // both held the same 20 s of a rear track sliding,
+                            // and the road model read it as 0.19° of roll (a
+                            // false alarm on a 10-minute drive, seed 7); a stretch
+                            // like that leaves the history, a moved mount stays.
+                            positive_since = if drifted { positive_since.or(Some(now)) } else { None };
+                            let history_ns = (crate::monitor::HISTORY as f64 / 10.0 * 1e9) as u64;
+                            let confirmed = drifted && (d.suspect || positive_since.is_some_and(|t0| now.saturating_sub(t0) >= history_ns));
                             if confirmed {
                                 let persists = st.last_alert_pose.is_some_and(|p| {
                                     let dd = pose_delta(&res.extrinsic, &p);
