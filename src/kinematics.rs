@@ -7,11 +7,12 @@
 //! distance ahead of the rear axle. Rather than take l and c from the nominal
 //! mount (which may be off by degrees, and whose vehicle frame may not
 //! have its origin on the rear axle), each track fits them to its own
-//! well-registered steps (faded sums, so a knocked mount is relearned), and the registration uses the fit as a
-//! soft prior on the sideways part of each step. It matters where the
-//! scene leaves a direction nearly free (one long wall with a few trees):
-//! there the constant-velocity prediction let a front track slide along
-//! the wall at up to 3 m/s sideways on a 3 m/s drive (3.5 % drift).
+//! well-registered steps (faded sums, so a knocked mount is relearned),
+//! and the registration uses the fit as a soft prior on the sideways part
+//! of each step. It matters where the scene leaves a direction nearly free
+//! (one long wall with a few trees): there the constant-velocity
+//! prediction let a front track slide along the wall at up to 3 m/s
+//! sideways on a 3 m/s drive (19 % drift).
 //!
 //! The prior is no measurement: the registration's reported covariance
 //! leaves it out, so hand-eye pairs over a stretch where only the prior
@@ -31,7 +32,7 @@ pub struct KinematicConfig {
     pub sigma_floor_mps: f64,
     /// Memory of the fit (s): older steps fade with this time constant.
     pub memory_s: f64,
-    /// Steps (effective, after forgetting) before the fit is used.
+    /// Straight steps (effective, after forgetting) before the fit is used.
     pub min_steps: f64,
     /// Steps slower than this teach nothing (m/s).
     pub min_speed_mps: f64,
