@@ -186,8 +186,9 @@ impl KinematicModel {
         }
         let uv = Vector2::new(v.x, v.y);
         let fit = self.fit();
-        if let Some(f) = fit {
-            let r = f.lateral.dot(&uv) - f.lever_m * v.z;
+        // The sideways velocity the fit does not explain.
+        let residual = fit.map(|f| (f, f.lateral.dot(&uv) - f.lever_m * v.z));
+        if let Some((f, r)) = residual {
             if r.abs() > self.cfg.gate_sigma * Self::sigma_at(&f, v) {
                 self.rejected += 1;
                 if self.rejected >= self.cfg.max_rejected {
@@ -212,8 +213,7 @@ impl KinematicModel {
             self.turn_wv += uv * v.z;
             self.turn_ww += v.z * v.z;
         }
-        if let Some(f) = fit {
-            let r = f.lateral.dot(&uv) - f.lever_m * v.z;
+        if let Some((_, r)) = residual {
             self.res2 += r * r;
             self.res_w += 1.0;
         }

@@ -225,12 +225,15 @@ pub fn register(
             a += j * j.transpose() * iv;
             b += j * (r0 * iv);
         }
-        let delta = -(a.try_inverse()? * b);
+        // Without a kinematic prior the step's matrix is the measured one:
+        // one inversion serves both the step and the covariance.
+        let cov = measured.try_inverse()?;
+        let delta = -(if kinematic.is_some() { a.try_inverse()? } else { cov } * b);
         pose = Se2::new(pose.x + delta.x, pose.y + delta.y, pose.theta + delta.z);
         let step = Vector3::new(delta.x, delta.y, 10.0 * delta.z).norm();
         let reg = Registration {
             pose,
-            cov: measured.try_inverse()?,
+            cov,
             iterations: it,
             points: n,
             rmse: (cost / wsum).sqrt(),
