@@ -10,7 +10,7 @@ use crate::handeye::pairs::travelled;
 use crate::handeye::{motion_pairs, solve, Excitation, HandEyeConfig, HandEyeSolution, PairConfig, PairStats, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
 use crate::recording::Recording;
-use crate::refine::{refine, RefineConfig, Snapshot};
+use crate::refine::{refine, RefineConfig, RefineSide, ScanSample, SurfaceSnapshot};
 use crate::track::{PoseSource, SensorTrack, TrackConfig};
 use crate::vertical::{summarize, GroundSummary};
 use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
@@ -102,8 +102,8 @@ pub struct Details {
     pub handeye_chi2_dof: Option<f64>,
     /// Whether the map-level refinement was run and accepted.
     pub refinement: &'static str,
-    /// Snapshots the refinement used.
-    pub snapshots: usize,
+    /// Scans the refinement localised (both directions).
+    pub refine_scans: usize,
     /// Reference sensor's ground over the drive.
     pub ground_reference: Option<GroundSummary>,
     /// Target sensor's ground over the drive.
@@ -149,7 +149,9 @@ pub struct SensorData {
     pub grounds: Vec<(u64, GroundEstimate)>,
     /// Surface snapshots: (stamp, odometry pose, zero-level points).
     /// Shared, not copied: the daemon keeps them in its window.
-    pub snapshots: Vec<(u64, Se2, std::sync::Arc<Vec<SurfacePoint>>)>,
+    pub snapshots: Vec<SurfaceSnapshot>,
+    /// Scans kept for localisation in the other sensor's maps.
+    pub scans: Vec<ScanSample>,
     /// The bev-icp baseline's accumulated raw cloud (empty for other methods).
     pub cloud: Vec<nalgebra::Vector2<f64>>,
     /// Scans whose registration failed.
@@ -183,6 +185,16 @@ pub fn snapshot_surface(track: &SensorTrack, pose: &Se2, radius_m: f64) -> std::
     )
 }
 
+/// The scan the track just registered, as the refinement keeps it.
+pub fn scan_sample(track: &SensorTrack, u: &crate::track::TrackUpdate) -> ScanSample {
+    ScanSample {
+        stamp_ns: u.stamp_ns,
+        pose: u.pose,
+        scan_pose: u.scan_pose,
+        points: std::sync::Arc::new(track.last_bev().iter().map(|b| b.p).collect()),
+    }
+}
+
 fn run_sensor(
     rec: &Recording,
     si: usize,
@@ -195,7 +207,9 @@ fn run_sensor(
     let mut pts = Vec::new();
     let mut run = SensorData::default();
     let mut next_snap = None;
+    let mut next_scan = 0;
     let snap_ns = (cfg.snapshot_interval_s.max(0.5) * 1e9) as u64;
+    let scan_ns = (cfg.refine.scan_interval_s.max(0.05) * 1e9) as u64;
     let mut voxels = std::collections::HashSet::new();
     for (k, sc) in rec.scans[si].iter().enumerate() {
         rec.read_scan_into(si, sc, &mut pts)?;
@@ -216,6 +230,10 @@ fn run_sensor(
             run.snapshots
                 .push((u.stamp_ns, u.pose, snapshot_surface(&track, &u.pose, cfg.refine.radius_m)));
             next_snap = Some(due + snap_ns);
+        }
+        if ok && sc.stamp_ns >= next_scan {
+            run.scans.push(scan_sample(&track, &u));
+            next_scan = sc.stamp_ns + scan_ns;
         }
         if want_cloud && ok {
             // The bev-icp baseline's raw accumulated cloud, thinned by a 0.2 m voxel set.
@@ -457,14 +475,14 @@ pub fn calibrate_pair(
 
     let (pairs, pstats) = motion_pairs(&r.traj, &t.traj, x_nominal.t().norm(), &cfg.pairs);
     let he = solve(&pairs, &x_nominal, &cfg.handeye);
-    let (mut refinement, mut snapshots) = ("not run", 0);
+    let (mut refinement, mut refine_scans) = ("not run", 0);
     let (x, cov) = match (method, &he) {
         (Method::BevIcp, _) => bev_icp(r, t, &x_nominal).unwrap_or((x_nominal, Matrix3::identity())),
         (_, None) => (x_nominal, Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.1))),
         (Method::Handeye, Some(h)) => (h.x, h.cov),
         (Method::Full, Some(h)) => {
             let (xf, cf, how, n) = refine_on_maps(h, r, t, cfg);
-            (refinement, snapshots) = (how, n);
+            (refinement, refine_scans) = (how, n);
             (xf, cf)
         }
     };
@@ -522,7 +540,7 @@ pub fn calibrate_pair(
             pairs: pstats,
             handeye_chi2_dof: he.map(|h| h.chi2_dof),
             refinement,
-            snapshots,
+            refine_scans,
             ground_reference: gr,
             ground_target: gt,
             predicted_scans: (r.predicted, t.predicted),
@@ -538,10 +556,9 @@ pub fn calibrate_pair(
 }
 
 /// Map-level refinement (gpis-digest §8) of an excited hand-eye estimate:
-/// the target's surface snapshots against the reference's, accepted only
-/// when consistent with the motion, then fused with it. Returns the
-/// estimate, its covariance, what became of the refinement, and the
-/// snapshots used.
+/// each sensor's scans localised in the other's maps, accepted only when
+/// consistent with the motion, then fused with it. Returns the estimate,
+/// its covariance, what became of the refinement, and the scans used.
 fn refine_on_maps(
     h: &HandEyeSolution,
     r: &SensorData,
@@ -551,44 +568,33 @@ fn refine_on_maps(
     if !h.excitation.observable.iter().all(|o| *o) {
         return (h.x, h.cov, "not run", 0);
     }
-    let snaps: Vec<Snapshot> = t
-        .snapshots
-        .iter()
-        .filter_map(|(st, pt, surf)| {
-            let (_, _, rsurf) = r.snapshots.iter().min_by_key(|(rst, _, _)| rst.abs_diff(*st))?;
-            Some(Snapshot {
-                stamp_ns: *st,
-                p_ref: pose_at(&r.traj, *st)?,
-                p_target: *pt,
-                ref_surface: rsurf.clone(),
-                target_surface: surf.clone(),
-            })
-        })
-        .collect();
-    let Some((xr, cr, n)) = refine(&snaps, &h.x, &cfg.track.map, &cfg.refine) else {
+    fn side(d: &SensorData) -> RefineSide<'_> {
+        RefineSide {
+            traj: &d.traj,
+            scans: &d.scans,
+            snapshots: &d.snapshots,
+        }
+    }
+    let Some(rf) = refine(&side(r), &side(t), &h.x, &cfg.track.map, &cfg.refine) else {
         return (h.x, h.cov, "rejected", 0);
     };
-    // The maps were built seconds apart: odometry drift over that time is
-    // error no snapshot's information shows.
-    let sd = cfg.refine.drift_sigma_m;
-    let cr = cr + Matrix3::from_diagonal(&Vector3::new(sd * sd, sd * sd, (sd / 30.0).powi(2)));
+    let (xr, cr) = (rf.x, rf.cov);
     let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
     let d2 = (h.cov + cr).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
-    // Accept only what stays consistent with the motion: a map alignment
+    // Accept only what stays consistent with the motion: an alignment
     // that jumps to another minimum is refused.
     if d2 > cfg.refine.chi2_accept {
-        return (h.x, h.cov, "rejected", n);
+        return (h.x, h.cov, "rejected", rf.scans);
     }
     // Fuse, do not replace. The weights are each estimate's observed
     // scatter: the hand-eye scaled by its own residuals (its pair
     // covariances carry floors that make a clean drive look 7× noisier than
-    // it fits), the refinement by the spread of its snapshots plus the
-    // drift floor. The reported covariance is that weighted mean's,
-    // propagated from the conservative covariances of both.
-    let fused = crate::refine::fuse_weighted(&h.x, &h.cov_fit, &h.cov, &xr, &cr, &cr);
-    match fused {
-        Some((xf, cf)) => (xf, cf, "accepted", n),
-        None => (h.x, h.cov, "rejected", n),
+    // it fits), the refinement by its batch means. The reported covariance
+    // is that weighted mean's, propagated from the conservative hand-eye
+    // covariance and the refinement's.
+    match crate::refine::fuse_weighted(&h.x, &h.cov_fit, &h.cov, &xr, &cr, &cr) {
+        Some((xf, cf)) => (xf, cf, "accepted", rf.scans),
+        None => (h.x, h.cov, "rejected", rf.scans),
     }
 }
 

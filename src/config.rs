@@ -73,6 +73,12 @@ impl Config {
             ("calibration.track.odometry.regate_m", t.odometry.regate_m),
             ("calibration.pairs.interval_s", self.calibration.pairs.interval_s),
             ("calibration.pairs.step_s", self.calibration.pairs.step_s),
+            ("calibration.refine.gate_m", self.calibration.refine.gate_m),
+            ("calibration.refine.chi2_accept", self.calibration.refine.chi2_accept),
+            ("calibration.refine.scan_interval_s", self.calibration.refine.scan_interval_s),
+            ("calibration.refine.max_scan_sigma_m", self.calibration.refine.max_scan_sigma_m),
+            ("calibration.refine.batch_s", self.calibration.refine.batch_s),
+            ("calibration.refine.huber", self.calibration.refine.huber),
             ("monitor.window_s", self.monitor.window_s),
             ("monitor.decision_period_s", self.monitor.decision_period_s),
             ("monitor.drift.false_alarm_rate", self.monitor.drift.false_alarm_rate),
@@ -95,6 +101,10 @@ impl Config {
                 "calibration.track.map.kernel_radius_m",
                 "must exceed twice a GP's support (6 cells)",
             );
+        }
+        let fc = self.calibration.refine.facing_cos;
+        if !(-1.0..1.0).contains(&fc) {
+            return bad("calibration.refine.facing_cos", "must be a cosine in [-1, 1)");
         }
         if self.monitor.drift.false_alarm_rate >= 0.5 {
             return bad("monitor.drift.false_alarm_rate", "must be below 0.5");

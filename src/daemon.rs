@@ -16,7 +16,7 @@
 //! behind the channel and never delays intake. Shutdown is cooperative:
 //! a stop flag, checked at least every `POLL` by every thread.
 
-use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, snapshot_surface, Method, SensorData, SensorInfo, Status};
+use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, scan_sample, snapshot_surface, Method, SensorData, SensorInfo, Status};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
@@ -27,6 +27,7 @@ use crate::handeye::TrajSample;
 use crate::ipc::{self, messages as msg};
 use crate::monitor::{PairMonitor, HISTORY};
 use crate::preprocess::ground::GroundEstimate;
+use crate::refine::ScanSample;
 use crate::store::Store;
 use crate::track::{PoseSource, SensorTrack, TrackUpdate};
 use crate::vertical::summarize;
@@ -127,6 +128,8 @@ pub fn default_sensors() -> Vec<SensorConfig> {
 struct TrackMsg {
     update: TrackUpdate,
     snapshot: Option<Arc<Vec<SurfacePoint>>>,
+    /// A scan kept for the refinement (every `refine.scan_interval_s`).
+    scan: Option<ScanSample>,
 }
 
 /// A sensor's counters, written by its thread after every scan (dropped
@@ -415,6 +418,8 @@ fn sensor_thread(
     let mut last_seq: Option<u64> = None;
     let snap_ns = (cfg.calibration.snapshot_interval_s.max(0.5) * 1e9) as u64;
     let mut next_snap: Option<u64> = None;
+    let mut next_scan = 0;
+    let scan_ns = (cfg.calibration.refine.scan_interval_s.max(0.05) * 1e9) as u64;
     let mut silent = false;
     let mut latency = HistoryBuf::<u32, 1024>::new();
     while !stop.load(Ordering::Relaxed) {
@@ -492,7 +497,11 @@ fn sensor_thread(
                 next_snap = Some(u.stamp_ns + snap_ns);
                 snapshot_surface(&track, &u.pose, cfg.calibration.refine.radius_m)
             });
-            let m = TrackMsg { update: u, snapshot };
+            let scan = (u.source == PoseSource::Registered && u.stamp_ns >= next_scan).then(|| {
+                next_scan = u.stamp_ns + scan_ns;
+                scan_sample(&track, &u)
+            });
+            let m = TrackMsg { update: u, snapshot, scan };
             for o in &outs {
                 if o.send(m.clone()) {
                     counters.dropped_scans += 1;
@@ -531,6 +540,8 @@ struct Window {
     /// Stamps of ground fits the track rejected.
     ground_rejected: Vec<u64>,
     snapshots: Vec<(u64, Se2, Arc<Vec<SurfacePoint>>)>,
+    /// Scans for the refinement, over the monitor's history.
+    scans: std::collections::VecDeque<ScanSample>,
     newest_ns: u64,
 }
 
@@ -554,6 +565,13 @@ impl Window {
             }
             self.snapshots.push((m.update.stamp_ns, m.update.pose, s.clone()));
         }
+        if let Some(s) = &m.scan {
+            let horizon = (HISTORY as f64 / 10.0 * 1e9) as u64;
+            while self.scans.front().is_some_and(|f| f.stamp_ns + horizon < s.stamp_ns) {
+                self.scans.pop_front();
+            }
+            self.scans.push_back(s.clone());
+        }
         self.newest_ns = self.newest_ns.max(m.update.stamp_ns);
     }
 
@@ -574,6 +592,7 @@ impl Window {
                 .filter(|(t, ..)| *t >= from_ns)
                 .map(|(t, p, s)| (*t, *p, s.clone()))
                 .collect(),
+            scans: self.scans.iter().filter(|s| s.stamp_ns >= from_ns).cloned().collect(),
             cloud: Vec::new(),
         }
     }

@@ -558,12 +558,13 @@ fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         );
         let o = &r.details.observable;
         out!(
-            "  observable: x {} y {} yaw {} | z/roll/pitch {}   refinement: {}",
+            "  observable: x {} y {} yaw {} | z/roll/pitch {}   refinement: {} ({} scans)",
             o.x,
             o.y,
             o.yaw,
             o.z,
-            r.details.refinement
+            r.details.refinement,
+            r.details.refine_scans
         );
         if let Some(x) = &r.details.excitation {
             out!(

@@ -1,20 +1,42 @@
-//! Map-level refinement of X (gpis-digest §8): the target's zero-level
-//! surface points brought into the reference's odometry frame with the
-//! current X, point-to-plane ICP on the reference's surface points, then
-//! Gauss–Newton of X on the reference's GPIS field, and the same in
-//! reverse (reference points in the target's field): symmetrised.
+//! Map-level refinement of X (gpis-digest §8), scan by scan: each sensor's
+//! scans localised in the other sensor's GPIS map, the map brought into the
+//! scan's frame with the current X. Per scan: point-to-plane ICP on the
+//! map's zero-level surface points, then Gauss–Newton on its GPIS field
+//! (the odometry's own registration); the target's scans in the
+//! reference's map and the reference's scans in the target's map
+//! (symmetrised). The per-scan X are combined by a robust M-estimate, and
+//! the mean's covariance comes from batch means over the drive: the scans'
+//! errors are correlated over seconds, as the odometry drift between the
+//! moments the two sensors saw the same surface is.
+//!
+//! Why scans against a map rather than map against map: a map is the
+//! sensor's odometry over every moment it saw its surfaces, and two maps
+//! aligned at one instant carry both tracks' drift since then (measured:
+//! 9 mm planar on a clean loop against the hand-eye's 2.7 mm). A scan
+//! carries none of its own sensor's drift, only the other map's between
+//! its sight and this scan (seconds, not the map's age).
+//!
+//! Why the facing gate: two sensors looking opposite ways see opposite
+//! faces of poles, trunks and cars. The reference's field of a pole is its
+//! near face; the target's points on the far face would pull X along the
+//! drive by the pole's width (measured: 11 mm planar on a clean loop without
+//! the gate). A point is used only where the field's free side faces the
+//! sensor that saw it.
 //!
 //! Frames: with P_R, P_T the two sensors' odometry poses at one instant,
-//! C = P_R · X · P_Tᵀ maps the target's odometry frame into the
-//! reference's, and any alignment C gives X = P_R⁻¹ · C · P_T.
+//! X = P_R⁻¹ · Q, where Q is the target's pose in the reference's odometry
+//! frame at that instant; the reverse direction gives X = Q'⁻¹ · P_T, with
+//! Q' the reference's pose in the target's frame.
 
 use crate::geometry::Se2;
 use crate::gpis::cell::SurfacePoint;
 use crate::gpis::map::{GpisMap, MapConfig};
+use crate::handeye::TrajSample;
 use crate::icp::Target;
 use crate::odometry::{register, OdometryConfig};
 use crate::preprocess::bev::BevPoint;
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, Vector2, Vector3};
+use std::sync::Arc;
 
 /// Refinement settings.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
@@ -24,16 +46,29 @@ pub struct RefineConfig {
     pub gate_m: f64,
     /// ICP iterations at most.
     pub max_iterations: u32,
-    /// Surface points farther than this from the vehicle are not used (m).
+    /// Surface points farther than this from the vehicle are not kept in a
+    /// snapshot (m).
     pub radius_m: f64,
-    /// Fewer matched points than this: the snapshot says nothing.
+    /// Fewer matched points than this: the scan says nothing.
     pub min_points: usize,
     /// χ²(3) bound for accepting a refinement against the hand-eye
     /// estimate (16.27 = 99.9 %).
     pub chi2_accept: f64,
-    /// σ added to the refinement's translation for the odometry drift
-    /// between the moments the two sensors mapped the same surfaces (m).
-    pub drift_sigma_m: f64,
+    /// Seconds between the scans each sensor keeps for localisation in the
+    /// other's map.
+    pub scan_interval_s: f64,
+    /// A point is used only where the field's normal and the direction to
+    /// the sensor that saw it are within this angle's cosine (0: the free
+    /// side faces the sensor, at any incidence).
+    pub facing_cos: f64,
+    /// A scan whose registration leaves σ(x) or σ(y) above this (m), or
+    /// σ(yaw) above this over 20 m (rad), is degenerate (one wall, a
+    /// corridor) and not used.
+    pub max_scan_sigma_m: f64,
+    /// Length of the batches whose means give the combined X's covariance (s).
+    pub batch_s: f64,
+    /// Huber threshold of the combination, in robust σ of the per-scan X.
+    pub huber: f64,
 }
 
 impl Default for RefineConfig {
@@ -44,137 +79,251 @@ impl Default for RefineConfig {
             radius_m: 60.0,
             min_points: 100,
             chi2_accept: 16.27,
-            drift_sigma_m: 0.02,
+            scan_interval_s: 0.5,
+            facing_cos: 0.0,
+            max_scan_sigma_m: 0.02,
+            batch_s: 5.0,
+            huber: 2.0,
         }
     }
 }
 
-/// Both sensors' surfaces and poses at one instant.
+/// One scan kept for localisation in the other sensor's map.
 #[derive(Debug, Clone)]
-pub struct Snapshot {
-    /// When (ns).
+pub struct ScanSample {
+    /// Scan stamp (ns).
     pub stamp_ns: u64,
-    /// Reference odometry pose at that instant.
-    pub p_ref: Se2,
-    /// Target odometry pose at that instant.
-    pub p_target: Se2,
-    /// Reference surface points (its odometry frame).
-    pub ref_surface: std::sync::Arc<Vec<SurfacePoint>>,
-    /// Target surface points (its odometry frame).
-    pub target_surface: std::sync::Arc<Vec<SurfacePoint>>,
+    /// The sensor's odometry pose at the stamp.
+    pub pose: Se2,
+    /// The pose the points are expressed at (mid-sweep for de-skewed scans).
+    pub scan_pose: Se2,
+    /// BEV points (levelled sensor frame, at `scan_pose`).
+    pub points: Arc<Vec<Vector2<f64>>>,
 }
 
-/// One snapshot's estimate of X.
+/// A map snapshot: stamp, odometry pose, zero-level surface points (odometry frame).
+pub type SurfaceSnapshot = (u64, Se2, Arc<Vec<SurfacePoint>>);
+
+/// One sensor as the refinement takes it.
+#[derive(Debug, Clone, Copy)]
+pub struct RefineSide<'a> {
+    /// Odometry trajectory.
+    pub traj: &'a [TrajSample],
+    /// Scans kept.
+    pub scans: &'a [ScanSample],
+    /// Map snapshots.
+    pub snapshots: &'a [SurfaceSnapshot],
+}
+
+/// The combined refinement.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SnapshotEstimate {
-    /// X from this snapshot.
+pub struct Refinement {
+    /// X.
     pub x: Se2,
-    /// Its information in (x, y, yaw) coordinates.
-    pub info: Matrix3<f64>,
-    /// Points matched.
-    pub points: usize,
-    /// RMS field residual (m).
-    pub rmse: f64,
+    /// Covariance of (x, y, yaw) of the combined X (batch means).
+    pub cov: Matrix3<f64>,
+    /// Scans localised (both directions).
+    pub scans: usize,
+    /// Batches they fell into.
+    pub batches: usize,
 }
 
-/// Adjoint of a planar pose acting on a left increment (ρ, φ).
-fn adjoint(t: &Se2) -> Matrix3<f64> {
-    let r = t.r();
-    Matrix3::new(r[(0, 0)], r[(0, 1)], t.y, r[(1, 0)], r[(1, 1)], -t.x, 0.0, 0.0, 1.0)
+/// A snapshot's surface as a field and as ICP target, built once.
+struct Field {
+    map: GpisMap,
+    icp: Target,
 }
 
-/// From a left increment of X to (x, y, yaw) coordinates.
-fn left_to_coords(x: &Se2) -> Matrix3<f64> {
-    Matrix3::new(1.0, 0.0, -x.y, 0.0, 1.0, x.x, 0.0, 0.0, 1.0)
+impl Field {
+    fn new(surface: &[SurfacePoint], map_cfg: &MapConfig) -> Self {
+        Field {
+            map: GpisMap::from_surface(*map_cfg, surface),
+            icp: Target::new(surface.iter().map(|s| s.p).collect(), surface.iter().map(|s| s.n).collect()),
+        }
+    }
+
+    /// The points (sensor frame) that land on the field's side facing the
+    /// sensor at `at`.
+    fn facing(&self, points: &[Vector2<f64>], at: &Se2, cos_min: f64) -> Vec<Vector2<f64>> {
+        points
+            .iter()
+            .filter(|p| {
+                let q = at.apply(p);
+                let v = at.t() - q;
+                self.map
+                    .mean_grad(&q)
+                    .is_some_and(|(_, g)| g.dot(&v) > cos_min * g.norm() * v.norm())
+            })
+            .copied()
+            .collect()
+    }
 }
 
-fn near(pts: &[SurfacePoint], centre: &nalgebra::Vector2<f64>, r: f64) -> Vec<SurfacePoint> {
-    pts.iter().filter(|p| (p.p - centre).norm_squared() < r * r).copied().collect()
-}
-
-/// Aligns `src` (moved by `c0`) to `dst`: ICP on surface points, then the
-/// field. Returns the alignment C and the information of its left increment.
-fn align(
-    dst: &[SurfacePoint],
-    src: &[SurfacePoint],
-    c0: &Se2,
-    map_cfg: &MapConfig,
-    cfg: &RefineConfig,
-) -> Option<(Se2, Matrix3<f64>, usize, f64)> {
-    let target = Target::new(dst.iter().map(|s| s.p).collect(), dst.iter().map(|s| s.n).collect());
-    let moved: Vec<nalgebra::Vector2<f64>> = src.iter().map(|s| c0.apply(&s.p)).collect();
-    let normals: Vec<nalgebra::Vector2<f64>> = src.iter().map(|s| c0.r() * s.n).collect();
+/// Localises one scan (sensor frame, `points`) in `field` from `at`:
+/// ICP on the surface points, then the field. None when too few points
+/// face the field or the registration is degenerate.
+fn localise(field: &Field, points: &[Vector2<f64>], at: &Se2, cfg: &RefineConfig, map_cfg: &MapConfig) -> Option<Se2> {
+    let pts = field.facing(points, at, cfg.facing_cos);
+    if pts.len() < cfg.min_points {
+        return None;
+    }
     let half = (cfg.max_iterations / 2).max(1);
-    let icp = target.align(
-        &moved,
-        Some(&normals),
-        Se2::IDENTITY,
-        &[2.5 * cfg.gate_m, cfg.gate_m],
-        half,
-        0.5 * cfg.gate_m,
-    )?;
+    let icp = field
+        .icp
+        .align(&pts, None, *at, &[2.5 * cfg.gate_m, cfg.gate_m], half, 0.5 * cfg.gate_m)?;
     if icp.pairs < cfg.min_points {
         return None;
     }
-    let c_icp = icp.pose.compose(c0);
-    let field = GpisMap::from_surface(*map_cfg, dst);
-    let pts: Vec<BevPoint> = src.iter().map(|s| BevPoint { p: s.p, count: 1 }).collect();
     let ocfg = OdometryConfig {
-        robust_start_m: 2.0 * cfg.gate_m,
         max_points: usize::MAX,
-        // A field built from a snapshot's surface points is as certain as
-        // it gets where it has data: the map's own gate is the right one.
+        // A field built from surface points is as certain as it gets where
+        // it has data: the map's own gate is the right one.
         max_var: map_cfg.query_var_max,
         ..OdometryConfig::default()
     };
-    let mut scratch = Vec::new();
-    let reg = register(&field, &pts, c_icp, c_icp, 0.0, None, &ocfg, &mut scratch)?;
-    if reg.inliers < cfg.min_points {
-        return None;
-    }
-    // `register` works in (x, y, yaw) coordinates of C; convert its
-    // information to left increments, the currency of the frame changes.
-    let j = left_to_coords(&reg.pose);
-    let info = j.transpose() * reg.cov.try_inverse()? * j;
-    Some((reg.pose, info, reg.inliers, reg.rmse))
+    let bev: Vec<BevPoint> = pts.iter().map(|p| BevPoint { p: *p, count: 1 }).collect();
+    let reg = register(&field.map, &bev, icp.pose, icp.pose, 0.0, None, &ocfg, &mut Vec::new())?;
+    let s = cfg.max_scan_sigma_m;
+    let degenerate = reg.cov[(0, 0)] > s * s || reg.cov[(1, 1)] > s * s || reg.cov[(2, 2)] > (s / 20.0).powi(2);
+    (reg.inliers >= cfg.min_points && !degenerate).then_some(reg.pose)
 }
 
-/// Estimates X from one snapshot, starting at `x`.
-pub fn refine_snapshot(s: &Snapshot, x: &Se2, map_cfg: &MapConfig, cfg: &RefineConfig) -> Option<SnapshotEstimate> {
-    let c0 = s.p_ref.compose(x).compose(&s.p_target.inverse());
-    let rs = near(&s.ref_surface, &s.p_ref.t(), cfg.radius_m);
-    let ts = near(&s.target_surface, &s.p_target.t(), cfg.radius_m);
-    // Forward: target points in the reference field.
-    let (c_f, h_f, n_f, rm_f) = align(&rs, &ts, &c0, map_cfg, cfg)?;
-    // Reverse: reference points in the target field, from the forward answer.
-    let rev = align(&ts, &rs, &c_f.inverse(), map_cfg, cfg);
-    let to_x = |c: &Se2| s.p_ref.inverse().compose(c).compose(&s.p_target);
-    let ad = adjoint(&s.p_ref.inverse());
-    // δX_left = Ad(P_R⁻¹) δC_left; information transforms with the inverse.
-    let info_x = |h: &Matrix3<f64>, xx: &Se2| {
-        let j = left_to_coords(xx) * ad; // coords ← δC
-        let ji = j.try_inverse()?;
-        Some(ji.transpose() * h * ji)
-    };
-    let x_f = to_x(&c_f);
-    let i_f = info_x(&h_f, &x_f)?;
-    let (mut xs, mut is) = (vec![x_f], vec![i_f]);
-    if let Some((z, h_z, _, _)) = rev {
-        // C = Z⁻¹: δC_left = −Ad(C) δZ_left.
-        let c_r = z.inverse();
-        let a = adjoint(&c_r);
-        let ai = a.try_inverse()?;
-        let h_c = ai.transpose() * h_z * ai;
-        let x_r = to_x(&c_r);
-        xs.push(x_r);
-        is.push(info_x(&h_c, &x_r)?);
+/// Every kept scan of `from` localised in a map of `into`: (stamp, Q), Q
+/// the scan's pose at its stamp in `into`'s frame.
+/// `c` maps `from`'s odometry frame into `into`'s at an instant, given both
+/// poses there. The map is the snapshot (of the first three taken at or
+/// after the scan) that the most points face: the other sensor sees a
+/// place some seconds after or before this one, and a map taken before the
+/// scan may not hold it yet.
+fn localise_all(
+    from: &RefineSide,
+    into: &RefineSide,
+    c: impl Fn(&Se2, &Se2) -> Se2,
+    cfg: &RefineConfig,
+    map_cfg: &MapConfig,
+) -> Vec<(u64, Se2)> {
+    let mut fields: Vec<Option<Field>> = (0..into.snapshots.len()).map(|_| None).collect();
+    let mut out = Vec::new();
+    for s in from.scans {
+        let Some(p_into) = crate::calibrate::pose_at(into.traj, s.stamp_ns) else {
+            continue;
+        };
+        // The scan's pose (at its points' time) in `into`'s frame.
+        let at = c(&p_into, &s.pose).compose(&s.scan_pose);
+        let first = into.snapshots.partition_point(|(t, _, _)| *t < s.stamp_ns);
+        let mut best: Option<(usize, usize)> = None;
+        // Scans come in time order: maps before this one's are done with.
+        fields[..first].iter_mut().for_each(|f| *f = None);
+        let end = (first + 3).min(into.snapshots.len());
+        for (j, (slot, snap)) in fields[first..end].iter_mut().zip(&into.snapshots[first..end]).enumerate() {
+            let j = first + j;
+            let f = slot.get_or_insert_with(|| Field::new(&snap.2, map_cfg));
+            let n = f.facing(&s.points, &at, cfg.facing_cos).len();
+            if best.is_none_or(|b| n > b.1) {
+                best = Some((j, n));
+            }
+        }
+        let Some((j, _)) = best else { continue };
+        let Some(field) = fields[j].as_ref() else { continue };
+        if let Some(q) = localise(field, &s.points, &at, cfg, map_cfg) {
+            // Back to the stamp with the scan's own motion over the sweep.
+            out.push((s.stamp_ns, q.compose(&s.scan_pose.inverse()).compose(&s.pose)));
+        }
     }
-    let (x, info) = fuse(&xs, &is)?;
-    Some(SnapshotEstimate {
-        x,
-        info,
-        points: n_f,
-        rmse: rm_f,
+    out
+}
+
+/// Refines X from `x0`: the target's scans in the reference's maps and the
+/// reference's in the target's, combined robustly. None when fewer than
+/// four batches of the drive had a localised scan.
+pub fn refine(reference: &RefineSide, target: &RefineSide, x0: &Se2, map_cfg: &MapConfig, cfg: &RefineConfig) -> Option<Refinement> {
+    // C = P_R · X · P_T⁻¹ maps the target's frame into the reference's.
+    let fwd = localise_all(target, reference, |p_r, p_t| p_r.compose(x0).compose(&p_t.inverse()), cfg, map_cfg);
+    let rev = localise_all(
+        reference,
+        target,
+        |p_t, p_r| p_t.compose(&x0.inverse()).compose(&p_r.inverse()),
+        cfg,
+        map_cfg,
+    );
+    let mut samples: Vec<(u64, Se2)> = Vec::with_capacity(fwd.len() + rev.len());
+    for (t, q) in &fwd {
+        let p_r = crate::calibrate::pose_at(reference.traj, *t)?;
+        samples.push((*t, p_r.inverse().compose(q)));
+    }
+    for (t, q) in &rev {
+        let p_t = crate::calibrate::pose_at(target.traj, *t)?;
+        samples.push((*t, q.inverse().compose(&p_t)));
+    }
+    combine(&samples, cfg)
+}
+
+/// A robust (Huber M-estimate) mean of per-scan X, with the covariance of
+/// that mean from batch means (consecutive scans' errors are correlated).
+pub fn combine(samples: &[(u64, Se2)], cfg: &RefineConfig) -> Option<Refinement> {
+    if samples.len() < 3 {
+        return None;
+    }
+    let median = |f: &dyn Fn(&Vector3<f64>) -> f64, vs: &[Vector3<f64>]| {
+        let mut v: Vec<f64> = vs.iter().map(f).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    // Yaw unwrapped about the first sample's, so means are meaningful.
+    let th0 = samples[0].1.theta;
+    let vs: Vec<Vector3<f64>> = samples
+        .iter()
+        .map(|(_, x)| Vector3::new(x.x, x.y, th0 + crate::geometry::wrap_angle(x.theta - th0)))
+        .collect();
+    let mut m = Vector3::new(median(&|v| v.x, &vs), median(&|v| v.y, &vs), median(&|v| v.z, &vs));
+    // Robust scale per DoF (MAD, consistent for a Gaussian), kept fixed:
+    // the M-estimate of the mean, not of the scatter.
+    let mad = |i: usize| 1.4826 * median(&|v| (v[i] - m[i]).abs(), &vs);
+    let scale = Vector3::new(mad(0), mad(1), mad(2)).map(|s| s.max(1e-6));
+    let mut w = vec![1.0; vs.len()];
+    for _ in 0..50 {
+        for (wk, v) in w.iter_mut().zip(&vs) {
+            let d = (v - m).component_div(&scale).norm();
+            *wk = if d <= cfg.huber { 1.0 } else { cfg.huber / d };
+        }
+        let sw: f64 = w.iter().sum();
+        let next = vs.iter().zip(&w).map(|(v, wk)| v * *wk).sum::<Vector3<f64>>() / sw;
+        let done = (next - m).component_div(&scale).norm() < 1e-6;
+        m = next;
+        if done {
+            break;
+        }
+    }
+    // Batch means: the weighted mean of each batch about the overall mean;
+    // their spread over the batches is what the mean's error is.
+    let t0 = samples.iter().map(|s| s.0).min()?;
+    let batch_ns = (cfg.batch_s.max(0.1) * 1e9) as u64;
+    let mut batches: std::collections::BTreeMap<u64, (Vector3<f64>, f64)> = Default::default();
+    for ((t, _), (v, wk)) in samples.iter().zip(vs.iter().zip(&w)) {
+        let e = batches.entry((t - t0) / batch_ns).or_insert((Vector3::zeros(), 0.0));
+        e.0 += (v - m) * *wk;
+        e.1 += *wk;
+    }
+    let nb = batches.len();
+    if nb < 4 {
+        return None;
+    }
+    let sw: f64 = batches.values().map(|b| b.1).sum();
+    // Var(Σ_b W_b d̄_b / Σ W) with d̄_b the batch's mean deviation:
+    // Σ_b (W_b d̄_b)(W_b d̄_b)ᵀ / (Σ W)², × nb/(nb−1) for the mean's own fit.
+    let mut cov = Matrix3::zeros();
+    for (d, _) in batches.values() {
+        cov += d * d.transpose();
+    }
+    cov *= nb as f64 / ((nb - 1) as f64 * sw * sw);
+    // Never tighter than the scans' own scatter over all of them as if independent.
+    let white = Matrix3::from_diagonal(&scale.map(|s| s * s)) / sw;
+    let cov = cov + white;
+    Some(Refinement {
+        x: Se2::new(m.x, m.y, m.z),
+        cov,
+        scans: samples.len(),
+        batches: nb,
     })
 }
 
@@ -212,30 +361,6 @@ pub fn fuse_weighted(
     let s = info.try_inverse()?;
     let (ka, kb) = (s * wa, s * wb);
     Some((m, ka * cov_a * ka.transpose() + kb * cov_b * kb.transpose()))
-}
-
-/// The refined X over many snapshots and its covariance, inflated by the
-/// scatter of the snapshots about their mean (drift between snapshots is
-/// real error that no single snapshot's information shows).
-pub fn refine(snapshots: &[Snapshot], x: &Se2, map_cfg: &MapConfig, cfg: &RefineConfig) -> Option<(Se2, Matrix3<f64>, usize)> {
-    let est: Vec<SnapshotEstimate> = snapshots.iter().filter_map(|s| refine_snapshot(s, x, map_cfg, cfg)).collect();
-    if est.is_empty() {
-        return None;
-    }
-    let xs: Vec<Se2> = est.iter().map(|e| e.x).collect();
-    let is: Vec<Matrix3<f64>> = est.iter().map(|e| e.info).collect();
-    let (m, h) = fuse(&xs, &is)?;
-    let mut chi2 = 0.0;
-    for e in &est {
-        let d = Vector3::new(e.x.x - m.x, e.x.y - m.y, crate::geometry::wrap_angle(e.x.theta - m.theta));
-        chi2 += (d.transpose() * e.info * d)[0];
-    }
-    let dof = (3 * est.len()).saturating_sub(3).max(1) as f64;
-    let scale = (chi2 / dof).max(1.0);
-    // With one snapshot there is no scatter to see and `scale` is 1: the
-    // caller adds the drift floor that no snapshot's information shows.
-    let cov = h.try_inverse()? * scale;
-    Some((m, cov, est.len()))
 }
 
 #[cfg(test)]
