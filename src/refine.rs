@@ -367,6 +367,134 @@ pub fn fuse_weighted(
 mod tests {
     use super::*;
 
+    fn sp(p: Vector2<f64>, n: Vector2<f64>) -> SurfacePoint {
+        SurfacePoint {
+            p,
+            n,
+            var_pos: 1e-4,
+            var_grad: 1e-3,
+            hits: 3,
+            last_seen: 0,
+        }
+    }
+
+    /// Surface points every 0.1 m along a segment, normal `n`.
+    fn wall(a: Vector2<f64>, b: Vector2<f64>, n: Vector2<f64>) -> Vec<SurfacePoint> {
+        let k = ((b - a).norm() / 0.1) as usize;
+        (0..=k).map(|i| sp(a + (b - a) * (i as f64 / k as f64), n)).collect()
+    }
+
+    /// The near half of a pole of radius `r` at `c`, as a sensor at the
+    /// origin sees it.
+    fn near_face(c: Vector2<f64>, r: f64) -> Vec<SurfacePoint> {
+        let toward = (-c).normalize();
+        (-8..=8)
+            .map(|i| {
+                let a = toward.y.atan2(toward.x) + i as f64 * 0.1;
+                let n = Vector2::new(a.cos(), a.sin());
+                sp(c + n * r, n)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn facing_gate_drops_the_far_face_of_a_pole() {
+        let c = Vector2::new(10.0, 0.0);
+        let field = Field::new(&near_face(c, 0.3), &MapConfig::default());
+        // A sensor behind the pole sees its far face: points 0.3 m beyond
+        // the centre, sensor frame at (20, 0) facing −x.
+        let behind = Se2::new(20.0, 0.0, std::f64::consts::PI);
+        let far: Vec<Vector2<f64>> = (-3..=3).map(|i| Vector2::new(9.7, i as f64 * 0.05)).collect();
+        assert!(
+            field.map.mean_grad(&Vector2::new(10.3, 0.0)).is_some(),
+            "the far face is inside the field's support"
+        );
+        assert!(field.facing(&far, &behind, 0.0).is_empty());
+        // The same face seen from the front is kept.
+        let front = Se2::new(0.0, 0.0, 0.0);
+        let near: Vec<Vector2<f64>> = (-3..=3).map(|i| Vector2::new(9.7, i as f64 * 0.05)).collect();
+        assert_eq!(field.facing(&near, &front, 0.0).len(), near.len());
+    }
+
+    #[test]
+    fn localise_recovers_a_scan_pose_in_a_field() {
+        // A street corner: two walls and a row of poles, as the map of the
+        // sensor that drove past.
+        let mut surf = wall(Vector2::new(-20.0, 8.0), Vector2::new(20.0, 8.0), Vector2::new(0.0, -1.0));
+        surf.extend(wall(Vector2::new(20.0, 8.0), Vector2::new(20.0, -12.0), Vector2::new(-1.0, 0.0)));
+        surf.extend(wall(Vector2::new(-20.0, -6.0), Vector2::new(5.0, -6.0), Vector2::new(0.0, 1.0)));
+        for x in [-12.0, -4.0, 6.0, 12.0] {
+            surf.extend(near_face(Vector2::new(x, 4.0), 0.2));
+        }
+        let map_cfg = MapConfig::default();
+        let field = Field::new(&surf, &map_cfg);
+        // The scan: those surfaces in the frame of a sensor at `truth`.
+        let truth = Se2::new(1.0, 0.5, 0.2);
+        let pts: Vec<Vector2<f64>> = surf.iter().map(|s| truth.inverse().apply(&s.p)).collect();
+        let cfg = RefineConfig::default();
+        let start = truth.compose(&Se2::new(0.04, -0.03, 0.4f64.to_radians()));
+        let got = localise(&field, &pts, &start, &cfg, &map_cfg).expect("a corner is not degenerate");
+        let d = truth.inverse().compose(&got);
+        assert!(d.x.hypot(d.y) < 2e-3 && d.theta.abs() < 0.01f64.to_radians(), "{d:?}");
+        // One wall alone slides along itself: no answer.
+        let one = wall(Vector2::new(-20.0, 8.0), Vector2::new(20.0, 8.0), Vector2::new(0.0, -1.0));
+        let field = Field::new(&one, &map_cfg);
+        let pts: Vec<Vector2<f64>> = one.iter().map(|s| truth.inverse().apply(&s.p)).collect();
+        assert!(localise(&field, &pts, &start, &cfg, &map_cfg).is_none());
+    }
+
+    /// Per-scan X about `truth`: white scatter `sigma`, plus a per-batch
+    /// offset `batch_off[b]` shared by the scans of batch b (5 s, 10 scans).
+    fn samples(truth: &Se2, sigma: f64, batch_off: &[f64], outliers: usize) -> Vec<(u64, Se2)> {
+        let mut out = Vec::new();
+        let mut k = 0u64;
+        for (b, off) in batch_off.iter().enumerate() {
+            for i in 0..10 {
+                // Deterministic zero-mean scatter within each batch.
+                let e = sigma * [-1.5, -1.0, -0.6, -0.3, -0.1, 0.1, 0.3, 0.6, 1.0, 1.5][(i * 3 + b) % 10];
+                let t = (b as u64 * 10 + i as u64) * 500_000_000;
+                out.push((t, Se2::new(truth.x + off + e, truth.y - off + e, truth.theta + 0.01 * e)));
+                k += 1;
+            }
+        }
+        // Gross outliers (a scan locked onto the wrong pole) among them.
+        for j in 0..outliers {
+            out[j * 7 % k as usize].1 = Se2::new(truth.x + 0.5, truth.y - 0.4, truth.theta + 0.05);
+        }
+        out
+    }
+
+    #[test]
+    fn combination_is_robust_and_its_covariance_sees_correlated_errors() {
+        let truth = Se2::new(-3.2, 0.1, 3.1);
+        let cfg = RefineConfig::default();
+        // Six batches, white scatter only.
+        let white = combine(&samples(&truth, 0.01, &[0.0; 6], 0), &cfg).unwrap();
+        assert_eq!((white.scans, white.batches), (60, 6));
+        assert!(
+            (white.x.x - truth.x).abs() < 1e-3 && (white.x.y - truth.y).abs() < 1e-3,
+            "{:?}",
+            white.x
+        );
+        // Six outliers of 60 move it by far less than they would a mean (5 cm).
+        let out = combine(&samples(&truth, 0.01, &[0.0; 6], 6), &cfg).unwrap();
+        assert!((out.x.x - truth.x).abs() < 5e-3 && (out.x.y - truth.y).abs() < 5e-3, "{:?}", out.x);
+        // Errors shared within batches (drift): the covariance grows to
+        // their spread, and is not the white √(σ²/n).
+        let offs = [0.01, -0.01, 0.008, -0.012, 0.011, -0.007];
+        let corr = combine(&samples(&truth, 0.01, &offs, 0), &cfg).unwrap();
+        let sd_batches = (offs.iter().map(|o| o * o).sum::<f64>() / 5.0 / 6.0).sqrt();
+        assert!(
+            corr.cov[(0, 0)].sqrt() > 0.8 * sd_batches,
+            "{} vs {sd_batches}",
+            corr.cov[(0, 0)].sqrt()
+        );
+        assert!(corr.cov[(0, 0)] > 3.0 * white.cov[(0, 0)]);
+        // Too few batches to know the mean's error: no answer.
+        assert!(combine(&samples(&truth, 0.01, &[0.0; 3], 0), &cfg).is_none());
+        assert!(combine(&samples(&truth, 0.01, &[0.0; 6], 0)[..2], &cfg).is_none());
+    }
+
     #[test]
     fn weighted_fusion_propagates_the_reported_covariances() {
         let a = Se2::new(1.0, 0.0, 0.01);
