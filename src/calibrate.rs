@@ -589,10 +589,14 @@ fn refine_on_maps(
     // Fuse, do not replace. The weights are each estimate's observed
     // scatter: the hand-eye scaled by its own residuals (its pair
     // covariances carry floors that make a clean drive look 7× noisier than
-    // it fits), the refinement by its batch means. The reported covariance
-    // is that weighted mean's, propagated from the conservative hand-eye
-    // covariance and the refinement's.
-    match crate::refine::fuse_weighted(&h.x, &h.cov_fit, &h.cov, &xr, &cr, &cr) {
+    // it fits) and raised per DoF to what 5 s stretches of pairs scatter
+    // (pairs seconds apart share drift: on a figure-eight the fit's y σ was
+    // 3 mm, the stretches' 10–13 mm, the error 6–22 mm), the refinement by
+    // its batch means. The reported covariance is that weighted mean's,
+    // propagated from the conservative hand-eye covariance and the
+    // refinement's.
+    let weight = crate::handeye::inflated_to(&h.cov_fit, h.cov_cluster.as_ref());
+    match crate::refine::fuse_weighted(&h.x, &weight, &h.cov, &xr, &cr, &cr) {
         Some((xf, cf)) => (xf, cf, "accepted", rf.scans),
         None => (h.x, h.cov, "rejected", rf.scans),
     }

@@ -8,4 +8,4 @@ pub mod pairs;
 pub mod solve;
 
 pub use pairs::{motion_pairs, MotionPair, PairConfig, PairStats, TrajSample};
-pub use solve::{solve, Excitation, HandEyeConfig, HandEyeSolution};
+pub use solve::{inflated_to, solve, Excitation, HandEyeConfig, HandEyeSolution};

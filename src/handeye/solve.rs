@@ -94,6 +94,12 @@ pub struct HandEyeSolution {
     /// at 1, not inflated): the a-posteriori variance of the estimate, the
     /// right weight against another estimate, never a reported σ.
     pub cov_fit: Matrix3<f64>,
+    /// The estimate's covariance from the scatter of its pairs' scores
+    /// summed over stretches of the drive (a cluster-robust sandwich):
+    /// what `cov_fit` misses when pairs a few seconds apart share odometry
+    /// drift. `None` with fewer than four stretches. A weight, never a
+    /// reported σ (12 stretches estimate a 3×3 matrix to ±40 %).
+    pub cov_cluster: Option<Matrix3<f64>>,
     /// Excitation.
     pub excitation: Excitation,
     /// χ² / dof of the weighted residuals (≈ 1 when the covariances are right).
@@ -342,6 +348,7 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
         }
     }
     let (h, _, _, chi2, inl) = eval(&x, c);
+    let cov_cluster = cluster_covariance(pairs, &x, c, &(h + prior));
     let dof = (2 * pairs.len()) as f64 - 3.0;
     let chi2_dof = chi2 / dof.max(1.0);
     // Inflate by the residual scale when the odometry covariances were
@@ -381,11 +388,57 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
         x,
         cov,
         cov_fit,
+        cov_cluster,
         excitation,
         chi2_dof,
         pairs: pairs.len(),
         inliers: inl,
     })
+}
+
+/// Length of the stretches whose pairs `cluster_covariance` takes as one
+/// draw (s): a few times the pair interval, so that overlapping pairs and
+/// the odometry drift they share fall into one.
+const CLUSTER_S: f64 = 5.0;
+
+/// Cluster-robust (sandwich) covariance of the robust fit at `x`:
+/// H⁻¹ (Σ_b g_b g_bᵀ) H⁻¹ · n/(n−1), with g_b = Σ_{k∈b} w_k J_kᵀ W_k r_k
+/// the score of stretch b (Liang & Zeger 1986; the time-series form of
+/// White's estimator). `h` is the normal matrix the fit ended with.
+fn cluster_covariance(pairs: &[MotionPair], x: &Se2, c: f64, h: &Matrix3<f64>) -> Option<Matrix3<f64>> {
+    let t0 = pairs.iter().map(|p| p.t0_ns).min()?;
+    let len = (CLUSTER_S * 1e9) as u64;
+    let mut scores: std::collections::BTreeMap<u64, Vector3<f64>> = Default::default();
+    for p in pairs {
+        let (r, j, cov) = pair_terms(p, x);
+        let Some((w, d2)) = whitened(&r, &cov) else { continue };
+        let d = d2.sqrt();
+        let hw = if d <= c { 1.0 } else { c / d };
+        *scores.entry((p.t0_ns - t0) / len).or_insert_with(Vector3::zeros) += j.transpose() * w * r * hw;
+    }
+    let n = scores.len();
+    if n < 4 {
+        return None;
+    }
+    let meat = scores.values().fold(Matrix3::zeros(), |m, g| m + g * g.transpose()) * (n as f64 / (n - 1) as f64);
+    let hi = h.try_inverse()?;
+    Some(hi * meat * hi.transpose())
+}
+
+/// `cov` with each DoF's variance raised to `to`'s where that is larger,
+/// its correlations kept: D·cov·D with D = diag(max(1, √(toᵢᵢ/covᵢᵢ))).
+/// A few stretches estimate each variance well enough but their
+/// cross-terms poorly; the normal matrix knows the correlations.
+pub fn inflated_to(cov: &Matrix3<f64>, to: Option<&Matrix3<f64>>) -> Matrix3<f64> {
+    let Some(to) = to else { return *cov };
+    let d = Matrix3::from_fn(|i, j| {
+        if i == j && cov[(i, i)] > 0.0 {
+            (to[(i, i)] / cov[(i, i)]).sqrt().max(1.0)
+        } else {
+            0.0
+        }
+    });
+    d * cov * d
 }
 
 /// Turn pairs: the ones x and y are read from.
@@ -553,6 +606,50 @@ mod tests {
         let clean = synth(&x, true, 0.005, 4);
         let (a, b) = (fit(&clean, &x, &cfg).unwrap(), solve(&clean, &x, &cfg).unwrap());
         assert_eq!(a.cov, b.cov);
+    }
+
+    #[test]
+    fn cluster_covariance_sees_errors_shared_over_seconds() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let cfg = HandEyeConfig::default();
+        // 120 pairs half a second apart: 60 s, 12 stretches of 5 s.
+        let spaced = |mut p: Vec<MotionPair>| {
+            for (k, q) in p.iter_mut().enumerate() {
+                q.t0_ns = k as u64 * 500_000_000;
+            }
+            p
+        };
+        let white = fit(&spaced(synth(&x, true, 0.005, 6)), &x, &cfg).unwrap();
+        let cw = white.cov_cluster.unwrap();
+        for i in 0..3 {
+            let r = cw[(i, i)] / white.cov_fit[(i, i)];
+            assert!((0.25..4.0).contains(&r), "white noise: DoF {i} ratio {r}");
+        }
+        // The same noise plus a 1 cm slip shared by each stretch's pairs
+        // (a track drifting for seconds): the fit's own scatter barely
+        // sees it, the stretches do.
+        let mut rng = crate::sim::rng::Rng::new(9);
+        let slips: Vec<f64> = (0..12).map(|_| 0.01 * rng.normal()).collect();
+        let mut shared = spaced(synth(&x, true, 0.005, 6));
+        for (k, p) in shared.iter_mut().enumerate() {
+            let s = slips[k / 10];
+            p.b = Se2::new(p.b.x + s, p.b.y - s, p.b.theta);
+        }
+        let f = fit(&shared, &x, &cfg).unwrap();
+        let cs = f.cov_cluster.unwrap();
+        let ratio: Vec<f64> = (0..3).map(|i| cs[(i, i)] / f.cov_fit[(i, i)]).collect();
+        assert!(ratio.iter().any(|r| *r > 4.0), "{ratio:?}");
+        // Inflating to it keeps the fit's correlations and never narrows.
+        let w = inflated_to(&f.cov_fit, Some(&cs));
+        for i in 0..3 {
+            assert!(w[(i, i)] >= f.cov_fit[(i, i)] && w[(i, i)] >= cs[(i, i)] * (1.0 - 1e-12));
+        }
+        let corr = |m: &Matrix3<f64>| m[(0, 2)] / (m[(0, 0)] * m[(2, 2)]).sqrt();
+        assert!((corr(&w) - corr(&f.cov_fit)).abs() < 1e-12);
+        // Everything in one stretch: no answer, the fit's covariance stands.
+        let one = fit(&synth(&x, true, 0.005, 6), &x, &cfg).unwrap();
+        assert!(one.cov_cluster.is_none());
+        assert_eq!(inflated_to(&one.cov_fit, None), one.cov_fit);
     }
 
     #[test]
