@@ -65,7 +65,7 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
     assert_eq!(full.status, Status::Converged, "{:?}", full.details);
     let (planar, yaw, delta) = errors(d.path(), &full);
     eprintln!("full: planar {planar:.4} m, yaw {yaw:.4} deg, {delta:?}");
-    // Targets: ≤ 1 cm and ≤ 0.02°; measured 3.6 mm and 0.019° (README).
+    // Targets: ≤ 1 cm and ≤ 0.02°; measured 2.8 mm and 0.005° (README).
     assert!(planar <= 0.01, "planar error {planar}");
     assert!(yaw <= 0.03, "yaw error {yaw}");
     // Targets for the vertical part: ≤ 2 cm, ≤ 0.1°.
@@ -74,6 +74,10 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
     let bev = run(d.path(), Method::BevIcp);
     let (bp, _, _) = errors(d.path(), &bev);
     assert!(planar < bp, "full {planar} vs bev-icp {bp}");
+    // The refinement ran and was used: both directions localise most of
+    // the kept scans (120 per sensor over 60 s; 180 measured).
+    assert_eq!(full.details.refinement, "accepted", "{:?}", full.details);
+    assert!(full.details.refine_scans >= 120, "{}", full.details.refine_scans);
     // The reported σ must cover the error (3σ): no confident wrong answer.
     assert!(
         delta.x.abs() <= 3.0 * full.std.x + 0.002 && delta.y.abs() <= 3.0 * full.std.y + 0.002,
@@ -96,7 +100,7 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
 #[test]
 fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
     // The README's "0.1 m noise" row (seed 6), held to the targets,
-    // 3 cm / 0.05° (measured 1.6 cm / 0.021°), and to the reported σ. Yaw
+    // 3 cm / 0.05° (measured 5.4 mm / 0.001°), and to the reported σ. Yaw
     // was 0.063° while the map's fusion moved noisy walls sideways (six
     // scenes: 0.045–0.087°, all one sign; now within ±0.031°).
     let d = noisy_drive("calnoise", 6);
@@ -106,6 +110,11 @@ fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
     eprintln!("0.1 m noise: planar {planar:.4} m, yaw {yaw:.4} deg, {delta:?}, std {:?}", r.std);
     assert!(planar <= 0.03, "planar error {planar}");
     assert!(yaw <= 0.05, "yaw error {yaw}");
+    // Here the hand-eye is 10.5 mm off and the refinement brings it to
+    // 5.4 mm (README): it must still add something.
+    let he = run(d.path(), Method::Handeye);
+    let (hp, _, _) = errors(d.path(), &he);
+    assert!(planar < hp, "full {planar} vs handeye {hp}");
     assert!(
         delta.x.abs() <= 3.0 * r.std.x && delta.y.abs() <= 3.0 * r.std.y && delta.yaw_deg.abs() <= 3.0 * r.std.yaw_deg,
         "{delta:?} vs {:?}",
