@@ -159,18 +159,18 @@ impl Field {
     }
 }
 
-/// Localises one scan (sensor frame, `points`) in `field` from `at`:
-/// ICP on the surface points, then the field. None when too few points
-/// face the field or the registration is degenerate.
-fn localise(field: &Field, points: &[Vector2<f64>], at: &Se2, cfg: &RefineConfig, map_cfg: &MapConfig) -> Option<Se2> {
-    let pts = field.facing(points, at, cfg.facing_cos);
+/// Localises one scan in `field` from `at`: ICP on the surface points,
+/// then the field. `pts` are the scan's points (sensor frame) that face
+/// the field (`Field::facing`). None when too few or the registration is
+/// degenerate.
+fn localise(field: &Field, pts: &[Vector2<f64>], at: &Se2, cfg: &RefineConfig, map_cfg: &MapConfig) -> Option<Se2> {
     if pts.len() < cfg.min_points {
         return None;
     }
     let half = (cfg.max_iterations / 2).max(1);
     let icp = field
         .icp
-        .align(&pts, None, *at, &[2.5 * cfg.gate_m, cfg.gate_m], half, 0.5 * cfg.gate_m)?;
+        .align(pts, None, *at, &[2.5 * cfg.gate_m, cfg.gate_m], half, 0.5 * cfg.gate_m)?;
     if icp.pairs < cfg.min_points {
         return None;
     }
@@ -211,21 +211,20 @@ fn localise_all(
         // The scan's pose (at its points' time) in `into`'s frame.
         let at = c(&p_into, &s.pose).compose(&s.scan_pose);
         let first = into.snapshots.partition_point(|(t, _, _)| *t < s.stamp_ns);
-        let mut best: Option<(usize, usize)> = None;
+        let mut best: Option<(usize, Vec<Vector2<f64>>)> = None;
         // Scans come in time order: maps before this one's are done with.
         fields[..first].iter_mut().for_each(|f| *f = None);
         let end = (first + 3).min(into.snapshots.len());
         for (j, (slot, snap)) in fields[first..end].iter_mut().zip(&into.snapshots[first..end]).enumerate() {
-            let j = first + j;
             let f = slot.get_or_insert_with(|| Field::new(&snap.2, map_cfg));
-            let n = f.facing(&s.points, &at, cfg.facing_cos).len();
-            if best.is_none_or(|b| n > b.1) {
-                best = Some((j, n));
+            let pts = f.facing(&s.points, &at, cfg.facing_cos);
+            if best.as_ref().is_none_or(|b| pts.len() > b.1.len()) {
+                best = Some((first + j, pts));
             }
         }
-        let Some((j, _)) = best else { continue };
+        let Some((j, pts)) = best else { continue };
         let Some(field) = fields[j].as_ref() else { continue };
-        if let Some(q) = localise(field, &s.points, &at, cfg, map_cfg) {
+        if let Some(q) = localise(field, &pts, &at, cfg, map_cfg) {
             // Back to the stamp with the scan's own motion over the sweep.
             out.push((s.stamp_ns, q.compose(&s.scan_pose.inverse()).compose(&s.pose)));
         }
@@ -433,14 +432,15 @@ mod tests {
         let pts: Vec<Vector2<f64>> = surf.iter().map(|s| truth.inverse().apply(&s.p)).collect();
         let cfg = RefineConfig::default();
         let start = truth.compose(&Se2::new(0.04, -0.03, 0.4f64.to_radians()));
-        let got = localise(&field, &pts, &start, &cfg, &map_cfg).expect("a corner is not degenerate");
+        let facing = field.facing(&pts, &start, cfg.facing_cos);
+        let got = localise(&field, &facing, &start, &cfg, &map_cfg).expect("a corner is not degenerate");
         let d = truth.inverse().compose(&got);
         assert!(d.x.hypot(d.y) < 2e-3 && d.theta.abs() < 0.01f64.to_radians(), "{d:?}");
         // One wall alone slides along itself: no answer.
         let one = wall(Vector2::new(-20.0, 8.0), Vector2::new(20.0, 8.0), Vector2::new(0.0, -1.0));
         let field = Field::new(&one, &map_cfg);
         let pts: Vec<Vector2<f64>> = one.iter().map(|s| truth.inverse().apply(&s.p)).collect();
-        assert!(localise(&field, &pts, &start, &cfg, &map_cfg).is_none());
+        assert!(localise(&field, &field.facing(&pts, &start, cfg.facing_cos), &start, &cfg, &map_cfg).is_none());
     }
 
     /// Per-scan X about `truth`: white scatter `sigma`, plus a per-batch
