@@ -188,8 +188,9 @@ fn localise(field: &Field, pts: &[Vector2<f64>], at: &Se2, cfg: &RefineConfig, m
     (reg.inliers >= cfg.min_points && !degenerate).then_some(reg.pose)
 }
 
-/// Every kept scan of `from` localised in a map of `into`: (stamp, Q), Q
-/// the scan's pose at its stamp in `into`'s frame.
+/// Every kept scan of `from` localised in a map of `into`: (stamp, P, Q),
+/// P `into`'s own odometry pose at the stamp, Q the scan's pose at its
+/// stamp in `into`'s frame.
 /// `c` maps `from`'s odometry frame into `into`'s at an instant, given both
 /// poses there. The map is the snapshot (of the first three taken at or
 /// after the scan) that the most points face: the other sensor sees a
@@ -201,7 +202,7 @@ fn localise_all(
     c: impl Fn(&Se2, &Se2) -> Se2,
     cfg: &RefineConfig,
     map_cfg: &MapConfig,
-) -> Vec<(u64, Se2)> {
+) -> Vec<(u64, Se2, Se2)> {
     let mut fields: Vec<Option<Field>> = (0..into.snapshots.len()).map(|_| None).collect();
     let mut out = Vec::new();
     for s in from.scans {
@@ -226,7 +227,7 @@ fn localise_all(
         let Some(field) = fields[j].as_ref() else { continue };
         if let Some(q) = localise(field, &pts, &at, cfg, map_cfg) {
             // Back to the stamp with the scan's own motion over the sweep.
-            out.push((s.stamp_ns, q.compose(&s.scan_pose.inverse()).compose(&s.pose)));
+            out.push((s.stamp_ns, p_into, q.compose(&s.scan_pose.inverse()).compose(&s.pose)));
         }
     }
     out
@@ -245,15 +246,11 @@ pub fn refine(reference: &RefineSide, target: &RefineSide, x0: &Se2, map_cfg: &M
         cfg,
         map_cfg,
     );
-    let mut samples: Vec<(u64, Se2)> = Vec::with_capacity(fwd.len() + rev.len());
-    for (t, q) in &fwd {
-        let p_r = crate::calibrate::pose_at(reference.traj, *t)?;
-        samples.push((*t, p_r.inverse().compose(q)));
-    }
-    for (t, q) in &rev {
-        let p_t = crate::calibrate::pose_at(target.traj, *t)?;
-        samples.push((*t, q.inverse().compose(&p_t)));
-    }
+    let samples: Vec<(u64, Se2)> = fwd
+        .iter()
+        .map(|(t, p_r, q)| (*t, p_r.inverse().compose(q)))
+        .chain(rev.iter().map(|(t, p_t, q)| (*t, q.inverse().compose(p_t))))
+        .collect();
     combine(&samples, cfg)
 }
 
