@@ -185,13 +185,35 @@ pub fn snapshot_surface(track: &SensorTrack, pose: &Se2, radius_m: f64) -> std::
     )
 }
 
-/// The scan the track just registered, as the refinement keeps it.
-pub fn scan_sample(track: &SensorTrack, u: &crate::track::TrackUpdate) -> ScanSample {
-    ScanSample {
-        stamp_ns: u.stamp_ns,
-        pose: u.pose,
-        scan_pose: u.scan_pose,
-        points: std::sync::Arc::new(track.last_bev().iter().map(|b| b.p).collect()),
+/// Which scans a sensor keeps for the refinement: one every
+/// `refine.scan_interval_s`, the same for `calibrate` and the daemon.
+#[derive(Debug, Clone, Copy)]
+pub struct ScanCadence {
+    period_ns: u64,
+    next_ns: u64,
+}
+
+impl ScanCadence {
+    /// A cadence starting with the first usable scan.
+    pub fn new(cfg: &RefineConfig) -> Self {
+        ScanCadence {
+            period_ns: (cfg.scan_interval_s.max(0.05) * 1e9) as u64,
+            next_ns: 0,
+        }
+    }
+
+    /// The scan the track just processed, when it is `usable` and due.
+    pub fn take(&mut self, track: &SensorTrack, u: &crate::track::TrackUpdate, usable: bool) -> Option<ScanSample> {
+        if !usable || u.stamp_ns < self.next_ns {
+            return None;
+        }
+        self.next_ns = u.stamp_ns + self.period_ns;
+        Some(ScanSample {
+            stamp_ns: u.stamp_ns,
+            pose: u.pose,
+            scan_pose: u.scan_pose,
+            points: std::sync::Arc::new(track.last_bev().iter().map(|b| b.p).collect()),
+        })
     }
 }
 
@@ -207,9 +229,8 @@ fn run_sensor(
     let mut pts = Vec::new();
     let mut run = SensorData::default();
     let mut next_snap = None;
-    let mut next_scan = 0;
+    let mut cadence = ScanCadence::new(&cfg.refine);
     let snap_ns = (cfg.snapshot_interval_s.max(0.5) * 1e9) as u64;
-    let scan_ns = (cfg.refine.scan_interval_s.max(0.05) * 1e9) as u64;
     let mut voxels = std::collections::HashSet::new();
     for (k, sc) in rec.scans[si].iter().enumerate() {
         rec.read_scan_into(si, sc, &mut pts)?;
@@ -231,10 +252,7 @@ fn run_sensor(
                 .push((u.stamp_ns, u.pose, snapshot_surface(&track, &u.pose, cfg.refine.radius_m)));
             next_snap = Some(due + snap_ns);
         }
-        if ok && sc.stamp_ns >= next_scan {
-            run.scans.push(scan_sample(&track, &u));
-            next_scan = sc.stamp_ns + scan_ns;
-        }
+        run.scans.extend(cadence.take(&track, &u, ok));
         if want_cloud && ok {
             // The bev-icp baseline's raw accumulated cloud, thinned by a 0.2 m voxel set.
             for b in track.last_bev() {

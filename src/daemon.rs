@@ -16,7 +16,7 @@
 //! behind the channel and never delays intake. Shutdown is cooperative:
 //! a stop flag, checked at least every `POLL` by every thread.
 
-use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, scan_sample, snapshot_surface, Method, SensorData, SensorInfo, Status};
+use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, snapshot_surface, Method, ScanCadence, SensorData, SensorInfo, Status};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
@@ -418,8 +418,7 @@ fn sensor_thread(
     let mut last_seq: Option<u64> = None;
     let snap_ns = (cfg.calibration.snapshot_interval_s.max(0.5) * 1e9) as u64;
     let mut next_snap: Option<u64> = None;
-    let mut next_scan = 0;
-    let scan_ns = (cfg.calibration.refine.scan_interval_s.max(0.05) * 1e9) as u64;
+    let mut cadence = ScanCadence::new(&cfg.calibration.refine);
     let mut silent = false;
     let mut latency = HistoryBuf::<u32, 1024>::new();
     while !stop.load(Ordering::Relaxed) {
@@ -497,10 +496,7 @@ fn sensor_thread(
                 next_snap = Some(u.stamp_ns + snap_ns);
                 snapshot_surface(&track, &u.pose, cfg.calibration.refine.radius_m)
             });
-            let scan = (u.source == PoseSource::Registered && u.stamp_ns >= next_scan).then(|| {
-                next_scan = u.stamp_ns + scan_ns;
-                scan_sample(&track, &u)
-            });
+            let scan = cadence.take(&track, &u, u.source == PoseSource::Registered);
             let m = TrackMsg { update: u, snapshot, scan };
             for o in &outs {
                 if o.send(m.clone()) {
