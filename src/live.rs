@@ -407,7 +407,9 @@ pub fn cmd_store(a: StoreArgs) -> Result<ExitCode> {
 
 #[derive(Args)]
 pub struct DemoArgs {
-    /// Working directory (default: a fresh one under the system temp dir).
+    /// Working directory, kept afterwards (default: a fresh one under the
+    /// system temp dir, removed when the demo passes; on a failure its log,
+    /// config and store are kept, the 0.6 GB drive is not).
     #[arg(long)]
     dir: Option<PathBuf>,
     /// Replay speed (the daemon runs at sensor rate × this).
@@ -429,9 +431,15 @@ fn terminate(child: &std::process::Child) {
 /// extrinsic starts 0.32 m / 2° off (active mode corrects it); at 45 s the
 /// rear mount is knocked by 5 cm / 0.5°, which must be alerted.
 pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
-    let dir = a
-        .dir
-        .unwrap_or_else(|| std::env::temp_dir().join(format!("selfcal-demo-{}", std::process::id())));
+    let mut work = DemoDir {
+        path: a
+            .dir
+            .clone()
+            .unwrap_or_else(|| std::env::temp_dir().join(format!("selfcal-demo-{}", std::process::id()))),
+        owned: a.dir.is_none(),
+        passed: false,
+    };
+    let dir = work.path.clone();
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     let drive = dir.join("drive");
@@ -594,7 +602,34 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
         return Ok(ExitCode::from(1));
     }
     println!("demo: OK");
+    work.passed = true;
     Ok(ExitCode::SUCCESS)
+}
+
+/// The demo's working directory. One the demo made itself is removed when
+/// it ends: a vehicle computer or a CI machine should not collect 0.6 GB
+/// per run. On a failure the small files that explain it stay.
+struct DemoDir {
+    path: PathBuf,
+    owned: bool,
+    passed: bool,
+}
+
+impl Drop for DemoDir {
+    fn drop(&mut self) {
+        if !self.owned {
+            return;
+        }
+        let doomed = if self.passed { self.path.clone() } else { self.path.join("drive") };
+        if let Err(e) = std::fs::remove_dir_all(&doomed) {
+            if e.kind() != std::io::ErrorKind::NotFound {
+                tracing::warn!("demo cleanup of {}: {e}", doomed.display());
+            }
+        }
+        if !self.passed && self.path.exists() {
+            eprintln!("demo: log, config and store kept in {}", self.path.display());
+        }
+    }
 }
 
 /// The demo's private iceoryx2 prefix, whose leftover segment is removed

@@ -10,13 +10,11 @@ use selfcal::sim::{compose_deg, simulate, trajectory::PathKind, SimOptions};
 use std::sync::OnceLock;
 
 /// The default 60 s urban loop, simulated once for all tests of this file.
-fn loop_recording() -> &'static common::TempDir {
-    static DIR: OnceLock<common::TempDir> = OnceLock::new();
+fn loop_recording() -> &'static std::path::Path {
+    static DIR: OnceLock<&'static std::path::Path> = OnceLock::new();
     DIR.get_or_init(|| {
-        let d = common::TempDir::new("calloop");
-        simulate(&SimOptions::default(), d.path()).unwrap();
-        // Leaked on purpose: the directory outlives every test of the binary;
-        // the process exit cleans the handle, the OS temp dir the files.
+        let d = common::shared_temp_dir("calloop");
+        simulate(&SimOptions::default(), d).unwrap();
         d
     })
 }
@@ -61,9 +59,9 @@ fn errors_of(dir: &std::path::Path, r: &CalibrationResult, reference: &str, targ
 #[test]
 fn clean_loop_full_is_accurate_and_beats_the_baselines() {
     let d = loop_recording();
-    let full = run(d.path(), Method::Full);
+    let full = run(d, Method::Full);
     assert_eq!(full.status, Status::Converged, "{:?}", full.details);
-    let (planar, yaw, delta) = errors(d.path(), &full);
+    let (planar, yaw, delta) = errors(d, &full);
     eprintln!("full: planar {planar:.4} m, yaw {yaw:.4} deg, {delta:?}");
     // Targets: ≤ 1 cm and ≤ 0.02°; measured 2.8 mm and 0.005° (README).
     assert!(planar <= 0.01, "planar error {planar}");
@@ -71,8 +69,8 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
     // Targets for the vertical part: ≤ 2 cm, ≤ 0.1°.
     assert!(delta.z.abs() <= 0.02, "z error {}", delta.z);
     assert!(delta.roll_deg.abs() <= 0.1 && delta.pitch_deg.abs() <= 0.1, "{delta:?}");
-    let bev = run(d.path(), Method::BevIcp);
-    let (bp, _, _) = errors(d.path(), &bev);
+    let bev = run(d, Method::BevIcp);
+    let (bp, _, _) = errors(d, &bev);
     assert!(planar < bp, "full {planar} vs bev-icp {bp}");
     // The refinement ran and was used: both directions localise most of
     // the kept scans (120 per sensor over 60 s; 180 measured).
@@ -188,7 +186,7 @@ fn vertical_follows_the_road_under_the_wheels() {
 
 #[test]
 fn answer_does_not_depend_on_the_start() {
-    let near = run(loop_recording().path(), Method::Full);
+    let near = run(loop_recording(), Method::Full);
     let mut o = SimOptions::default();
     o.sensors[1].nominal = compose_deg(
         &o.sensors[1].truth,

@@ -27,6 +27,29 @@ impl Drop for TempDir {
     }
 }
 
+/// A directory shared by every test of a binary, removed when the test
+/// process exits. A `static` is never dropped, so a `TempDir` in one would
+/// leave its files behind on every run (366 MB for the simulated loop).
+pub fn shared_temp_dir(tag: &str) -> &'static Path {
+    static DIRS: std::sync::Mutex<Vec<PathBuf>> = std::sync::Mutex::new(Vec::new());
+    extern "C" fn remove_all() {
+        if let Ok(dirs) = DIRS.lock() {
+            for d in dirs.iter() {
+                let _ = std::fs::remove_dir_all(d);
+            }
+        }
+    }
+    let d = std::mem::ManuallyDrop::new(TempDir::new(tag)).0.clone();
+    let mut dirs = DIRS.lock().unwrap();
+    if dirs.is_empty() {
+        // SAFETY: registers a plain `extern "C"` function, which only
+        // touches a static; libtest exits through `exit(3)`, which runs it.
+        assert_eq!(unsafe { libc::atexit(remove_all) }, 0, "atexit");
+    }
+    dirs.push(d.clone());
+    Box::leak(d.into_boxed_path())
+}
+
 fn unique() -> u64 {
     use std::sync::atomic::{AtomicU64, Ordering};
     static N: AtomicU64 = AtomicU64::new(0);
