@@ -172,7 +172,7 @@ pub struct SensorInfo {
 /// Surface points for a snapshot: the map's zero level, thinned to 0.1 m,
 /// within the refinement's radius of the sensor (the rest is never used,
 /// and a snapshot's size stays bounded by the area, not by the map).
-pub fn snapshot_surface(track: &SensorTrack, pose: &Se2, radius_m: f64) -> std::sync::Arc<Vec<SurfacePoint>> {
+fn snapshot_surface(track: &SensorTrack, pose: &Se2, radius_m: f64) -> std::sync::Arc<Vec<SurfacePoint>> {
     let c = pose.t();
     let r2 = radius_m * radius_m;
     std::sync::Arc::new(
@@ -217,6 +217,40 @@ impl ScanCadence {
     }
 }
 
+/// Which map snapshots a sensor keeps for the refinement: one every
+/// `snapshot_interval_s`, on a grid from the first scan, the same for
+/// `calibrate` and the daemon.
+#[derive(Debug, Clone, Copy)]
+pub struct SnapshotCadence {
+    period_ns: u64,
+    next_ns: Option<u64>,
+    radius_m: f64,
+}
+
+impl SnapshotCadence {
+    /// A cadence whose first snapshot is due one interval after the first scan.
+    pub fn new(cfg: &CalibrationConfig) -> Self {
+        SnapshotCadence {
+            period_ns: (cfg.snapshot_interval_s.max(0.5) * 1e9) as u64,
+            next_ns: None,
+            radius_m: cfg.refine.radius_m,
+        }
+    }
+
+    /// A snapshot of the track's map, when the scan just processed is
+    /// `usable` and one is due.
+    pub fn take(&mut self, track: &SensorTrack, u: &crate::track::TrackUpdate, usable: bool) -> Option<SurfaceSnapshot> {
+        let due = *self.next_ns.get_or_insert(u.stamp_ns + self.period_ns);
+        if !usable || u.stamp_ns < due {
+            return None;
+        }
+        // The next grid point after this scan: after an outage, one
+        // snapshot, not one per scan until the grid has caught up.
+        self.next_ns = Some(due + self.period_ns * ((u.stamp_ns - due) / self.period_ns + 1));
+        Some((u.stamp_ns, u.pose, snapshot_surface(track, &u.pose, self.radius_m)))
+    }
+}
+
 fn run_sensor(
     rec: &Recording,
     si: usize,
@@ -228,9 +262,8 @@ fn run_sensor(
     let mut track = SensorTrack::new(&s.name, &s.nominal, cfg.track);
     let mut pts = Vec::new();
     let mut run = SensorData::default();
-    let mut next_snap = None;
+    let mut snaps = SnapshotCadence::new(cfg);
     let mut cadence = ScanCadence::new(&cfg.refine);
-    let snap_ns = (cfg.snapshot_interval_s.max(0.5) * 1e9) as u64;
     let mut voxels = std::collections::HashSet::new();
     for (k, sc) in rec.scans[si].iter().enumerate() {
         rec.read_scan_into(si, sc, &mut pts)?;
@@ -246,12 +279,7 @@ fn run_sensor(
             run.grounds.push((u.stamp_ns, g));
         }
         run.ground_rejected += u.ground_rejected as usize;
-        let due = *next_snap.get_or_insert(sc.stamp_ns + snap_ns);
-        if ok && sc.stamp_ns >= due {
-            run.snapshots
-                .push((u.stamp_ns, u.pose, snapshot_surface(&track, &u.pose, cfg.refine.radius_m)));
-            next_snap = Some(due + snap_ns);
-        }
+        run.snapshots.extend(snaps.take(&track, &u, ok));
         run.scans.extend(cadence.take(&track, &u, ok));
         if want_cloud && ok {
             // The bev-icp baseline's raw accumulated cloud, thinned by a 0.2 m voxel set.
@@ -758,5 +786,42 @@ mod tests {
             ..SensorData::default()
         };
         assert_eq!(undecided_spread(&trusted, g, &nominal), g);
+    }
+
+    #[test]
+    fn snapshots_follow_their_grid_and_an_outage_gives_one_not_a_burst() {
+        let cfg = CalibrationConfig::default();
+        let track = SensorTrack::new("s", &PoseDeg::default(), cfg.track);
+        let mut c = SnapshotCadence::new(&cfg);
+        let period = (cfg.snapshot_interval_s * 1e9) as u64;
+        let u = |t: u64| crate::track::TrackUpdate {
+            stamp_ns: t,
+            pose: Se2::IDENTITY,
+            scan_pose: Se2::IDENTITY,
+            cov: Matrix3::zeros(),
+            ground: None,
+            ground_rejected: false,
+            level: GroundEstimate::prior(0.0, 0.0, 0.0),
+            source: crate::track::PoseSource::Registered,
+            bev_points: 0,
+            inliers: 0,
+            iterations: 0,
+        };
+        let scan = 100_000_000;
+        let mut taken = Vec::new();
+        // 12 s of scans, an outage to 40 s, 6 s more.
+        let stamps = (0..120)
+            .map(|k| 1_000 + k * scan)
+            .chain((0..60).map(|k| 1_000 + 40 * 1_000_000_000 + k * scan));
+        for t in stamps {
+            // An unusable scan when one is due is skipped, and the next usable one taken.
+            let usable = t != 1_000 + period;
+            taken.extend(c.take(&track, &u(t), usable).map(|s| s.0));
+        }
+        let want: Vec<u64> = [period + scan, 2 * period, 40_000_000_000, 40_000_000_000 + period]
+            .iter()
+            .map(|t| 1_000 + t)
+            .collect();
+        assert_eq!(taken, want);
     }
 }

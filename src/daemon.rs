@@ -16,7 +16,7 @@
 //! behind the channel and never delays intake. Shutdown is cooperative:
 //! a stop flag, checked at least every `POLL` by every thread.
 
-use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, snapshot_surface, Method, ScanCadence, SensorData, SensorInfo, Status};
+use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, Method, ScanCadence, SensorData, SensorInfo, SnapshotCadence, Status};
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
@@ -416,8 +416,7 @@ fn sensor_thread(
     let mut track = SensorTrack::new(name, &nominal, cfg.calibration.track);
     let mut counters = msg::SensorCounters::default();
     let mut last_seq: Option<u64> = None;
-    let snap_ns = (cfg.calibration.snapshot_interval_s.max(0.5) * 1e9) as u64;
-    let mut next_snap: Option<u64> = None;
+    let mut snaps = SnapshotCadence::new(&cfg.calibration);
     let mut cadence = ScanCadence::new(&cfg.calibration.refine);
     let mut silent = false;
     let mut latency = HistoryBuf::<u32, 1024>::new();
@@ -491,11 +490,7 @@ fn sensor_thread(
             if now_ns >= h.stamp_ns && now_ns - h.stamp_ns < 5_000_000_000 {
                 latency.write(((now_ns - h.stamp_ns) / 1000) as u32);
             }
-            let due = *next_snap.get_or_insert(u.stamp_ns + snap_ns);
-            let snapshot = (u.source == PoseSource::Registered && u.stamp_ns >= due).then(|| {
-                next_snap = Some(u.stamp_ns + snap_ns);
-                snapshot_surface(&track, &u.pose, cfg.calibration.refine.radius_m)
-            });
+            let snapshot = snaps.take(&track, &u, u.source == PoseSource::Registered).map(|s| s.2);
             let scan = cadence.take(&track, &u, u.source == PoseSource::Registered);
             let m = TrackMsg { update: u, snapshot, scan };
             for o in &outs {
