@@ -6,8 +6,8 @@
 //! reference's map and the reference's scans in the target's map
 //! (symmetrised). The per-scan X are combined by a robust M-estimate, and
 //! the mean's covariance comes from batch means over the drive: the scans'
-//! errors are correlated over seconds, as the odometry drift between the
-//! moments the two sensors saw the same surface is.
+//! errors are correlated over seconds, as the structure in view is, and
+//! the odometry drift between the moments the two sensors saw it.
 //!
 //! Why scans against a map rather than map against map: a map is the
 //! sensor's odometry over every moment it saw its surfaces, and two maps
