@@ -687,6 +687,7 @@ fn pair_thread(
     let mut next_publish = Instant::now();
     let mut next_save = Instant::now() + Duration::from_secs_f64(cfg.daemon.state_period_s.max(1.0));
     let mut estimate: Option<Verdict> = None;
+    let mut next_store_check = Instant::now();
     let cov_deployed = {
         let d = cfg.monitor.drift;
         [
@@ -721,6 +722,32 @@ fn pair_thread(
             } else {
                 monitor.push_target(s);
                 wt.push(&m, cfg.daemon.snapshots_kept);
+            }
+        }
+        // A version someone else deployed (`selfcal store rollback`, an
+        // operator's commit, another pair's apply) is what perception now
+        // uses, so it is what this pair tests from now on. Once a second:
+        // a file read, against a decision about every second.
+        if Instant::now() >= next_store_check {
+            next_store_check = Instant::now() + Duration::from_secs(1);
+            let current = store.lock().ok().and_then(|s| s.current().ok().flatten());
+            if let Some(v) = current.filter(|v| v.version != deployed_version) {
+                if v.sensors.contains_key(&rs.name) && v.sensors.contains_key(&ts.name) {
+                    let moved = t_rt(&v.sensors) != deployed;
+                    deployed_sensors = v.sensors;
+                    deployed = t_rt(&deployed_sensors);
+                    deployed_version = v.version;
+                    if moved {
+                        // Suspicions and a pending apply were about the old value.
+                        tracing::warn!(pair = %pair, version = v.version, reason = %v.reason, "following a version deployed by someone else");
+                        monitor.reset_suspicion();
+                        pending_apply = false;
+                        partially_applied = false;
+                        pending_dofs = [false; 6];
+                        segment_from = None;
+                        positive_since = None;
+                    }
+                }
             }
         }
         // The planar extrinsic under test lives in levelled frames: re-level

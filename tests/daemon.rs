@@ -219,6 +219,40 @@ fn no_drift_gives_no_alert_and_a_killed_publisher_is_survived() {
 }
 
 #[test]
+fn a_version_deployed_while_running_is_the_one_tested() {
+    let _turn = wall_clock();
+    let tmp = TempDir::new("redeploy");
+    let o = SimOptions {
+        duration_s: 60.0,
+        ..SimOptions::default()
+    };
+    let rec = drive(&tmp, &o);
+    // The daemon starts with the truth deployed (shadow mode: no version
+    // written), then an operator deploys the old, wrong calibration.
+    let cfg = config(tmp.path(), "redeploy", Mode::Shadow, sensors(&o, true));
+    let _domain = Domain(cfg.clone());
+    let log = tmp.path().join("daemon.log");
+    let d = start_daemon(&cfg, &log);
+    let wrong = sensors(&o, false).into_iter().map(|s| (s.name, s.extrinsic)).collect();
+    let v = Store::open(&tmp.path().join("store"))
+        .unwrap()
+        .commit("front", wrong, "operator: the workshop's old values")
+        .unwrap();
+    assert!(replay(&cfg, &rec, "3", 0.0).wait().unwrap().success());
+    std::thread::sleep(Duration::from_millis(1500));
+    stop_daemon(d);
+    let logtext = std::fs::read_to_string(&log).unwrap();
+    let p = state(tmp.path()).pairs["front-rear"].clone();
+    // With the truth it started from, this drive gives no alert (see
+    // `no_drift_gives_no_alert…`); against the version deployed, it must.
+    assert!(p.alerts >= 1, "{p:?}\n{logtext}");
+    assert!(
+        logtext.contains("following a version deployed by someone else") && logtext.contains(&format!("version={}", v.version)),
+        "{logtext}"
+    );
+}
+
+#[test]
 fn straight_drive_gives_no_xy_alert() {
     let tmp = TempDir::new("straight");
     let o = SimOptions {
