@@ -610,6 +610,51 @@ fn pose_delta(a: &PoseDeg, b: &PoseDeg) -> [f64; 6] {
     ]
 }
 
+/// What the store check last complained about, so each is said once.
+#[derive(Default)]
+struct StoreComplaints {
+    unreadable: Option<String>,
+    refused: Option<u32>,
+}
+
+/// The store's current version when this pair should test against it from
+/// now on: not the one it deployed last, and holding both its sensors.
+/// An unreadable store or a version lacking a sensor keeps the deployed
+/// value, and is logged once.
+fn newer_deployed(
+    store: &std::sync::Mutex<Store>,
+    pair: &str,
+    sensors: [&str; 2],
+    deployed_version: u32,
+    said: &mut StoreComplaints,
+) -> Option<crate::store::CalibrationVersion> {
+    let v = match store.lock().ok()?.current() {
+        Ok(v) => {
+            said.unreadable = None;
+            v?
+        }
+        Err(e) => {
+            let msg = e.to_string();
+            if said.unreadable.as_ref() != Some(&msg) {
+                tracing::error!(pair = %pair, "store unreadable, keeping the deployed value: {msg}");
+                said.unreadable = Some(msg);
+            }
+            return None;
+        }
+    };
+    if v.version == deployed_version {
+        return None;
+    }
+    if !sensors.iter().all(|s| v.sensors.contains_key(*s)) {
+        if said.refused != Some(v.version) {
+            tracing::warn!(pair = %pair, version = v.version, "the store's version lacks a sensor of this pair: keeping the deployed value");
+            said.refused = Some(v.version);
+        }
+        return None;
+    }
+    Some(v)
+}
+
 /// One pair: window → decisions → (suspect and excited) re-estimate → confirm or dismiss.
 #[allow(clippy::too_many_arguments)]
 fn pair_thread(
@@ -688,6 +733,7 @@ fn pair_thread(
     let mut next_save = Instant::now() + Duration::from_secs_f64(cfg.daemon.state_period_s.max(1.0));
     let mut estimate: Option<Verdict> = None;
     let mut next_store_check = Instant::now();
+    let mut complaints = StoreComplaints::default();
     let cov_deployed = {
         let d = cfg.monitor.drift;
         [
@@ -730,23 +776,20 @@ fn pair_thread(
         // a file read, against a decision about every second.
         if Instant::now() >= next_store_check {
             next_store_check = Instant::now() + Duration::from_secs(1);
-            let current = store.lock().ok().and_then(|s| s.current().ok().flatten());
-            if let Some(v) = current.filter(|v| v.version != deployed_version) {
-                if v.sensors.contains_key(&rs.name) && v.sensors.contains_key(&ts.name) {
-                    let moved = t_rt(&v.sensors) != deployed;
-                    deployed_sensors = v.sensors;
-                    deployed = t_rt(&deployed_sensors);
-                    deployed_version = v.version;
-                    if moved {
-                        // Suspicions and a pending apply were about the old value.
-                        tracing::warn!(pair = %pair, version = v.version, reason = %v.reason, "following a version deployed by someone else");
-                        monitor.reset_suspicion();
-                        pending_apply = false;
-                        partially_applied = false;
-                        pending_dofs = [false; 6];
-                        segment_from = None;
-                        positive_since = None;
-                    }
+            if let Some(v) = newer_deployed(store, &pair, [&rs.name, &ts.name], deployed_version, &mut complaints) {
+                let moved = t_rt(&v.sensors) != deployed;
+                deployed_sensors = v.sensors;
+                deployed = t_rt(&deployed_sensors);
+                deployed_version = v.version;
+                if moved {
+                    // Suspicions and a pending apply were about the old value.
+                    tracing::warn!(pair = %pair, version = v.version, reason = %v.reason, "following a version deployed by someone else");
+                    monitor.reset_suspicion();
+                    pending_apply = false;
+                    partially_applied = false;
+                    pending_dofs = [false; 6];
+                    segment_from = None;
+                    positive_since = None;
                 }
             }
         }
@@ -1069,4 +1112,37 @@ fn status_code(s: Status) -> u32 {
 /// Reads the daemon's saved state from a store directory (for `selfcal status`).
 pub fn read_state(dir: &std::path::Path) -> Result<Option<DaemonState>> {
     Store::open(dir)?.read_json(STATE_FILE)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_newer_version_is_followed_only_when_whole_and_readable() {
+        let dir = std::env::temp_dir().join(format!("selfcal-daemon-store-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let store = std::sync::Mutex::new(Store::open(&dir).unwrap());
+        let mut said = StoreComplaints::default();
+        let both = ["front", "rear"];
+        let poses = |names: &[&str]| names.iter().map(|n| (n.to_string(), PoseDeg::default())).collect();
+        // Nothing deployed yet.
+        assert!(newer_deployed(&store, "front-rear", both, 0, &mut said).is_none());
+        let v1 = store.lock().unwrap().commit("front", poses(&both), "one").unwrap();
+        assert_eq!(
+            newer_deployed(&store, "front-rear", both, 0, &mut said).map(|v| v.version),
+            Some(v1.version)
+        );
+        // The one already deployed is not news.
+        assert!(newer_deployed(&store, "front-rear", both, v1.version, &mut said).is_none());
+        // A version without this pair's target is refused, once said.
+        let v2 = store.lock().unwrap().commit("front", poses(&["front", "left"]), "two").unwrap();
+        assert!(newer_deployed(&store, "front-rear", both, v1.version, &mut said).is_none());
+        assert_eq!(said.refused, Some(v2.version));
+        // A truncated current.json keeps the deployed value, no panic.
+        std::fs::write(dir.join("current.json"), "{\"version\": 3, \"sens").unwrap();
+        assert!(newer_deployed(&store, "front-rear", both, v1.version, &mut said).is_none());
+        assert!(said.unreadable.is_some());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
