@@ -146,11 +146,13 @@ fn state(dir: &Path) -> DaemonState {
     selfcal::daemon::read_state(&dir.join("store")).unwrap().expect("no state saved")
 }
 
-/// The daemons of the tests that replay against the wall clock for a
-/// minute or more take this in turn: on 2 cores, the demo beside the
-/// ten-minute replay let the pair thread fall behind the replay, and the
-/// knock's alert came 23 s of drive after it instead of 16 s (the demo's
-/// own criterion is 20 s).
+/// Every test that runs a daemon takes this in turn: a daemon keeps up
+/// with a replay against the wall clock only with the cores to itself. On
+/// 2 cores, the demo beside the ten-minute replay let the pair thread fall
+/// behind, and the knock's alert came 23 s of drive after it instead of
+/// 16 s (the demo's own criterion is 20 s); with only the long replays
+/// taking turns, the demo beside a shorter one dropped 27 scans and
+/// alerted after 24.8 s (CI, once).
 static WALL_CLOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn wall_clock() -> std::sync::MutexGuard<'static, ()> {
@@ -181,6 +183,7 @@ fn demo_converges_and_alerts_the_knock() {
 
 #[test]
 fn no_drift_gives_no_alert_and_a_killed_publisher_is_survived() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("nodrift");
     let o = SimOptions {
         duration_s: 60.0,
@@ -254,6 +257,7 @@ fn a_version_deployed_while_running_is_the_one_tested() {
 
 #[test]
 fn straight_drive_gives_no_xy_alert() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("straight");
     let o = SimOptions {
         duration_s: 30.0,
@@ -275,6 +279,7 @@ fn straight_drive_gives_no_xy_alert() {
 
 #[test]
 fn sigkill_during_store_writes_leaves_a_whole_version() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("storekill");
     let dir = tmp.path().join("store");
     for delay_ms in [30u64, 90, 200] {
@@ -322,6 +327,7 @@ fn replay_without_a_daemon_is_a_clear_error() {
 /// there a missing package fails; elsewhere the test says it skipped.
 #[test]
 fn python_publisher_feeds_the_daemon() {
+    let _turn = wall_clock();
     let has = Command::new("python3")
         .args(["-c", "import iceoryx2"])
         .status()
@@ -364,6 +370,7 @@ fn python_publisher_feeds_the_daemon() {
 /// oversized scan, then a good scan that is still processed.
 #[test]
 fn bad_scans_over_ipc_are_counted_drops() {
+    let _turn = wall_clock();
     use selfcal::ipc;
     use selfcal::scan::Point;
     let tmp = TempDir::new("badipc");
