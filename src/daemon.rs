@@ -20,14 +20,13 @@ use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, Method, ScanCa
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
-use crate::gpis::cell::SurfacePoint;
 use crate::handeye::drift::{chi2_quantile, chi2_survival};
 use crate::handeye::pairs::travelled;
 use crate::handeye::TrajSample;
 use crate::ipc::{self, messages as msg};
 use crate::monitor::{PairMonitor, HISTORY};
 use crate::preprocess::ground::GroundEstimate;
-use crate::refine::ScanSample;
+use crate::refine::{ScanSample, SurfaceSnapshot};
 use crate::store::Store;
 use crate::track::{PoseSource, SensorTrack, TrackUpdate};
 use crate::vertical::summarize;
@@ -127,7 +126,7 @@ pub fn default_sensors() -> Vec<SensorConfig> {
 #[derive(Debug, Clone)]
 struct TrackMsg {
     update: TrackUpdate,
-    snapshot: Option<Arc<Vec<SurfacePoint>>>,
+    snapshot: Option<SurfaceSnapshot>,
     /// A scan kept for the refinement (every `refine.scan_interval_s`).
     scan: Option<ScanSample>,
 }
@@ -490,7 +489,7 @@ fn sensor_thread(
             if now_ns >= h.stamp_ns && now_ns - h.stamp_ns < 5_000_000_000 {
                 latency.write(((now_ns - h.stamp_ns) / 1000) as u32);
             }
-            let snapshot = snaps.take(&track, &u, u.source == PoseSource::Registered).map(|s| s.2);
+            let snapshot = snaps.take(&track, &u, u.source == PoseSource::Registered);
             let scan = cadence.take(&track, &u, u.source == PoseSource::Registered);
             let m = TrackMsg { update: u, snapshot, scan };
             for o in &outs {
@@ -530,7 +529,7 @@ struct Window {
     grounds: Vec<(u64, GroundEstimate)>,
     /// Stamps of ground fits the track rejected.
     ground_rejected: Vec<u64>,
-    snapshots: Vec<(u64, Se2, Arc<Vec<SurfacePoint>>)>,
+    snapshots: Vec<SurfaceSnapshot>,
     /// Scans for the refinement, over the monitor's history.
     scans: std::collections::VecDeque<ScanSample>,
     newest_ns: u64,
@@ -554,7 +553,7 @@ impl Window {
             if self.snapshots.len() >= snapshots_kept.max(1) {
                 self.snapshots.remove(0);
             }
-            self.snapshots.push((m.update.stamp_ns, m.update.pose, s.clone()));
+            self.snapshots.push(s.clone());
         }
         if let Some(s) = &m.scan {
             let horizon = (HISTORY as f64 / 10.0 * 1e9) as u64;
@@ -577,12 +576,7 @@ impl Window {
                 let since = from_ns.max(self.grounds.first().map_or(0, |(t, _)| *t));
                 self.ground_rejected.iter().filter(|t| **t >= since).count()
             },
-            snapshots: self
-                .snapshots
-                .iter()
-                .filter(|(t, ..)| *t >= from_ns)
-                .map(|(t, p, s)| (*t, *p, s.clone()))
-                .collect(),
+            snapshots: self.snapshots.iter().filter(|(t, ..)| *t >= from_ns).cloned().collect(),
             scans: self.scans.iter().filter(|s| s.stamp_ns >= from_ns).cloned().collect(),
             cloud: Vec::new(),
         }
