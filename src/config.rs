@@ -142,6 +142,10 @@ impl Config {
                 return bad(&format!("sensors[{i}].extrinsic"), "must be finite");
             }
         }
+        let sag = t.preprocess.sag_radius_m;
+        if !(sag >= 0.0 && sag.is_finite()) {
+            return bad("calibration.track.preprocess.sag_radius_m", "must be 0 (off) or a positive radius");
+        }
         if t.preprocess.band_min_m >= t.preprocess.band_max_m {
             return bad("calibration.track.preprocess.band_min_m", "must be below band_max_m");
         }

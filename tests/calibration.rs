@@ -98,7 +98,7 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
 #[test]
 fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
     // The README's "0.1 m noise" row (seed 6), held to the targets,
-    // 3 cm / 0.05° (measured 5.4 mm / 0.001°), and to the reported σ. Yaw
+    // 3 cm / 0.05° (measured 2.0 mm / 0.026°), and to the reported σ. Yaw
     // was 0.063° while the map's fusion moved noisy walls sideways (six
     // scenes: 0.045–0.087°, all one sign; now within ±0.031°).
     let d = noisy_drive("calnoise", 6);
@@ -108,11 +108,17 @@ fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
     eprintln!("0.1 m noise: planar {planar:.4} m, yaw {yaw:.4} deg, {delta:?}, std {:?}", r.std);
     assert!(planar <= 0.03, "planar error {planar}");
     assert!(yaw <= 0.05, "yaw error {yaw}");
-    // Here the hand-eye is 10.5 mm off and the refinement brings it to
-    // 5.4 mm (README): it must still add something.
+    // The refinement must add information: a smaller planar σ than the
+    // motion alone. (The errors themselves no longer rank: since the road
+    // rising in a sag stays out of the BEV, the hand-eye here is at 1.4 mm
+    // and `full` at 2.0 mm, both a tenth of their σ; it was 10.5 against
+    // 5.4 mm.) The bev-icp baseline must be worse and say so.
     let he = run(d.path(), Method::Handeye);
-    let (hp, _, _) = errors(d.path(), &he);
-    assert!(planar < hp, "full {planar} vs handeye {hp}");
+    let area = |r: &CalibrationResult| r.std.x * r.std.y;
+    assert!(area(&r) < 0.8 * area(&he), "full σ {:?} vs handeye σ {:?}", r.std, he.std);
+    let bev = run(d.path(), Method::BevIcp);
+    let (bp, _, _) = errors(d.path(), &bev);
+    assert!(planar < bp && bev.status != Status::Converged, "full {planar} vs bev-icp {bp}, {:?}", bev.status);
     assert!(
         delta.x.abs() <= 3.0 * r.std.x && delta.y.abs() <= 3.0 * r.std.y && delta.yaw_deg.abs() <= 3.0 * r.std.yaw_deg,
         "{delta:?} vs {:?}",

@@ -34,6 +34,14 @@ pub struct PreprocessConfig {
     /// How far the real ground may bend away from the fitted plane, per
     /// metre of range (vertical curves, crowned roads).
     pub ground_bend_per_m: f64,
+    /// The tightest sag vertical curve the road may have (m of radius; 0:
+    /// none): the road ahead or behind rises above the plane under the
+    /// sensor by up to r²/2R at range r, which a linear bend does not
+    /// follow past ~40 m. 1,000 m is tighter than a design-minimum sag at
+    /// 50 km/h (≈ 1,300 m). The cost is at long range only: a cell whose
+    /// lowest return is within the allowance loses its bottom
+    /// `local_ground_m` (the lowest ring on a far wall).
+    pub sag_radius_m: f64,
     /// Ground fit.
     pub ground: GroundConfig,
     /// Scans with more points than this are rejected (protects the core
@@ -53,6 +61,7 @@ impl Default for PreprocessConfig {
             local_ground_cell_m: 1.0,
             local_ground_m: 0.3,
             ground_bend_per_m: 0.012,
+            sag_radius_m: 1000.0,
             ground: GroundConfig::default(),
             max_points: 1_000_000,
         }
@@ -263,7 +272,13 @@ impl Preprocessor {
         for bp in &self.band {
             let m = self.local_min[bp.cell as usize] as f64;
             let h = bp.h as f64;
-            if h - m < self.cfg.local_ground_m && m < self.cfg.band_min_m + self.cfg.ground_bend_per_m * bp.r as f64 {
+            let r = bp.r as f64;
+            let sag = if self.cfg.sag_radius_m > 0.0 {
+                0.5 * r * r / self.cfg.sag_radius_m
+            } else {
+                0.0
+            };
+            if h - m < self.cfg.local_ground_m && m < self.cfg.band_min_m + self.cfg.ground_bend_per_m * r + sag {
                 continue;
             }
             let mut f = Vector2::new(bp.x, bp.y);
@@ -343,5 +358,61 @@ mod deskew_tests {
         // surfaces; the sign and scale of the correction are what matter.
         assert!(e_fix < 0.75 * e_skew, "de-skew does not help: {e_fix} vs {e_skew}");
         assert!(e_fix < mean_nn(&half.bev, &truth.bev) && e_fix < mean_nn(&dbl.bev, &truth.bev) && e_fix < mean_nn(&neg.bev, &truth.bev));
+    }
+}
+
+#[cfg(test)]
+mod ground_tests {
+    use super::*;
+
+    fn point(x: f64, y: f64, z: f64) -> Point {
+        Point {
+            x: x as f32,
+            y: y as f32,
+            z: z as f32,
+            intensity: 0.0,
+            t: 0.0,
+            ring: 0,
+            flags: 0,
+        }
+    }
+
+    /// A road in a sag (vertical curve of 1,200 m radius, the road ahead
+    /// rising r²/2R above the plane under the sensor, 1.5 m at 60 m) seen
+    /// as rings out to 80 m, and one wall 30 m ahead. Only the wall may
+    /// reach the BEV: a rising road let through draws rings that move with
+    /// the sensor, and the odometry follows them (measured on a simulated
+    /// 0.4 m / 120 m undulation: a rear track 20° off over 1 s pairs).
+    #[test]
+    fn a_road_rising_in_a_sag_stays_out_of_the_bev() {
+        let (h0, radius) = (1.9, 1200.0);
+        let mut scan = Vec::new();
+        for ring in 0..26 {
+            let r = 5.0 + 3.0 * ring as f64;
+            for k in 0..720 {
+                let a = (k as f64 * 0.5).to_radians();
+                scan.push(point(r * a.cos(), r * a.sin(), -h0 + r * r / (2.0 * radius)));
+            }
+        }
+        for i in 0..100 {
+            for j in 0..30 {
+                scan.push(point(30.0, -5.0 + 0.1 * i as f64, -h0 + 0.2 + 0.1 * j as f64));
+            }
+        }
+        let g = ground::GroundEstimate::prior(h0, 0.0, 0.0);
+        let stray = |cfg: PreprocessConfig| {
+            let mut out = Preprocessed::default();
+            Preprocessor::new(cfg).run(&scan, &g, &g, None, &mut out).unwrap();
+            let wall = out.bev.iter().filter(|b| (b.p.x - 30.0).abs() < 0.3).count();
+            assert!(wall > 50, "the wall must stay: {wall} BEV points on it");
+            out.bev.len() - wall
+        };
+        assert_eq!(stray(PreprocessConfig::default()), 0);
+        // Without the sag allowance the far rings leak in.
+        let linear_only = PreprocessConfig {
+            sag_radius_m: 0.0,
+            ..PreprocessConfig::default()
+        };
+        assert!(stray(linear_only) > 100);
     }
 }
