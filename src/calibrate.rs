@@ -156,8 +156,9 @@ pub struct SensorData {
     pub cloud: Vec<nalgebra::Vector2<f64>>,
     /// Scans whose registration failed.
     pub predicted: u64,
-    /// Ground fits rejected by the track's established attitude.
-    pub ground_rejected: usize,
+    /// Ground fits the track's established attitude rejected: height,
+    /// roll, pitch (m, rad).
+    pub ground_rejected: Vec<[f64; 3]>,
 }
 
 /// A sensor as the pair stage sees it.
@@ -278,7 +279,7 @@ fn run_sensor(
         if let Some(g) = u.ground {
             run.grounds.push((u.stamp_ns, g));
         }
-        run.ground_rejected += u.ground_rejected as usize;
+        run.ground_rejected.extend(u.ground_rejected);
         run.snapshots.extend(snaps.take(&track, &u, ok));
         run.scans.extend(cadence.take(&track, &u, ok));
         if want_cloud && ok {
@@ -312,10 +313,31 @@ pub(crate) fn pose_at(traj: &[TrajSample], t: u64) -> Option<Se2> {
     )
 }
 
-/// Whether a track's ground lock is trusted: the track's median locks onto
-/// the plane most fits agree on; when most disagree with it, it is not.
+/// Whether a track's ground lock is trusted: the lock (the median of the
+/// fits it accepted) must be where the fits as a whole are, within the
+/// levelling gate of the median of every fit, accepted or not. A lock on a
+/// wrong plane has most fits on one side of it, away from it. On a rolling
+/// road most far-seen fits can miss the gate, on both sides of a right lock
+/// (a 0.4 m / 120 m undulation: two in three), and "most fits disagree"
+/// was no test: it flagged a vertical the road model gets to a millimetre.
 fn lock_trusted(d: &SensorData) -> bool {
-    d.grounds.len() >= d.ground_rejected
+    if d.ground_rejected.is_empty() {
+        return true;
+    }
+    let median = |v: Vec<f64>| {
+        let mut v = v;
+        v.sort_unstable_by(f64::total_cmp);
+        v.get(v.len() / 2).copied()
+    };
+    let accepted = |i: usize| d.grounds.iter().map(move |(_, g)| [g.height, g.roll, g.pitch][i]);
+    let mut lock = [0.0; 3];
+    let mut all = [0.0; 3];
+    for i in 0..3 {
+        let Some(l) = median(accepted(i).collect()) else { return false };
+        lock[i] = l;
+        all[i] = median(accepted(i).chain(d.ground_rejected.iter().map(|g| g[i])).collect()).unwrap_or(l);
+    }
+    crate::track::agrees_with_level(&all, &GroundEstimate::prior(lock[0], lock[1], lock[2]))
 }
 
 /// The σ of a ground the track's lock is not trusted on: at least its
@@ -355,7 +377,7 @@ fn road_vertical(
     x: &Se2,
     gr: &Option<GroundSummary>,
     gt: &Option<GroundSummary>,
-) -> Option<[GroundSummary; 2]> {
+) -> Option<crate::road::RoadSolution> {
     // An untrusted lock levelled the samples by a wrong plane; the
     // summaries stand (and the vertical is flagged).
     if !(lock_trusted(r) && lock_trusted(t)) {
@@ -379,6 +401,40 @@ fn road_vertical(
         ],
         nalgebra::Vector2::new(origin.x, origin.y),
     )
+}
+
+/// Floor of the road model's σ (m, °). The jackknife sees how the answer
+/// moves with the data, not what the model leaves out (a bias common to
+/// the ground samples of one range, the body's roll and pitch on its
+/// springs): over 15 simulated drives at up to 0.1 m range noise, its
+/// z-scores reached 3.7 (pitch 0.0035° at σ 0.0009°). The floor is what
+/// the model is trusted to, well inside the 5 cm / 0.2° that count a
+/// vertical DoF as determined.
+const ROAD_SIGMA_FLOOR: [f64; 3] = [0.005, 0.02, 0.02];
+
+/// σ of T_ref_target's z (m), roll and pitch (°) from the road model's
+/// jackknife replicates: (B − 1)/B · Σ (θ_k − θ̄)², on the composed
+/// extrinsic, so that what the two sensors' errors share cancels as it
+/// does in the answer; at least `ROAD_SIGMA_FLOOR`. None with too few
+/// replicates to say.
+fn road_sigma(x: &Se2, s: &crate::road::RoadSolution) -> Option<[f64; 3]> {
+    let reps: Vec<[f64; 3]> = s
+        .replicates
+        .iter()
+        .map(|[a, b]| {
+            let p = PoseDeg::from_iso(&compose(x, a, b));
+            [p.z, p.roll_deg, p.pitch_deg]
+        })
+        .collect();
+    let b = reps.len();
+    if b + 1 < crate::road::JACKKNIFE_BLOCKS {
+        return None;
+    }
+    Some([0, 1, 2].map(|i| {
+        let mean = reps.iter().map(|r| r[i]).sum::<f64>() / b as f64;
+        let ss: f64 = reps.iter().map(|r| (r[i] - mean).powi(2)).sum();
+        ((b as f64 - 1.0) / b as f64 * ss).sqrt().max(ROAD_SIGMA_FLOOR[i])
+    }))
 }
 
 /// The levelling rotation of a ground summary as an isometry (levelled ← sensor).
@@ -532,12 +588,20 @@ pub fn calibrate_pair(
             (xf, cf)
         }
     };
-    let (gr_, gt_) = road_vertical(rs, r, t, &x, &gr, &gt).map_or((gr_, gt_), |[a, b]| (a, b));
+    let road = road_vertical(rs, r, t, &x, &gr, &gt);
+    let (gr_, gt_) = road.as_ref().map_or((gr_, gt_), |s| (s.mounts[0], s.mounts[1]));
     let t_rt = compose(&x, &gr_, &gt_);
     let (gr_, gt_) = (undecided_spread(r, gr_, &rs.nominal), undecided_spread(t, gt_, &ts.nominal));
+    // σ of z, roll, pitch (m, °, °): the road model's own when it ran,
+    // else the spread of the per-scan fits over the road patches seen.
+    let vsig = road.as_ref().and_then(|s| road_sigma(&x, s)).unwrap_or([
+        gr_.std_height.hypot(gt_.std_height),
+        gr_.std_roll.hypot(gt_.std_roll).to_degrees(),
+        gr_.std_pitch.hypot(gt_.std_pitch).to_degrees(),
+    ]);
     let ex = he.map(|h| h.excitation);
     let obs = ex.map_or([false; 3], |e| e.observable);
-    let (observable, ground_on_path) = observability(rs, ts, r, t, &gr, &gt, &obs);
+    let (observable, ground_on_path) = observability((rs, r, &gr), (ts, t, &gt), &obs, &vsig);
     // The baseline has no uncertainty of its own worth the name: hold it
     // against the motion, and call a disagreement what it is.
     let baseline_off = method == Method::BevIcp
@@ -568,9 +632,9 @@ pub fn calibrate_pair(
     let std = PoseDeg {
         x: cov[(0, 0)].max(0.0).sqrt(),
         y: cov[(1, 1)].max(0.0).sqrt(),
-        z: gr_.std_height.hypot(gt_.std_height),
-        roll_deg: gr_.std_roll.hypot(gt_.std_roll).to_degrees(),
-        pitch_deg: gr_.std_pitch.hypot(gt_.std_pitch).to_degrees(),
+        z: vsig[0],
+        roll_deg: vsig[1],
+        pitch_deg: vsig[2],
         yaw_deg: rad(cov[(2, 2)]),
     };
     Ok(CalibrationResult {
@@ -591,7 +655,10 @@ pub fn calibrate_pair(
             ground_target: gt,
             predicted_scans: (r.predicted, t.predicted),
             ground_on_path,
-            ground_fits: ((r.grounds.len(), r.ground_rejected), (t.grounds.len(), t.ground_rejected)),
+            ground_fits: (
+                (r.grounds.len(), r.ground_rejected.len()),
+                (t.grounds.len(), t.ground_rejected.len()),
+            ),
             planar_covariance: {
                 let d = Vector3::new(1.0, 1.0, 1f64.to_degrees());
                 let c = Matrix3::from_fn(|i, j| cov[(i, j)] * d[i] * d[j]);
@@ -652,14 +719,15 @@ fn refine_on_maps(
 /// (`planar`), unless a levelling lock is implausible; z, roll, pitch from
 /// both sensors' grounds, when they were seen on the path, by a trusted
 /// lock, and pinned by the drive. Also returns where each ground was seen.
+/// One sensor as the observability check sees it: its nominal, its run
+/// and its ground summary.
+type Side<'a> = (&'a SensorInfo, &'a SensorData, &'a Option<GroundSummary>);
+
 fn observability(
-    rs: &SensorInfo,
-    ts: &SensorInfo,
-    r: &SensorData,
-    t: &SensorData,
-    gr: &Option<GroundSummary>,
-    gt: &Option<GroundSummary>,
+    (rs, r, gr): Side<'_>,
+    (ts, t, gt): Side<'_>,
     planar: &[bool; 3],
+    vertical_sigma: &[f64; 3],
 ) -> (Observability, (bool, bool)) {
     // A plane seen beside the path is not the road the mount sits over.
     let on_path = |g: &Option<GroundSummary>, d: &SensorData| g.is_some_and(|g| motion_axis(&d.traj).is_none_or(|ax| g.seen_on_path(&ax)));
@@ -671,15 +739,8 @@ fn observability(
     // the spread of the ones it accepted says nothing.
     let ground_ok = ground_on_path.0 && ground_on_path.1 && lock_trusted(r) && lock_trusted(t);
     // The vertical DoF count as determined when both sensors saw ground and
-    // the drive's road patches pin them to 5 cm / 0.2° (their spread over
-    // the drive is the error a bending road puts into a far-seen plane).
-    let gr_ = gr.unwrap_or_else(|| nominal_ground(&rs.nominal));
-    let gt_ = gt.unwrap_or_else(|| nominal_ground(&ts.nominal));
-    let (vz, vr, vp) = (
-        gr_.std_height.hypot(gt_.std_height),
-        gr_.std_roll.hypot(gt_.std_roll),
-        gr_.std_pitch.hypot(gt_.std_pitch),
-    );
+    // their σ is within 5 cm / 0.2°.
+    let [vz, vr, vp] = *vertical_sigma;
     // The planar X lives between the two tracks' levelled frames: with a
     // lock that is off by degrees, the sensors' height difference leaks
     // into x and y (1.5 m × sin 3° = 8 cm), which no motion residual shows.
@@ -697,8 +758,8 @@ fn observability(
         x: planar[0] && levelled,
         y: planar[1] && levelled,
         z: ground_ok && vz <= 0.05,
-        roll: ground_ok && vr.to_degrees() <= 0.2,
-        pitch: ground_ok && vp.to_degrees() <= 0.2,
+        roll: ground_ok && vr <= 0.2,
+        pitch: ground_ok && vp <= 0.2,
         yaw: planar[2],
     };
     (observable, ground_on_path)
@@ -771,9 +832,11 @@ mod tests {
             centroid: [30.0, 0.0],
         };
         let fits = |n: usize| (0..n as u64).map(|k| (k, GroundEstimate::prior(0.02, 0.0, -0.06))).collect();
+        // The rejected fits are at the nominal: most fits are, so the lock is not trusted.
+        let at_nominal = |n: usize| vec![[1.9, 0.0, 0.0]; n];
         let untrusted = SensorData {
             grounds: fits(200),
-            ground_rejected: 400,
+            ground_rejected: at_nominal(400),
             ..SensorData::default()
         };
         let s = undecided_spread(&untrusted, g, &nominal);
@@ -782,10 +845,21 @@ mod tests {
         // Trusted: the data's own spread stands.
         let trusted = SensorData {
             grounds: fits(400),
-            ground_rejected: 200,
+            ground_rejected: at_nominal(200),
             ..SensorData::default()
         };
         assert_eq!(undecided_spread(&trusted, g, &nominal), g);
+        // A rolling road: two in three fits miss the gate, on both sides of
+        // the lock (±2° of pitch). The lock is where the fits are: trusted.
+        let rolling = SensorData {
+            grounds: fits(200),
+            ground_rejected: (0..400)
+                .map(|k| [0.02, 0.0, -0.06 + if k % 2 == 0 { 0.035 } else { -0.035 }])
+                .collect(),
+            ..SensorData::default()
+        };
+        assert!(lock_trusted(&rolling));
+        assert_eq!(undecided_spread(&rolling, g, &nominal), g);
     }
 
     #[test]
@@ -800,7 +874,7 @@ mod tests {
             scan_pose: Se2::IDENTITY,
             cov: Matrix3::zeros(),
             ground: None,
-            ground_rejected: false,
+            ground_rejected: None,
             level: GroundEstimate::prior(0.0, 0.0, 0.0),
             source: crate::track::PoseSource::Registered,
             bev_points: 0,

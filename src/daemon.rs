@@ -527,8 +527,8 @@ fn unix_ns() -> u64 {
 #[derive(Default)]
 struct Window {
     grounds: Vec<(u64, GroundEstimate)>,
-    /// Stamps of ground fits the track rejected.
-    ground_rejected: Vec<u64>,
+    /// Ground fits the track rejected: stamp, height, roll, pitch.
+    ground_rejected: Vec<(u64, [f64; 3])>,
     snapshots: Vec<SurfaceSnapshot>,
     /// Scans for the refinement, over the monitor's history.
     scans: std::collections::VecDeque<ScanSample>,
@@ -543,11 +543,11 @@ impl Window {
             }
             self.grounds.push((m.update.stamp_ns, g));
         }
-        if m.update.ground_rejected {
+        if let Some(g) = m.update.ground_rejected {
             if self.ground_rejected.len() >= HISTORY {
                 self.ground_rejected.remove(0);
             }
-            self.ground_rejected.push(m.update.stamp_ns);
+            self.ground_rejected.push((m.update.stamp_ns, g));
         }
         if let Some(s) = &m.snapshot {
             if self.snapshots.len() >= snapshots_kept.max(1) {
@@ -571,10 +571,10 @@ impl Window {
             predicted: traj.iter().filter(|s| !s.ok).count() as u64,
             traj,
             grounds: self.grounds.iter().filter(|(t, _)| *t >= from_ns).copied().collect(),
-            // Over the span the kept ground fits cover, so the two counts compare.
+            // Over the span the kept ground fits cover, so the two sets compare.
             ground_rejected: {
                 let since = from_ns.max(self.grounds.first().map_or(0, |(t, _)| *t));
-                self.ground_rejected.iter().filter(|t| **t >= since).count()
+                self.ground_rejected.iter().filter(|(t, _)| *t >= since).map(|(_, g)| *g).collect()
             },
             snapshots: self.snapshots.iter().filter(|(t, ..)| *t >= from_ns).cloned().collect(),
             scans: self.scans.iter().filter(|s| s.stamp_ns >= from_ns).cloned().collect(),

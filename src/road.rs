@@ -71,12 +71,29 @@ pub struct RoadSensor<'a> {
     pub mount: Se2,
 }
 
+/// Contiguous stretches of the drive the jackknife leaves out in turn.
+pub const JACKKNIFE_BLOCKS: usize = 10;
+
+/// The road model's answer.
+#[derive(Debug, Clone)]
+pub struct RoadSolution {
+    /// Each sensor's height, roll and pitch over the road under the
+    /// vehicle (the summaries' σ kept).
+    pub mounts: [GroundSummary; 2],
+    /// The same, solved again without each of `JACKKNIFE_BLOCKS`
+    /// contiguous stretches of the drive (delete-one-block jackknife,
+    /// Künsch 1989, at the final robust weights): the spread of whatever
+    /// is derived from them is that quantity's σ. Blocks, not scans: a
+    /// stretch of road is seen by many scans of both sensors, and their
+    /// samples' errors go together.
+    pub replicates: Vec<[GroundSummary; 2]>,
+}
+
 /// Solves the road model for two sensors (reference first) along the
 /// reference's trajectory, with the vehicle's body point `body` in the
-/// reference's levelled frame. Returns each sensor's height, roll and pitch
-/// over the road under the vehicle (the summaries' σ kept), or None when a
-/// sensor left too few samples on the path or the drive was too short.
-pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f64>) -> Option<[GroundSummary; 2]> {
+/// reference's levelled frame. None when a sensor left too few samples on
+/// the path or the drive was too short.
+pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f64>) -> Option<RoadSolution> {
     // Nodes: every grid corner within the corridor of the body's path.
     let mut nodes: FxHashMap<(i64, i64), usize> = FxHashMap::default();
     let reach = (CORRIDOR_M / CELL_M).ceil() as i64 + 1;
@@ -131,6 +148,11 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     // precision (≤ 27 terms, 224 bytes a row: the daemon's window holds up
     // to 512 scans a sensor), accumulated in double.
     let mut rows: Vec<(heapless::Vec<(u32, f32), 27>, f32)> = Vec::new();
+    let mut block_of: Vec<u8> = Vec::new();
+    let stamps = sensors.iter().flat_map(|s| s.grounds.iter().map(|(t, _)| *t));
+    let (t_first, t_last) = stamps.fold((u64::MAX, 0), |(a, b), t| (a.min(t), b.max(t)));
+    let span = (t_last.saturating_sub(t_first)).max(1) as f64;
+    let block = |t: u64| (((t - t_first) as f64 / span * JACKKNIFE_BLOCKS as f64) as usize).min(JACKKNIFE_BLOCKS - 1) as u8;
     for (si, s) in sensors.iter().enumerate() {
         let level = tilt_rotation(s.level.roll, s.level.pitch);
         let first = rows.len();
@@ -180,6 +202,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
                     add(*c, -g.dot(&(w - q)));
                 }
                 rows.push((row, p.z as f32));
+                block_of.push(block(*t));
             }
         }
         if rows.len() - first < MIN_SAMPLES {
@@ -196,41 +219,71 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
             }
         }
     }
-    let mut weights = vec![1.0; rows.len()];
-    let mut x = vec![0.0; n];
-    for pass in 0..PASSES {
-        let mut ata: FxHashMap<(usize, usize), f64> = FxHashMap::default();
-        ata.reserve(rows.len() * 4);
-        let mut atb = vec![0.0; n];
-        let mut put = |r: usize, c: usize, v: f64| *ata.entry((r.max(c), r.min(c))).or_insert(0.0) += v;
-        for ((row, h), w) in rows.iter().zip(&weights) {
-            for (a, &(ca, va)) in row.iter().enumerate() {
-                let (ca, va) = (ca as usize, va as f64);
-                atb[ca] += w * va * *h as f64;
-                for &(cb, vb) in &row[..=a] {
-                    put(ca, cb as usize, w * va * vb as f64);
-                }
+    // The prior's terms, common to every solve: smoothness of H and the
+    // gauge (a plane added to H), a ridge far below any data weight.
+    let mut prior: FxHashMap<(usize, usize), f64> = FxHashMap::default();
+    for b in &bends {
+        let c = [1.0, -2.0, 1.0];
+        for a in 0..3 {
+            for d in 0..=a {
+                *prior.entry((b[a].max(b[d]), b[a].min(b[d]))).or_insert(0.0) += bend_w * c[a] * c[d];
             }
         }
-        for b in &bends {
-            let c = [1.0, -2.0, 1.0];
-            for a in 0..3 {
-                for d in 0..=a {
-                    put(b[a], b[d], bend_w * c[a] * c[d]);
-                }
-            }
-        }
-        // The gauge (a plane added to H): a ridge far below any data weight.
-        for k in 6..n {
-            put(k, k, 1e-6);
-        }
-        let trips: Vec<Triplet<usize, usize, f64>> = ata.into_iter().map(|((r, c), v)| Triplet::new(r, c, v)).collect();
+    }
+    for k in 6..n {
+        *prior.entry((k, k)).or_insert(0.0) += 1e-6;
+    }
+    let factor_solve = |ata: &FxHashMap<(usize, usize), f64>, atb: &[f64]| -> Option<Vec<f64>> {
+        let trips: Vec<Triplet<usize, usize, f64>> = ata.iter().map(|(&(r, c), &v)| Triplet::new(r, c, v)).collect();
         let m = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trips).ok()?;
         let llt = m.sp_cholesky(Side::Lower).ok()?;
         let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| atb[i]);
         let sol = faer::linalg::solvers::Solve::solve(&llt, &rhs);
-        x = (0..n).map(|i| sol[(i, 0)]).collect();
+        Some((0..n).map(|i| sol[(i, 0)]).collect())
+    };
+    let mut weights = vec![1.0; rows.len()];
+    let mut x = vec![0.0; n];
+    let mut replicates = Vec::new();
+    for pass in 0..PASSES {
+        // Normal equations per block; the whole is their sum plus the prior.
+        let mut ata_b: Vec<FxHashMap<(usize, usize), f64>> = vec![FxHashMap::default(); JACKKNIFE_BLOCKS];
+        let mut atb_b = vec![vec![0.0; n]; JACKKNIFE_BLOCKS];
+        for (((row, h), w), &bk) in rows.iter().zip(&weights).zip(&block_of) {
+            let (ata, atb) = (&mut ata_b[bk as usize], &mut atb_b[bk as usize]);
+            for (a, &(ca, va)) in row.iter().enumerate() {
+                let (ca, va) = (ca as usize, va as f64);
+                atb[ca] += w * va * *h as f64;
+                for &(cb, vb) in &row[..=a] {
+                    let cb = cb as usize;
+                    *ata.entry((ca.max(cb), ca.min(cb))).or_insert(0.0) += w * va * vb as f64;
+                }
+            }
+        }
+        let mut ata = prior.clone();
+        let mut atb = vec![0.0; n];
+        for (m, v) in ata_b.iter().zip(&atb_b) {
+            for (&k, &e) in m {
+                *ata.entry(k).or_insert(0.0) += e;
+            }
+            for (a, b) in atb.iter_mut().zip(v) {
+                *a += b;
+            }
+        }
+        x = factor_solve(&ata, &atb)?;
         if pass + 1 == PASSES {
+            for (m, v) in ata_b.iter().zip(&atb_b) {
+                if m.is_empty() {
+                    continue;
+                }
+                let mut ata_k = ata.clone();
+                for (&k, &e) in m {
+                    *ata_k.entry(k).or_insert(0.0) -= e;
+                }
+                let atb_k: Vec<f64> = atb.iter().zip(v).map(|(a, b)| a - b).collect();
+                if let Some(xk) = factor_solve(&ata_k, &atb_k).filter(|xk| xk[..6].iter().all(|v| v.is_finite())) {
+                    replicates.push(xk);
+                }
+            }
             break;
         }
         // Cauchy weights at 2 σ of the residuals' robust spread.
@@ -246,19 +299,25 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     if x.iter().any(|v| !v.is_finite()) {
         return None;
     }
-    Some([0, 1].map(|si| {
-        let (a, b, c) = (x[3 * si], x[3 * si + 1], x[3 * si + 2]);
-        let l = &sensors[si].level;
-        let v = Vector3::new(-a, -b, 1.0);
-        let up = tilt_rotation(l.roll, l.pitch).transpose() * (v / v.norm());
-        let (roll, pitch) = tilt_from_up(&up);
-        GroundSummary {
-            height: -c / v.norm(),
-            roll,
-            pitch,
-            ..**l
-        }
-    }))
+    let mounts = |x: &[f64]| {
+        [0, 1].map(|si| {
+            let (a, b, c) = (x[3 * si], x[3 * si + 1], x[3 * si + 2]);
+            let l = &sensors[si].level;
+            let v = Vector3::new(-a, -b, 1.0);
+            let up = tilt_rotation(l.roll, l.pitch).transpose() * (v / v.norm());
+            let (roll, pitch) = tilt_from_up(&up);
+            GroundSummary {
+                height: -c / v.norm(),
+                roll,
+                pitch,
+                ..**l
+            }
+        })
+    };
+    Some(RoadSolution {
+        mounts: mounts(&x),
+        replicates: replicates.iter().map(|xk| mounts(xk)).collect(),
+    })
 }
 
 #[cfg(test)]
@@ -358,7 +417,14 @@ mod tests {
             };
             solve(traj, [front, rear], body)
         };
-        let out = run(&traj, &grounds[1]).expect("enough samples on the path");
+        let sol = run(&traj, &grounds[1]).expect("enough samples on the path");
+        // One replicate per left-out stretch; they move (the data differ)
+        // and each is still an answer about the same mounts.
+        assert_eq!(sol.replicates.len(), JACKKNIFE_BLOCKS);
+        let pitches: Vec<f64> = sol.replicates.iter().map(|r| r[1].pitch.to_degrees()).collect();
+        let spread = pitches.iter().cloned().fold(f64::MIN, f64::max) - pitches.iter().cloned().fold(f64::MAX, f64::min);
+        assert!(spread > 1e-6 && spread < 0.05, "replicate pitches {pitches:?}");
+        let out = sol.mounts;
         for (g, (h, r, p)) in out.iter().zip([(1.9, 0.0, 0.3), (1.88, 0.3, -0.2)]) {
             assert!((g.height - h).abs() < 0.003, "{g:?}");
             assert!(

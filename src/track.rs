@@ -90,8 +90,10 @@ pub struct TrackUpdate {
     /// This scan's ground estimate, when the ground was seen.
     pub ground: Option<GroundEstimate>,
     /// A plane was fitted but disagreed with the established attitude (and
-    /// `ground` is None): when most fits do, the attitude is not trusted.
-    pub ground_rejected: bool,
+    /// `ground` is None): its height, roll and pitch (m, rad). Where the
+    /// fits as a whole lie says whether the attitude is to be trusted
+    /// (`calibrate`).
+    pub ground_rejected: Option<[f64; 3]>,
     /// The smoothed attitude used to level the scan.
     pub level: GroundEstimate,
     /// How the pose was obtained.
@@ -181,6 +183,17 @@ const RECOVERY_SLACK_M: f64 = 0.3;
 
 /// A road vehicle's acceleration bound (m/s², about 1 g).
 const MAX_ACCEL: f64 = 10.0;
+
+/// How far a ground fit may be from the levelling attitude and still feed
+/// it: height (m), roll and pitch (rad).
+pub const LEVEL_GATE: [f64; 3] = [0.15, 1.0 * std::f64::consts::PI / 180.0, 1.0 * std::f64::consts::PI / 180.0];
+
+/// Whether a ground attitude (height m, roll, pitch rad) is within
+/// `LEVEL_GATE` of `level`.
+pub fn agrees_with_level(g: &[f64; 3], level: &GroundEstimate) -> bool {
+    let l = [level.height, level.roll, level.pitch];
+    (0..3).all(|i| (g[i] - l[i]).abs() < LEVEL_GATE[i])
+}
 
 /// Ground estimates in the levelling median.
 const GROUND_WINDOW: usize = 15;
@@ -444,7 +457,7 @@ impl SensorTrack {
                 self.prior.std_height = (self.prior.std_height * 1.1).min(0.5);
             }
         }
-        let mut ground_rejected = false;
+        let mut ground_rejected = None;
         if let Some(g) = ground {
             // Acquire on a full window (its median outvotes 7 bad fits);
             // a long run of rejections means the median locked onto the
@@ -454,9 +467,7 @@ impl SensorTrack {
                 self.ground_rejections = 0;
             }
             let established = self.ground_window.len() >= GROUND_WINDOW;
-            let consistent = (g.height - self.level.height).abs() < 0.15
-                && (g.roll - self.level.roll).abs() < 1f64.to_radians()
-                && (g.pitch - self.level.pitch).abs() < 1f64.to_radians();
+            let consistent = agrees_with_level(&[g.height, g.roll, g.pitch], &self.level);
             if !established || consistent {
                 self.ground_window.write(g);
                 let med = |f: fn(&GroundEstimate) -> f64| {
@@ -483,7 +494,7 @@ impl SensorTrack {
                 self.ground_rejections = 0;
             } else {
                 self.counters.ground_outliers += 1;
-                ground_rejected = true;
+                ground_rejected = Some([g.height, g.roll, g.pitch]);
                 self.ground_rejections += 1;
                 ground = None;
             }

@@ -118,7 +118,11 @@ fn range_noise_of_a_decimetre_stays_within_the_planar_target() {
     assert!(area(&r) < 0.8 * area(&he), "full σ {:?} vs handeye σ {:?}", r.std, he.std);
     let bev = run(d.path(), Method::BevIcp);
     let (bp, _, _) = errors(d.path(), &bev);
-    assert!(planar < bp && bev.status != Status::Converged, "full {planar} vs bev-icp {bp}, {:?}", bev.status);
+    assert!(
+        planar < bp && bev.status != Status::Converged,
+        "full {planar} vs bev-icp {bp}, {:?}",
+        bev.status
+    );
     assert!(
         delta.x.abs() <= 3.0 * r.std.x && delta.y.abs() <= 3.0 * r.std.y && delta.yaw_deg.abs() <= 3.0 * r.std.yaw_deg,
         "{delta:?} vs {:?}",
@@ -163,21 +167,31 @@ fn vertical_follows_the_road_under_the_wheels() {
     // tenths of a degree. Medians of per-scan fits were 0.12° off in pitch
     // (sparse) and 2.2 cm in z (figure-eight); the road model (`road.rs`)
     // measured 0.013° / 1.9 mm and 0.002° / 0.3 mm. Held to the targets.
-    for (name, path, density, seed) in [("calsparse", PathKind::Loop, 0.3, 4), ("calf8", PathKind::FigureEight, 1.0, 3)] {
+    // And a rolling road (0.4 m over 120 m, seed 7): two in three per-scan
+    // fits miss the levelling gate there, which used to flag the vertical
+    // as an untrusted lock (pitch 0.43° off, σ 0.46°); the road model gets
+    // it to 0.4 mm / 0.011°.
+    for (name, path, density, undulation, seed) in [
+        ("calsparse", PathKind::Loop, 0.3, 0.15, 4),
+        ("calf8", PathKind::FigureEight, 1.0, 0.15, 3),
+        ("calrolling", PathKind::Loop, 1.0, 0.4, 7),
+    ] {
         let mut o = SimOptions {
             path,
             seed,
             ..SimOptions::default()
         };
         o.scene.density = density;
+        o.scene.undulation = undulation;
         let d = drive(name, &o);
         let r = run(d.path(), Method::Full);
         let (_, _, delta) = errors(d.path(), &r);
         eprintln!("{name}: {delta:?}, std {:?}", r.std);
         let ob = r.details.observable;
-        // The figure-eight's pitch σ (the per-scan fits' spread over the
-        // road patches driven) sits at the 0.2° threshold: 0.19–0.20°.
-        assert!(ob.z && ob.roll && (ob.pitch || name == "calf8"), "{name}: {ob:?}");
+        // The σ is the road model's own (its jackknife, at least 5 mm /
+        // 0.02°). While it was the per-scan fits' spread, the figure-eight's
+        // pitch sat at the 0.2° threshold (0.19–0.20°) and was flagged.
+        assert!(ob.z && ob.roll && ob.pitch, "{name}: {ob:?}");
         assert!(delta.z.abs() <= 0.02, "{name}: z error {}", delta.z);
         assert!(delta.roll_deg.abs() <= 0.1 && delta.pitch_deg.abs() <= 0.1, "{name}: {delta:?}");
         assert!(
