@@ -558,11 +558,13 @@ fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
         );
         let o = &r.details.observable;
         out!(
-            "  observable: x {} y {} yaw {} | z/roll/pitch {}   refinement: {} ({} scans)",
+            "  observable: x {} y {} yaw {} | z {} roll {} pitch {}   refinement: {} ({} scans)",
             o.x,
             o.y,
             o.yaw,
             o.z,
+            o.roll,
+            o.pitch,
             r.details.refinement,
             r.details.refine_scans
         );
