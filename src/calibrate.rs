@@ -715,14 +715,14 @@ fn refine_on_maps(
     }
 }
 
-/// Which DoF the data determined: x, y, yaw from the hand-eye excitation
-/// (`planar`), unless a levelling lock is implausible; z, roll, pitch from
-/// both sensors' grounds, when they were seen on the path, by a trusted
-/// lock, and pinned by the drive. Also returns where each ground was seen.
 /// One sensor as the observability check sees it: its nominal, its run
 /// and its ground summary.
 type Side<'a> = (&'a SensorInfo, &'a SensorData, &'a Option<GroundSummary>);
 
+/// Which DoF the data determined: x, y, yaw from the hand-eye excitation
+/// (`planar`), unless a levelling lock is implausible; z, roll, pitch from
+/// both sensors' grounds, when they were seen on the path, by a trusted
+/// lock, and pinned by the drive. Also returns where each ground was seen.
 fn observability(
     (rs, r, gr): Side<'_>,
     (ts, t, gt): Side<'_>,
@@ -735,8 +735,8 @@ fn observability(
     // The per-scan fits of a sensor that sees the ground only far away are
     // noisy (±0.3 m, ±1.5° for a +6…−4° sensor, extrapolated from 27 m);
     // the track's median locks onto the plane most of them agree on. When
-    // most fits disagree with the lock, the lock is not to be trusted, and
-    // the spread of the ones it accepted says nothing.
+    // the fits as a whole lie away from the lock, it is not to be trusted
+    // (`lock_trusted`), and the spread of the ones it accepted says nothing.
     let ground_ok = ground_on_path.0 && ground_on_path.1 && lock_trusted(r) && lock_trusted(t);
     // The vertical DoF count as determined when both sensors saw ground and
     // their σ is within 5 cm / 0.2°.
