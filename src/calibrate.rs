@@ -324,8 +324,7 @@ fn lock_trusted(d: &SensorData) -> bool {
     if d.ground_rejected.is_empty() {
         return true;
     }
-    let median = |v: Vec<f64>| {
-        let mut v = v;
+    let median = |mut v: Vec<f64>| {
         v.sort_unstable_by(f64::total_cmp);
         v.get(v.len() / 2).copied()
     };

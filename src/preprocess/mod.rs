@@ -269,16 +269,17 @@ impl Preprocessor {
     /// plane, de-skews and flattens the rest, voxelises it into `out.bev`.
     fn flatten(&mut self, motion: Option<Vector3<f64>>, t_ref: f64, out: &mut Preprocessed) {
         self.flat.clear();
+        // The sag's r²/2R as r² × a coefficient: no division per band point.
+        let sag_per_r2 = if self.cfg.sag_radius_m > 0.0 {
+            0.5 / self.cfg.sag_radius_m
+        } else {
+            0.0
+        };
         for bp in &self.band {
             let m = self.local_min[bp.cell as usize] as f64;
             let h = bp.h as f64;
             let r = bp.r as f64;
-            let sag = if self.cfg.sag_radius_m > 0.0 {
-                0.5 * r * r / self.cfg.sag_radius_m
-            } else {
-                0.0
-            };
-            if h - m < self.cfg.local_ground_m && m < self.cfg.band_min_m + self.cfg.ground_bend_per_m * r + sag {
+            if h - m < self.cfg.local_ground_m && m < self.cfg.band_min_m + self.cfg.ground_bend_per_m * r + sag_per_r2 * r * r {
                 continue;
             }
             let mut f = Vector2::new(bp.x, bp.y);
