@@ -51,17 +51,19 @@ fn noisy_loop_meets_target() {
 }
 
 #[test]
-fn a_slow_drive_past_one_long_wall_does_not_slide_along_it() {
-    // At 3 m/s (a 180 m loop) the front sees one long wall and a few trees
-    // for seconds; held only by the constant-velocity prediction, its track
-    // slid along the wall at up to 3 m/s sideways (19 % drift over 10–100 m
-    // segments, 14.6° yaw RMS over 1 s). The vehicle's learned
-    // no-sideways-slip prior holds it (0.9 %).
+fn a_slow_sparse_drive_does_not_slide_along_what_it_sees() {
+    // At 3 m/s through a suburb of density 0.15 (a 180 m loop, 4.5 m
+    // corners) the front sees little but a few facades and trees for
+    // seconds. Held only by the constant-velocity prediction, its track
+    // slides (33 % drift over 10–100 m segments, 14° yaw RMS over 1 s with
+    // `kinematic.enabled = false`); the vehicle's learned no-sideways-slip
+    // prior holds it (0.8 %, 0.5°).
     let dir = common::TempDir::new("odoslow");
-    let o = SimOptions {
+    let mut o = SimOptions {
         speed: 3.0,
         ..SimOptions::default()
     };
+    o.scene.density = 0.15;
     simulate(&o, dir.path()).unwrap();
     let rec = Recording::open(dir.path()).unwrap();
     let est = common::run_odometry(&rec, "front");

@@ -36,9 +36,13 @@ impl Piece {
             Piece::Line(l) => (l, 0.0, 0.0),
             Piece::Turn(angle, r) => {
                 let k = angle.signum() / r;
-                // ∫κ ds = κ (L_arc + RAMP) = angle
-                let arc = (angle.abs() * r - RAMP).max(0.0);
-                (arc + 2.0 * RAMP, RAMP, k)
+                // ∫κ ds = κ (L_arc + ramp) = angle. A turn too short for two
+                // full ramps is a clothoid pair reaching 1/r at its middle
+                // (with full ramps a 4.5 m corner turned 102°, and a short
+                // loop did not close).
+                let ramp = RAMP.min(angle.abs() * r);
+                let arc = angle.abs() * r - ramp;
+                (arc + 2.0 * ramp, ramp, k)
             }
         }
     }
@@ -191,7 +195,15 @@ mod tests {
 
     #[test]
     fn paths_close_and_are_smooth() {
-        for (kind, len) in [(PathKind::Loop, 480.0), (PathKind::FigureEight, 400.0)] {
+        // (kind, length, radius × ramp of its tightest turn): 180 m is the
+        // 3 m/s loop, whose 4.5 m corners are too short for full ramps.
+        let q = std::f64::consts::FRAC_PI_2;
+        for (kind, len, r_ramp) in [
+            (PathKind::Loop, 480.0, 12.0 * RAMP),
+            (PathKind::Loop, 180.0, 4.5 * (4.5 * q)),
+            (PathKind::Loop, 120.0, 3.0 * (3.0 * q)),
+            (PathKind::FigureEight, 400.0, 12.0 * RAMP),
+        ] {
             let p = Path::new(kind, len);
             assert!((p.length() - len).abs() < 0.05 * len, "{kind:?} length {}", p.length());
             let (end, _) = p.at(p.length() - 1e-9);
@@ -205,7 +217,7 @@ mod tests {
                 let q = p.at(i as f64 * 0.1);
                 assert!((q.0.t() - prev.0.t()).norm() < 0.1001);
                 // Curvature is continuous: no step larger than a ramp allows.
-                assert!((q.1 - prev.1).abs() < 0.1 / (12.0 * RAMP) + 1e-9, "{kind:?} curvature step at {i}");
+                assert!((q.1 - prev.1).abs() < 0.1 / r_ramp + 1e-9, "{kind:?} curvature step at {i}");
                 prev = q;
             }
         }
