@@ -365,10 +365,35 @@ fn off_nominal(g: &GroundSummary, nominal: &PoseDeg) -> [f64; 3] {
     [(g.height - n.height).abs(), (g.roll - n.roll).abs(), (g.pitch - n.pitch).abs()]
 }
 
+/// The road model's answer, and how far it is from the same model laid
+/// along the other sensor's track.
+struct RoadVertical {
+    /// Solved along the reference's trajectory.
+    solution: crate::road::RoadSolution,
+    /// |z| (m), |roll|, |pitch| (°) by which the two tracks' solutions of
+    /// T_ref_target differ, where they differ beyond their σ (else 0): the
+    /// least σ an answer that rests on one track's odometry can claim.
+    disagreement: [f64; 3],
+}
+
 /// Both sensors' attitude over the road under the vehicle (`road::solve`),
 /// when both saw ground: the vehicle's body point is the vehicle frame's
 /// origin, placed by the reference's nominal mount (a metre off changes
 /// nothing: the road bends over tens).
+///
+/// The model places the road each sensor saw with one track's odometry, so
+/// a track that went wrong while still registering (a sensor in open land,
+/// on a few dozen points) lays the road down wrong, and the jackknife
+/// cannot tell: every block is laid down by the same track. The target's
+/// track is independent odometry of the same drive. So the model is solved
+/// along both; solved from the same samples, the two agree to a millimetre
+/// and thousandths of a degree on every drive whose tracks hold (15 seeded
+/// drives), and a disagreement beyond their σ means one of them does not
+/// (a slow figure-eight whose front lost its way: pitch 0.46–0.72° off
+/// along the front's track at a σ of 0.14–0.26°, 0.01° off along the
+/// rear's). Which
+/// one is not known, so the answer stays the reference's and its σ covers
+/// the difference.
 fn road_vertical(
     rs: &SensorInfo,
     r: &SensorData,
@@ -376,7 +401,9 @@ fn road_vertical(
     x: &Se2,
     gr: &Option<GroundSummary>,
     gt: &Option<GroundSummary>,
-) -> Option<crate::road::RoadSolution> {
+    fallback_sigma: &[f64; 3],
+) -> Option<RoadVertical> {
+    use crate::road::{solve, RoadSensor};
     // An untrusted lock levelled the samples by a wrong plane; the
     // summaries stand (and the vertical is flagged).
     if !(lock_trusted(r) && lock_trusted(t)) {
@@ -384,22 +411,38 @@ fn road_vertical(
     }
     let (gr, gt) = (gr.as_ref()?, gt.as_ref()?);
     let origin = level_iso(gr) * rs.nominal.to_iso().inverse() * nalgebra::Point3::origin();
-    crate::road::solve(
-        &r.traj,
+    let body = nalgebra::Vector2::new(origin.x, origin.y);
+    let sensors = |mount_r: Se2, mount_t: Se2| {
         [
-            crate::road::RoadSensor {
+            RoadSensor {
                 grounds: &r.grounds,
                 level: gr,
-                mount: Se2::new(0.0, 0.0, 0.0),
+                mount: mount_r,
             },
-            crate::road::RoadSensor {
+            RoadSensor {
                 grounds: &t.grounds,
                 level: gt,
-                mount: *x,
+                mount: mount_t,
             },
-        ],
-        nalgebra::Vector2::new(origin.x, origin.y),
-    )
+        ]
+    };
+    let solution = solve(&r.traj, sensors(Se2::IDENTITY, *x), body)?;
+    let xi = x.inverse();
+    let mut disagreement = [0.0; 3];
+    if let Some(other) = solve(&t.traj, sensors(xi, Se2::IDENTITY), xi.apply(&body)) {
+        let v = |s: &crate::road::RoadSolution| {
+            let p = PoseDeg::from_iso(&compose(x, &s.mounts[0], &s.mounts[1]));
+            ([p.z, p.roll_deg, p.pitch_deg], road_sigma(x, s).unwrap_or(*fallback_sigma))
+        };
+        let ((va, sa), (vb, sb)) = (v(&solution), v(&other));
+        for i in 0..3 {
+            let d = (va[i] - vb[i]).abs();
+            if d > 3.0 * sa[i].hypot(sb[i]) {
+                disagreement[i] = d;
+            }
+        }
+    }
+    Some(RoadVertical { solution, disagreement })
 }
 
 /// Floor of the road model's σ (m, °). The jackknife sees how the answer
@@ -587,17 +630,30 @@ pub fn calibrate_pair(
             (xf, cf)
         }
     };
-    let road = road_vertical(rs, r, t, &x, &gr, &gt);
-    let (gr_, gt_) = road.as_ref().map_or((gr_, gt_), |s| (s.mounts[0], s.mounts[1]));
+    // σ of z, roll, pitch (m, °, °) from the spread of the per-scan fits
+    // over the road patches seen: what stands when the road model does not.
+    let spread = |gr: &GroundSummary, gt: &GroundSummary| {
+        let (gr, gt) = (undecided_spread(r, *gr, &rs.nominal), undecided_spread(t, *gt, &ts.nominal));
+        [
+            gr.std_height.hypot(gt.std_height),
+            gr.std_roll.hypot(gt.std_roll).to_degrees(),
+            gr.std_pitch.hypot(gt.std_pitch).to_degrees(),
+        ]
+    };
+    let road = road_vertical(rs, r, t, &x, &gr, &gt, &spread(&gr_, &gt_));
+    let (gr_, gt_) = road.as_ref().map_or((gr_, gt_), |s| (s.solution.mounts[0], s.solution.mounts[1]));
     let t_rt = compose(&x, &gr_, &gt_);
-    let (gr_, gt_) = (undecided_spread(r, gr_, &rs.nominal), undecided_spread(t, gt_, &ts.nominal));
-    // σ of z, roll, pitch (m, °, °): the road model's own when it ran,
-    // else the spread of the per-scan fits over the road patches seen.
-    let vsig = road.as_ref().and_then(|s| road_sigma(&x, s)).unwrap_or([
-        gr_.std_height.hypot(gt_.std_height),
-        gr_.std_roll.hypot(gt_.std_roll).to_degrees(),
-        gr_.std_pitch.hypot(gt_.std_pitch).to_degrees(),
-    ]);
+    // The road model's own σ when it ran, at least what the two tracks'
+    // solutions disagree by.
+    let mut vsig = road
+        .as_ref()
+        .and_then(|s| road_sigma(&x, &s.solution))
+        .unwrap_or_else(|| spread(&gr_, &gt_));
+    if let Some(rv) = &road {
+        for (s, d) in vsig.iter_mut().zip(rv.disagreement) {
+            *s = s.max(d);
+        }
+    }
     let ex = he.map(|h| h.excitation);
     let obs = ex.map_or([false; 3], |e| e.observable);
     let (observable, ground_on_path) = observability((rs, r, &gr), (ts, t, &gt), &obs, &vsig);

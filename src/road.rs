@@ -94,10 +94,13 @@ pub struct RoadSolution {
 /// reference's levelled frame. None when a sensor left too few samples on
 /// the path or the drive was too short.
 pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f64>) -> Option<RoadSolution> {
-    // Nodes: every grid corner within the corridor of the body's path.
-    let mut nodes: FxHashMap<(i64, i64), usize> = FxHashMap::default();
+    let stretch = stretches(traj);
+    // Nodes: every grid corner within the corridor of the body's path, one
+    // field per unbroken stretch of the track.
+    let mut nodes: FxHashMap<(u32, i64, i64), usize> = FxHashMap::default();
     let reach = (CORRIDOR_M / CELL_M).ceil() as i64 + 1;
-    for s in traj.iter().filter(|s| s.ok) {
+    for (s, seg) in traj.iter().zip(&stretch) {
+        let Some(seg) = *seg else { continue };
         let q = s.pose.apply(&body);
         let (ci, cj) = ((q.x / CELL_M).floor() as i64, (q.y / CELL_M).floor() as i64);
         for i in ci - reach..=ci + reach + 1 {
@@ -105,7 +108,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
                 let d = Vector2::new(i as f64 * CELL_M, j as f64 * CELL_M) - q;
                 if d.norm() <= CORRIDOR_M + CELL_M * std::f64::consts::SQRT_2 {
                     let n = nodes.len();
-                    nodes.entry((i, j)).or_insert(n);
+                    nodes.entry((seg, i, j)).or_insert(n);
                 }
             }
         }
@@ -131,13 +134,13 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     let nh = nodes.len();
     let n = 6 + nh;
     // Bilinear weights of the 4 corners of w's cell (columns of H).
-    let corners = |w: &Vector2<f64>| -> Option<[(usize, f64); 4]> {
+    let corners = |seg: u32, w: &Vector2<f64>| -> Option<[(usize, f64); 4]> {
         let (fx, fy) = (w.x / CELL_M, w.y / CELL_M);
         let (i, j) = (fx.floor() as i64, fy.floor() as i64);
         let (u, v) = (fx - i as f64, fy - j as f64);
         let mut out = [(0, 0.0); 4];
         for (k, (di, dj)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
-            let idx = *nodes.get(&(i + di, j + dj))?;
+            let idx = *nodes.get(&(seg, i + di, j + dj))?;
             let wu = if di == 1 { u } else { 1.0 - u };
             let wv = if dj == 1 { v } else { 1.0 - v };
             out[k] = (6 + idx, wu * wv);
@@ -157,9 +160,11 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
         let level = tilt_rotation(s.level.roll, s.level.pitch);
         let first = rows.len();
         for (t, g) in s.grounds {
-            let Some(pose) = pose_at(traj, *t) else { continue };
+            let (Some(pose), Some(seg)) = (pose_at(traj, *t), stretch_at(traj, &stretch, *t)) else {
+                continue;
+            };
             let q = pose.apply(&body);
-            let Some(cq) = corners(&q) else { continue };
+            let Some(cq) = corners(seg, &q) else { continue };
             // ∇H(q) by central differences one cell apart: exact on a
             // quadratic road, where the bilinear cell's own slope is off by
             // up to curvature × half a cell (measured on the clean loop: the
@@ -167,7 +172,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
             let mut grad_q: heapless::Vec<(usize, Vector2<f64>), 16> = heapless::Vec::new();
             let mut all = true;
             for (e, sgn) in [(Vector2::x(), 1.0), (Vector2::x(), -1.0), (Vector2::y(), 1.0), (Vector2::y(), -1.0)] {
-                let Some(c) = corners(&(q + sgn * CELL_M * e)) else {
+                let Some(c) = corners(seg, &(q + sgn * CELL_M * e)) else {
                     all = false;
                     break;
                 };
@@ -182,7 +187,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
             for p in g.samples() {
                 let p = level * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
                 let w = sensor_pose.apply(&Vector2::new(p.x, p.y));
-                let Some(cw) = corners(&w) else { continue };
+                let Some(cw) = corners(seg, &w) else { continue };
                 let mut row: heapless::Vec<(u32, f32), 27> = heapless::Vec::new();
                 let (c0, x0, y0) = (3 * si as u32, p.x as f32, p.y as f32);
                 let _ = row.extend_from_slice(&[(c0, x0), (c0 + 1, y0), (c0 + 2, 1.0)]);
@@ -212,9 +217,9 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     // Smoothness of H: second differences along both grid axes.
     let bend_w = (SIGMA_SAMPLE_M / SIGMA_BEND_M).powi(2);
     let mut bends: Vec<[usize; 3]> = Vec::new();
-    for (&(i, j), &k) in &nodes {
+    for (&(seg, i, j), &k) in &nodes {
         for (di, dj) in [(1, 0), (0, 1)] {
-            if let (Some(&a), Some(&b)) = (nodes.get(&(i - di, j - dj)), nodes.get(&(i + di, j + dj))) {
+            if let (Some(&a), Some(&b)) = (nodes.get(&(seg, i - di, j - dj)), nodes.get(&(seg, i + di, j + dj))) {
                 bends.push([6 + a, 6 + k, 6 + b]);
             }
         }
@@ -320,6 +325,43 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     })
 }
 
+/// Longest gap between two poses of one stretch (ns).
+const MAX_GAP_NS: u64 = 500_000_000;
+
+/// The unbroken stretch each pose belongs to: a predicted pose (None)
+/// or a gap in the track ends one. The model ties the road a sensor saw to
+/// the road under the wheels through the odometry between the two
+/// moments; across a lost track that link is whatever the prediction
+/// guessed, and the same road is laid down twice, metres apart (a slow
+/// figure-eight whose front lost its track for seconds: pitch 0.46° off at
+/// a σ of 0.14°).
+fn stretches(traj: &[TrajSample]) -> Vec<Option<u32>> {
+    let mut id = 0u32;
+    let mut prev: Option<&TrajSample> = None;
+    traj.iter()
+        .map(|s| {
+            let cont = prev.is_some_and(|p| p.ok && s.stamp_ns.saturating_sub(p.stamp_ns) <= MAX_GAP_NS);
+            prev = Some(s);
+            if !s.ok {
+                return None;
+            }
+            if !cont {
+                id += 1;
+            }
+            Some(id)
+        })
+        .collect()
+}
+
+/// The stretch at `t`: both poses around it in the same one.
+fn stretch_at(traj: &[TrajSample], stretch: &[Option<u32>], t: u64) -> Option<u32> {
+    let i = traj.partition_point(|s| s.stamp_ns <= t);
+    if i == 0 || i >= traj.len() {
+        return None;
+    }
+    stretch[i - 1].filter(|a| stretch[i] == Some(*a))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -333,6 +375,34 @@ mod tests {
     /// where each scan's own view of the ground is tilted by up to 0.4°, and
     /// with a seventh of the samples raised 5 cm (plain least squares, one
     /// pass, fails this: 0.3° in pitch).
+    /// A predicted pose, or a gap in the track, ends a stretch; the samples
+    /// around a predicted pose belong to none.
+    #[test]
+    fn stretches_end_at_lost_poses_and_gaps() {
+        let s = |t_ms: u64, ok: bool| TrajSample {
+            stamp_ns: t_ms * 1_000_000,
+            pose: Se2::IDENTITY,
+            cov: nalgebra::Matrix3::identity(),
+            ok,
+        };
+        let traj = [
+            s(0, true),
+            s(100, true),
+            s(200, false),
+            s(300, true),
+            s(400, true),
+            s(1000, true),
+            s(1100, true),
+        ];
+        let st = stretches(&traj);
+        assert_eq!(st, [Some(1), Some(1), None, Some(2), Some(2), Some(3), Some(3)]);
+        assert_eq!(stretch_at(&traj, &st, 50_000_000), Some(1));
+        assert_eq!(stretch_at(&traj, &st, 150_000_000), None);
+        assert_eq!(stretch_at(&traj, &st, 350_000_000), Some(2));
+        assert_eq!(stretch_at(&traj, &st, 700_000_000), None);
+        assert_eq!(stretch_at(&traj, &st, 2_000_000_000), None);
+    }
+
     #[test]
     fn recovers_both_mounts_over_an_undulating_road() {
         let road = Ground {

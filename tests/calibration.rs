@@ -405,3 +405,35 @@ fn a_front_track_that_slips_gets_a_sigma_that_covers_its_yaw() {
     }
     assert!(planar <= 0.05 && yaw <= 0.2, "{delta:?}");
 }
+
+#[test]
+fn a_reference_track_lost_in_open_land_gives_no_confident_vertical() {
+    // A slow figure-eight (3 m/s, 12 m loops): the scene's clearance
+    // leaves the loops nearly empty, and the front's track, registering on
+    // a few dozen points, turns the wrong way for seconds (126 predicted
+    // scans). The road model laid along it put the pitch 0.46° off at a σ
+    // of 0.14° ("determined"); along the rear's track it is 0.01° off.
+    // Whatever the pair calls determined must be within 3σ, and it must
+    // not converge.
+    let o = SimOptions {
+        speed: 3.0,
+        path: PathKind::FigureEight,
+        ..SimOptions::default()
+    };
+    let d = drive("callost", &o);
+    let r = run(d.path(), Method::Full);
+    let (_, _, delta) = errors(d.path(), &r);
+    eprintln!("slow figure-eight: {:?}, {delta:?}, std {:?}", r.details.observable, r.std);
+    assert_ne!(r.status, Status::Converged);
+    let ob = r.details.observable;
+    for (determined, e, s) in [
+        (ob.x, delta.x, r.std.x),
+        (ob.y, delta.y, r.std.y),
+        (ob.yaw, delta.yaw_deg, r.std.yaw_deg),
+        (ob.z, delta.z, r.std.z),
+        (ob.roll, delta.roll_deg, r.std.roll_deg),
+        (ob.pitch, delta.pitch_deg, r.std.pitch_deg),
+    ] {
+        assert!(!determined || e.abs() <= 3.0 * s, "{e} vs σ {s}: {delta:?} vs {:?}", r.std);
+    }
+}
