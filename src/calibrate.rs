@@ -426,10 +426,16 @@ fn road_vertical(
             },
         ]
     };
-    let solution = solve(&r.traj, sensors(Se2::IDENTITY, *x), body)?;
     let xi = x.inverse();
+    // Side by side: the daemon's refit waits for both, and a second core
+    // is usually idle (the sensor threads need a fraction of one).
+    let (solution, other) = std::thread::scope(|sc| {
+        let other = sc.spawn(|| solve(&t.traj, sensors(xi, Se2::IDENTITY), xi.apply(&body)));
+        (solve(&r.traj, sensors(Se2::IDENTITY, *x), body), other.join().ok().flatten())
+    });
+    let solution = solution?;
     let mut disagreement = [0.0; 3];
-    if let Some(other) = solve(&t.traj, sensors(xi, Se2::IDENTITY), xi.apply(&body)) {
+    if let Some(other) = other {
         let v = |s: &crate::road::RoadSolution| {
             let p = PoseDeg::from_iso(&compose(x, &s.mounts[0], &s.mounts[1]));
             ([p.z, p.roll_deg, p.pitch_deg], road_sigma(x, s).unwrap_or(*fallback_sigma))
