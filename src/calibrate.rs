@@ -387,13 +387,12 @@ struct RoadVertical {
 /// cannot tell: every block is laid down by the same track. The target's
 /// track is independent odometry of the same drive. So the model is solved
 /// along both; solved from the same samples, the two agree to a millimetre
-/// and thousandths of a degree on every drive whose tracks hold (15 seeded
-/// drives), and a disagreement beyond their σ means one of them does not
-/// (a slow figure-eight whose front lost its way: pitch 0.46–0.72° off
-/// along the front's track at a σ of 0.14–0.26°, 0.01° off along the
-/// rear's). Which
-/// one is not known, so the answer stays the reference's and its σ covers
-/// the difference.
+/// and hundredths of a degree at most on every drive whose tracks hold (15
+/// seeded drives), and a disagreement beyond their σ means one of them
+/// does not (a slow figure-eight whose front lost its way: pitch 0.46–0.72°
+/// off along the front's track at a σ of 0.14–0.26°, 0.01° off along the
+/// rear's). Which one is not known, so the answer stays the reference's
+/// and its σ covers the difference.
 fn road_vertical(
     rs: &SensorInfo,
     r: &SensorData,

@@ -332,9 +332,7 @@ const MAX_GAP_NS: u64 = 500_000_000;
 /// or a gap in the track ends one. The model ties the road a sensor saw to
 /// the road under the wheels through the odometry between the two
 /// moments; across a lost track that link is whatever the prediction
-/// guessed, and the same road is laid down twice, metres apart (a slow
-/// figure-eight whose front lost its track for seconds: pitch 0.46° off at
-/// a σ of 0.14°).
+/// guessed, and the same road is laid down twice, metres apart.
 fn stretches(traj: &[TrajSample]) -> Vec<Option<u32>> {
     let mut id = 0u32;
     let mut prev: Option<&TrajSample> = None;
@@ -369,12 +367,6 @@ mod tests {
     use crate::sim::scene::Ground;
     use nalgebra::{Isometry3, Point3};
 
-    /// A front and a rear sensor (seeing the ground only 27–60 m away) on a
-    /// vehicle that circles over an undulating road: the road model must
-    /// give both mounts' height and tilt over the road under the wheels,
-    /// where each scan's own view of the ground is tilted by up to 0.4°, and
-    /// with a seventh of the samples raised 5 cm (plain least squares, one
-    /// pass, fails this: 0.3° in pitch).
     /// A predicted pose, or a gap in the track, ends a stretch; the samples
     /// around a predicted pose belong to none.
     #[test]
@@ -403,6 +395,12 @@ mod tests {
         assert_eq!(stretch_at(&traj, &st, 2_000_000_000), None);
     }
 
+    /// A front and a rear sensor (seeing the ground only 27–60 m away) on a
+    /// vehicle that circles over an undulating road: the road model must
+    /// give both mounts' height and tilt over the road under the wheels,
+    /// where each scan's own view of the ground is tilted by up to 0.4°, and
+    /// with a seventh of the samples raised 5 cm (plain least squares, one
+    /// pass, fails this: 0.3° in pitch).
     #[test]
     fn recovers_both_mounts_over_an_undulating_road() {
         let road = Ground {
