@@ -370,10 +370,11 @@ fn off_nominal(g: &GroundSummary, nominal: &PoseDeg) -> [f64; 3] {
 struct RoadVertical {
     /// Solved along the reference's trajectory.
     solution: crate::road::RoadSolution,
-    /// |z| (m), |roll|, |pitch| (°) by which the two tracks' solutions of
-    /// T_ref_target differ, where they differ beyond their σ (else 0): the
-    /// least σ an answer that rests on one track's odometry can claim.
-    disagreement: [f64; 3],
+    /// σ of T_ref_target's z (m), roll, pitch (°): the solution's own
+    /// (`road_sigma`, else the fits' spread), at least what the two tracks'
+    /// solutions differ by where they differ beyond their σ: the least an
+    /// answer that rests on one track's odometry can claim.
+    sigma: [f64; 3],
 }
 
 /// Both sensors' attitude over the road under the vehicle (`road::solve`),
@@ -400,7 +401,7 @@ fn road_vertical(
     x: &Se2,
     gr: &Option<GroundSummary>,
     gt: &Option<GroundSummary>,
-    fallback_sigma: &[f64; 3],
+    fits_sigma: &[f64; 3],
 ) -> Option<RoadVertical> {
     use crate::road::{solve, RoadSensor};
     // An untrusted lock levelled the samples by a wrong plane; the
@@ -433,21 +434,21 @@ fn road_vertical(
         (solve(&r.traj, sensors(Se2::IDENTITY, *x), body), other.join().ok().flatten())
     });
     let solution = solution?;
-    let mut disagreement = [0.0; 3];
-    if let Some(other) = other {
-        let v = |s: &crate::road::RoadSolution| {
-            let p = PoseDeg::from_iso(&compose(x, &s.mounts[0], &s.mounts[1]));
-            ([p.z, p.roll_deg, p.pitch_deg], road_sigma(x, s).unwrap_or(*fallback_sigma))
-        };
-        let ((va, sa), (vb, sb)) = (v(&solution), v(&other));
+    let v = |s: &crate::road::RoadSolution| {
+        let p = PoseDeg::from_iso(&compose(x, &s.mounts[0], &s.mounts[1]));
+        ([p.z, p.roll_deg, p.pitch_deg], road_sigma(x, s).unwrap_or(*fits_sigma))
+    };
+    let (va, sa) = v(&solution);
+    let mut sigma = sa;
+    if let Some((vb, sb)) = other.as_ref().map(v) {
         for i in 0..3 {
             let d = (va[i] - vb[i]).abs();
             if d > 3.0 * sa[i].hypot(sb[i]) {
-                disagreement[i] = d;
+                sigma[i] = sigma[i].max(d);
             }
         }
     }
-    Some(RoadVertical { solution, disagreement })
+    Some(RoadVertical { solution, sigma })
 }
 
 /// Floor of the road model's σ (m, °). The jackknife sees how the answer
@@ -636,29 +637,21 @@ pub fn calibrate_pair(
         }
     };
     // σ of z, roll, pitch (m, °, °) from the spread of the per-scan fits
-    // over the road patches seen: what stands when the road model does not.
-    let spread = |gr: &GroundSummary, gt: &GroundSummary| {
-        let (gr, gt) = (undecided_spread(r, *gr, &rs.nominal), undecided_spread(t, *gt, &ts.nominal));
+    // over the road patches seen: what stands when the road model does not
+    // run (the road model's mounts keep the summaries' σ, and it runs only
+    // on trusted locks, so the spread is the same for either).
+    let fits_sigma = {
+        let (gr, gt) = (undecided_spread(r, gr_, &rs.nominal), undecided_spread(t, gt_, &ts.nominal));
         [
             gr.std_height.hypot(gt.std_height),
             gr.std_roll.hypot(gt.std_roll).to_degrees(),
             gr.std_pitch.hypot(gt.std_pitch).to_degrees(),
         ]
     };
-    let road = road_vertical(rs, r, t, &x, &gr, &gt, &spread(&gr_, &gt_));
+    let road = road_vertical(rs, r, t, &x, &gr, &gt, &fits_sigma);
     let (gr_, gt_) = road.as_ref().map_or((gr_, gt_), |s| (s.solution.mounts[0], s.solution.mounts[1]));
     let t_rt = compose(&x, &gr_, &gt_);
-    // The road model's own σ when it ran, at least what the two tracks'
-    // solutions disagree by.
-    let mut vsig = road
-        .as_ref()
-        .and_then(|s| road_sigma(&x, &s.solution))
-        .unwrap_or_else(|| spread(&gr_, &gt_));
-    if let Some(rv) = &road {
-        for (s, d) in vsig.iter_mut().zip(rv.disagreement) {
-            *s = s.max(d);
-        }
-    }
+    let vsig = road.as_ref().map_or(fits_sigma, |s| s.sigma);
     let ex = he.map(|h| h.excitation);
     let obs = ex.map_or([false; 3], |e| e.observable);
     let (observable, ground_on_path) = observability((rs, r, &gr), (ts, t, &gt), &obs, &vsig);
