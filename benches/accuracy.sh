@@ -43,8 +43,9 @@ sim pptsparse --per-point-time --density 0.3 --seed 4
 sim pptf8 --per-point-time --path figure-eight --seed 3
 sim seed9 --seed 9
 sim seed11 --seed 11 --noise 0.03
+sim stopgo --stops 3 --duration 90
 echo "== other rigs and drives (every target against the reference; status, observability, errors)"
-for r in three leftright fov360 slow fast b64 ppt ppt9 pptnoisy pptnoisy10 pptsparse pptf8 seed9 seed11; do
+for r in three leftright fov360 slow fast b64 ppt ppt9 pptnoisy pptnoisy10 pptsparse pptf8 seed9 seed11 stopgo; do
   echo "-- $r"
   "$B" calibrate "$W/$r" --out "$W/$r.json" | grep -E "→|observable" || true
   "$B" eval "$W/$r" "$W/$r.json" | grep -E "→|error" | tr -s ' '

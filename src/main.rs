@@ -164,6 +164,9 @@ struct SimulateArgs {
     /// Vehicle speed (m/s).
     #[arg(long, default_value_t = 8.0)]
     speed: f64,
+    /// Stop-and-go: stops evenly spaced over the drive (braking at 2 m/s², 6 s standing).
+    #[arg(long, default_value_t = 0)]
+    stops: u32,
     /// Gaussian range noise σ (m).
     #[arg(long, default_value_t = 0.0)]
     noise: f64,
@@ -215,6 +218,7 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         duration_s: a.duration,
         path: a.path,
         speed: a.speed,
+        stops: a.stops,
         range_noise: a.noise,
         dropout: a.dropout,
         beams: a.beams,
@@ -373,7 +377,21 @@ fn cmd_odometry(a: OdometryArgs) -> Result<ExitCode> {
     for s in &rec.scans[si] {
         rec.read_scan_into(si, s, &mut pts)?;
         match track.process(s.stamp_ns, &pts) {
-            Ok(u) => poses.push((s.stamp_ns as f64 * 1e-9, track.pose3d(&u))),
+            Ok(u) => {
+                // Per scan, for tracing where a track lost itself (`--log selfcal=debug`).
+                tracing::debug!(
+                    t = s.stamp_ns as f64 * 1e-9,
+                    source = ?u.source,
+                    bev = u.bev_points,
+                    inliers = u.inliers,
+                    iterations = u.iterations,
+                    x = u.pose.x,
+                    y = u.pose.y,
+                    yaw_deg = u.pose.theta.to_degrees(),
+                    "scan"
+                );
+                poses.push((s.stamp_ns as f64 * 1e-9, track.pose3d(&u)))
+            }
             Err(e) => tracing::warn!(scan = %s.path.display(), "dropped: {e}"),
         }
     }

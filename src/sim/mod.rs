@@ -41,6 +41,9 @@ pub struct SimOptions {
     pub path: PathKind,
     /// Vehicle speed (m/s).
     pub speed: f64,
+    /// Stops along the drive (stop-and-go: braking to a standstill,
+    /// standing `STOP_S`, accelerating again), evenly spaced in time.
+    pub stops: u32,
     /// Scan rate (Hz).
     pub rate_hz: f64,
     /// Scene parameters.
@@ -78,6 +81,7 @@ impl Default for SimOptions {
             duration_s: 60.0,
             path: PathKind::Loop,
             speed: 8.0,
+            stops: 0,
             rate_hz: 10.0,
             scene: SceneParams::default(),
             beams: 32,
@@ -187,7 +191,7 @@ pub struct World {
     pub path: Path,
     /// The scene.
     pub scene: Scene,
-    speed: f64,
+    speed: SpeedProfile,
     /// Arc length at t = 0.
     s0: f64,
 }
@@ -195,28 +199,90 @@ pub struct World {
 /// Road before and after a straight drive (m).
 const STRAIGHT_MARGIN_M: f64 = 80.0;
 
+/// How long a stop stands still (s): a traffic light's red phase, short.
+pub const STOP_S: f64 = 6.0;
+/// Braking and acceleration at a stop (m/s²): an ordinary, unhurried one.
+const STOP_ACCEL: f64 = 2.0;
+
+/// Distance along the path over time: a constant speed, or stop-and-go.
+struct SpeedProfile {
+    speed: f64,
+    /// Centre times of the stops (s).
+    stops: Vec<f64>,
+    /// Distance driven at each `TABLE_DT` (m), when there are stops.
+    table: Vec<f64>,
+}
+
+/// Step of the distance table (s).
+const TABLE_DT: f64 = 1e-3;
+
+impl SpeedProfile {
+    fn new(speed: f64, stops: u32, duration: f64) -> Self {
+        let stops: Vec<f64> = (0..stops).map(|k| duration * (k as f64 + 0.5) / stops as f64).collect();
+        let mut p = SpeedProfile {
+            speed,
+            stops,
+            table: Vec::new(),
+        };
+        if !p.stops.is_empty() {
+            let n = (duration / TABLE_DT).ceil() as usize + 1;
+            let mut s = 0.0;
+            p.table.push(0.0);
+            for i in 1..n {
+                // Trapezoid: the speed is piecewise linear in time.
+                s += 0.5 * TABLE_DT * (p.speed_at((i - 1) as f64 * TABLE_DT) + p.speed_at(i as f64 * TABLE_DT));
+                p.table.push(s);
+            }
+        }
+        p
+    }
+
+    /// Speed at `t` (s): full speed, or braking into, standing at and
+    /// pulling away from the nearest stop.
+    fn speed_at(&self, t: f64) -> f64 {
+        self.stops
+            .iter()
+            .map(|c| (STOP_ACCEL * ((t - c).abs() - 0.5 * STOP_S)).max(0.0))
+            .fold(self.speed, f64::min)
+    }
+
+    /// Distance driven by `t` (s); before 0 and after the table, at the speed there.
+    fn distance(&self, t: f64) -> f64 {
+        if self.table.is_empty() {
+            return self.speed * t;
+        }
+        let last = self.table.len() - 1;
+        let f = t / TABLE_DT;
+        if f <= 0.0 {
+            return self.speed_at(0.0) * t;
+        }
+        if f >= last as f64 {
+            return self.table[last] + self.speed_at(t) * (t - last as f64 * TABLE_DT);
+        }
+        let i = f.floor() as usize;
+        self.table[i] + (self.table[i + 1] - self.table[i]) * (f - i as f64)
+    }
+}
+
 impl World {
     /// Builds the world for `o`.
     pub fn new(o: &SimOptions) -> World {
+        let speed = SpeedProfile::new(o.speed, o.stops, o.duration_s);
+        let driven = speed.distance(o.duration_s);
         // A straight road extends a sensor range beyond both ends of the
         // drive: a rear sensor at the start must not look into a void.
         let (len, s0) = match o.path {
-            PathKind::Straight => (o.speed * o.duration_s + 2.0 * STRAIGHT_MARGIN_M, STRAIGHT_MARGIN_M),
-            _ => (o.speed * o.duration_s, 0.0),
+            PathKind::Straight => (driven + 2.0 * STRAIGHT_MARGIN_M, STRAIGHT_MARGIN_M),
+            _ => (driven, 0.0),
         };
         let path = Path::new(o.path, len.max(20.0));
         let scene = Scene::generate(&path, &SceneParams { seed: o.seed, ..o.scene });
-        World {
-            path,
-            scene,
-            speed: o.speed,
-            s0,
-        }
+        World { path, scene, speed, s0 }
     }
 
     /// The vehicle's pose at time `t` (s): on the ground, attitude from its slope.
     pub fn vehicle(&self, t: f64) -> Isometry3<f64> {
-        let (q, _) = self.path.at(self.s0 + self.speed * t);
+        let (q, _) = self.path.at(self.s0 + self.speed.distance(t));
         let g = &self.scene.ground;
         let (gx, gy) = g.grad(q.x, q.y);
         let (s, c) = q.theta.sin_cos();
@@ -383,4 +449,41 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
 /// Absolute stamp (ns) of simulation time `t` (s).
 pub fn stamp_ns(t: f64) -> u64 {
     START_NS + (t * 1e9).round() as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A stop-and-go drive stands still at each stop for `STOP_S`, between
+    /// braking and pulling away at `STOP_ACCEL`, and drives at full speed
+    /// between the stops; the distance never runs backwards or jumps.
+    #[test]
+    fn stop_and_go_stands_still_at_each_stop_and_drives_on() {
+        let (v, duration) = (8.0, 90.0);
+        let p = SpeedProfile::new(v, 3, duration);
+        for c in [15.0, 45.0, 75.0] {
+            let held = (p.distance(c + 0.45 * STOP_S) - p.distance(c - 0.45 * STOP_S)).abs();
+            assert!(held < 1e-9, "moved {held} m while standing at {c} s");
+            // Braking from full speed takes v/a; a second before the stand
+            // the vehicle is at a·1 s.
+            let before = c - 0.5 * STOP_S - 1.0;
+            assert!((p.speed_at(before) - STOP_ACCEL).abs() < 1e-9);
+        }
+        assert_eq!(p.speed_at(30.0), v);
+        // Each stop costs the distance of braking and accelerating at
+        // half speed plus the stand at full speed: 3 × (v²/a + v·STOP_S).
+        let lost = v * duration - p.distance(duration);
+        let want = 3.0 * (v * v / STOP_ACCEL + v * STOP_S);
+        assert!((lost - want).abs() < 0.05, "lost {lost} m, want {want}");
+        let mut last = p.distance(-0.05);
+        for i in 0..=9100 {
+            let s = p.distance(-0.05 + i as f64 * 0.01);
+            assert!(s >= last - 1e-12 && s - last <= v * 0.01 + 1e-9);
+            last = s;
+        }
+        // No stops: exactly the constant speed (the default drives stay as they were).
+        let c = SpeedProfile::new(v, 0, duration);
+        assert_eq!(c.distance(12.3), v * 12.3);
+    }
 }
