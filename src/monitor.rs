@@ -176,13 +176,27 @@ mod tests {
 
     /// Reference on a slalom; target rigidly attached by `x(t)`.
     fn drive(mon: &mut PairMonitor, from_s: f64, to_s: f64, x: Se2, noise: &mut crate::sim::rng::Rng) -> Vec<Decision> {
+        drive_at(mon, from_s, to_s, x, noise, |_| 8.0)
+    }
+
+    /// `drive` at a speed (m/s) over time: the slalom's yaw rate goes with
+    /// the speed, as a steered car's does.
+    fn drive_at(
+        mon: &mut PairMonitor,
+        from_s: f64,
+        to_s: f64,
+        x: Se2,
+        noise: &mut crate::sim::rng::Rng,
+        speed: impl Fn(f64) -> f64,
+    ) -> Vec<Decision> {
         let vehicle = |t: f64| {
             // Integrate a slalom: 8 m/s, yaw rate 0.3·sin(0.4 t).
             let n = (t / 0.01) as usize;
             let mut p = Se2::IDENTITY;
             for k in 0..n {
-                let w = 0.3 * (0.4 * k as f64 * 0.01).sin();
-                p = p.compose(&Se2::exp(8.0 * 0.01, 0.0, w * 0.01));
+                let v = speed(k as f64 * 0.01);
+                let w = 0.3 * (0.4 * k as f64 * 0.01).sin() * v / 8.0;
+                p = p.compose(&Se2::exp(v * 0.01, 0.0, w * 0.01));
             }
             p
         };
@@ -226,6 +240,35 @@ mod tests {
         let d = drive(&mut mon, 0.0, 30.0, x, &mut rng);
         let first = d.iter().position(|d| d.suspect).expect("drift not detected");
         assert!(d[first].stamp_ns < (1e9 * 120.0) as u64, "detected late");
+    }
+
+    /// A car standing for longer than the window (a long red light, a
+    /// queue) leaves the window with motionless pairs only, which see no
+    /// extrinsic at all: no decision then may raise a suspicion, nor clear
+    /// one (before the fix, a suspected 5 cm / 0.5° error was cleared 23 s
+    /// into the stand and raised again only after driving on).
+    #[test]
+    fn a_long_stand_neither_raises_nor_clears_a_suspicion() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let stand = |t: f64| if (25.0..95.0).contains(&t) { 0.0 } else { 8.0 };
+        let mut rng = crate::sim::rng::Rng::new(5);
+        let mut mon = PairMonitor::new(x, MonitorConfig::default());
+        let d = drive_at(&mut mon, 0.0, 130.0, x, &mut rng, stand);
+        assert!(d.iter().all(|d| !d.suspect), "false alarm");
+        let after = d.iter().filter(|d| d.stamp_ns > (1e9 * (100.0 + 110.0)) as u64).count();
+        assert!(after > 10, "{after} decisions after driving on");
+        // Deployed value wrong by 5 cm / 0.5°: suspected before the stop,
+        // and still suspected through it.
+        let wrong = Se2::new(x.x + 0.05, x.y, x.theta - 0.5f64.to_radians());
+        let mut mon = PairMonitor::new(wrong, MonitorConfig::default());
+        let d = drive_at(&mut mon, 0.0, 130.0, x, &mut rng, stand);
+        let first = d.iter().position(|d| d.suspect).expect("drift not detected");
+        assert!(d[first].stamp_ns < (1e9 * (100.0 + 25.0)) as u64, "detected only after the stand");
+        let stood = d[first..].iter().filter(|d| d.stamp_ns < (1e9 * (100.0 + 95.0)) as u64);
+        assert!(stood.clone().count() > 30, "{} decisions", stood.clone().count());
+        assert!(stood.clone().all(|d| d.suspect), "cleared while standing");
+        assert!(stood.clone().any(|d| !d.test.conclusive), "no window of the stand was inconclusive");
+        assert!(d[first..].iter().all(|d| d.suspect), "cleared after driving on");
     }
 
     #[test]

@@ -161,6 +161,13 @@ pub struct DriftTest {
     pub dof: usize,
     /// This test alone exceeds the threshold.
     pub positive: bool,
+    /// The window could have seen what the state is about: it determined
+    /// some DoF, and, while a drift is suspected, the suspected change
+    /// would have exceeded the threshold on it. Only a conclusive negative
+    /// clears a suspicion: a car standing at a light, or driving straight,
+    /// sees nothing of a lever arm, and its windows are not evidence that
+    /// a knock went away.
+    pub conclusive: bool,
 }
 
 /// Test state with hysteresis.
@@ -170,6 +177,9 @@ pub struct DriftDetector {
     pub cfg: DriftConfig,
     run: u32,
     suspect: bool,
+    /// The change the last positive test saw, on the DoF it determined
+    /// (zero on the others): what a clearing window must be able to see.
+    suspected: Option<Vector3<f64>>,
 }
 
 impl DriftDetector {
@@ -179,6 +189,7 @@ impl DriftDetector {
             cfg,
             run: 0,
             suspect: false,
+            suspected: None,
         }
     }
 
@@ -186,6 +197,7 @@ impl DriftDetector {
     pub fn restore(&mut self, suspect: bool) {
         self.suspect = suspect;
         self.run = 0;
+        self.suspected = None;
     }
 
     /// True while a drift is suspected.
@@ -208,32 +220,55 @@ impl DriftDetector {
         // has no power to see it and must not be asked.
         let idx: Vec<usize> = (0..3).filter(|&i| w.excitation.observable[i]).collect();
         let k = idx.len();
-        let (statistic, positive) = if k == 0 {
-            (0.0, false)
-        } else {
-            let s = w.cov + s0;
-            let sub = nalgebra::DMatrix::from_fn(k, k, |a, b| s[(idx[a], idx[b])]);
-            let d = nalgebra::DVector::from_fn(k, |a, _| delta[idx[a]]);
-            let d2 = sub.try_inverse().map(|si| (d.transpose() * si * &d)[0]).unwrap_or(0.0);
-            (d2, d2 > chi2_quantile(k, self.cfg.false_alarm_rate))
+        let threshold = chi2_quantile(k, self.cfg.false_alarm_rate);
+        let inverse = (k > 0)
+            .then(|| {
+                let s = w.cov + s0;
+                nalgebra::DMatrix::from_fn(k, k, |a, b| s[(idx[a], idx[b])]).try_inverse()
+            })
+            .flatten();
+        // d² of a change on the window's determined DoF.
+        let d2 = |v: &Vector3<f64>| {
+            inverse.as_ref().map_or(0.0, |si| {
+                let d = nalgebra::DVector::from_fn(k, |a, _| v[idx[a]]);
+                (d.transpose() * si * &d)[0]
+            })
         };
-        // Hysteresis: `hysteresis` agreeing tests in a row flip the state.
-        if positive != self.suspect {
-            self.run += 1;
-            if self.run >= self.cfg.hysteresis.max(1) {
-                self.suspect = positive;
+        let statistic = d2(&delta);
+        let positive = k > 0 && statistic > threshold;
+        let conclusive = positive
+            || (k > 0
+                && match (self.suspect, &self.suspected) {
+                    (true, Some(change)) => d2(change) > threshold,
+                    _ => true,
+                });
+        if positive {
+            self.suspected = Some(Vector3::from_fn(|i, _| if w.excitation.observable[i] { delta[i] } else { 0.0 }));
+        }
+        // Hysteresis: `hysteresis` agreeing conclusive tests in a row flip
+        // the state; an inconclusive one neither counts nor breaks a run.
+        if conclusive {
+            if positive != self.suspect {
+                self.run += 1;
+                if self.run >= self.cfg.hysteresis.max(1) {
+                    self.suspect = positive;
+                    self.run = 0;
+                    if !positive {
+                        self.suspected = None;
+                    }
+                }
+            } else {
                 self.run = 0;
             }
-        } else {
-            self.run = 0;
         }
         Some(DriftTest {
             window: w,
             delta,
             statistic,
-            threshold: chi2_quantile(k, self.cfg.false_alarm_rate),
+            threshold,
             dof: k,
             positive,
+            conclusive,
         })
     }
 }
