@@ -336,6 +336,32 @@ mod tests {
         assert!(det.suspect());
     }
 
+    /// A suspicion about the lever arm stays through straight driving
+    /// (the straight windows test yaw only, and cannot see a lever arm),
+    /// and clears once turning windows agree with the deployed value again.
+    #[test]
+    fn only_windows_that_could_see_the_change_clear_it() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let he = HandEyeConfig::default();
+        let mut det = DriftDetector::new(DriftConfig::default());
+        let knocked = Se2::new(x.x + 0.1, x.y, x.theta);
+        for s in 0..3 {
+            det.test(&window(&knocked, 200 + s, true), &x, &he).unwrap();
+        }
+        assert!(det.suspect());
+        for s in 0..10 {
+            let t = det.test(&window(&knocked, 300 + s, false), &x, &he).unwrap();
+            assert!(!t.positive && !t.conclusive, "{t:?}");
+        }
+        assert!(det.suspect(), "cleared by straight windows");
+        // The mount is put back: turning windows see the deployed value.
+        for s in 0..3 {
+            let t = det.test(&window(&x, 400 + s, true), &x, &he).unwrap();
+            assert!(t.conclusive && !t.positive, "{t:?}");
+        }
+        assert!(!det.suspect());
+    }
+
     #[test]
     fn straight_windows_test_yaw_only() {
         let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
