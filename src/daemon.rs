@@ -182,7 +182,8 @@ impl DropOldest {
 pub struct PairState {
     /// Drift decisions made.
     pub decisions: u64,
-    /// Decisions whose window agreed with the deployed extrinsic.
+    /// Decisions whose window agreed with the deployed extrinsic (conclusive
+    /// negatives: see `DriftTest::conclusive`).
     pub agreements: u64,
     /// Refinements run.
     pub refinements: u64,
@@ -796,7 +797,9 @@ fn pair_thread(
 
         if let Some(d) = monitor.poll() {
             st.decisions += 1;
-            if !d.test.positive {
+            // A window that could not have seen a drift (standing, or a
+            // suspicion about DoF it did not determine) agrees with nothing.
+            if !d.test.positive && d.test.conclusive {
                 st.agreements += 1;
             }
             last_test = Some((d.test.statistic, d.test.threshold));
@@ -804,9 +807,11 @@ fn pair_thread(
             // Change point: the window before the first positive test may
             // predate the change, so a value to deploy is estimated only on
             // what follows it (detection may use the whole, blended window).
+            // Only a conclusive negative drops it: a window that saw nothing
+            // between two positives is no evidence the change went away.
             if d.test.positive && segment_from.is_none() {
                 segment_from = Some(if st.decisions == 1 { 0 } else { now.saturating_sub(margin_ns) });
-            } else if !d.test.positive && !d.suspect && !pending_apply {
+            } else if !d.test.positive && d.test.conclusive && !d.suspect && !pending_apply {
                 segment_from = None;
             }
             let excited = d.test.window.excitation.observable.iter().all(|o| *o);

@@ -110,7 +110,8 @@ pub struct ExtrinsicEstimate {
     pub target: SensorCounters,
     /// Drift decisions made.
     pub decisions: u64,
-    /// Decisions whose window agreed with the deployed extrinsic.
+    /// Decisions whose window agreed with the deployed extrinsic (conclusive
+    /// negatives: see `DriftTest::conclusive`).
     pub agreements: u64,
     /// Refinements run.
     pub refinements: u64,
