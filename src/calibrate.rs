@@ -100,6 +100,11 @@ pub struct Details {
     pub pairs: PairStats,
     /// Hand-eye χ²/dof.
     pub handeye_chi2_dof: Option<f64>,
+    /// The hand-eye's own X (levelled frames) and its conservative σ.
+    pub handeye_estimate: Option<PlanarEstimate>,
+    /// The map-level refinement's own X and σ (batch means), accepted or
+    /// not: what `full` fused with the hand-eye, or refused.
+    pub refinement_estimate: Option<PlanarEstimate>,
     /// Whether the map-level refinement was run and accepted.
     pub refinement: &'static str,
     /// Scans the refinement localised (both directions).
@@ -119,6 +124,38 @@ pub struct Details {
     /// Full covariance of (x m, y m, yaw deg): x, y and yaw are correlated
     /// through the lever arm, which the per-DoF `std` cannot say.
     pub planar_covariance: [[f64; 3]; 3],
+}
+
+/// A planar X between the two sensors' levelled frames (not the 3-D
+/// extrinsic's x, y: those differ by the levelling) with its 1-σ.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PlanarEstimate {
+    /// x (m).
+    pub x: f64,
+    /// y (m).
+    pub y: f64,
+    /// yaw (deg).
+    pub yaw_deg: f64,
+    /// σ of x (m).
+    pub std_x: f64,
+    /// σ of y (m).
+    pub std_y: f64,
+    /// σ of yaw (deg).
+    pub std_yaw_deg: f64,
+}
+
+impl PlanarEstimate {
+    fn new(x: &Se2, cov: &Matrix3<f64>) -> Self {
+        let sd = |i: usize| cov[(i, i)].max(0.0).sqrt();
+        PlanarEstimate {
+            x: x.x,
+            y: x.y,
+            yaw_deg: x.theta.to_degrees(),
+            std_x: sd(0),
+            std_y: sd(1),
+            std_yaw_deg: sd(2).to_degrees(),
+        }
+    }
 }
 
 /// The result file of `recording-format.md`, plus `details`.
@@ -625,14 +662,14 @@ pub fn calibrate_pair(
 
     let (pairs, pstats) = motion_pairs(&r.traj, &t.traj, x_nominal.t().norm(), &cfg.pairs);
     let he = solve(&pairs, &x_nominal, &cfg.handeye);
-    let (mut refinement, mut refine_scans) = ("not run", 0);
+    let (mut refinement, mut refine_scans, mut refined) = ("not run", 0, None);
     let (x, cov) = match (method, &he) {
         (Method::BevIcp, _) => bev_icp(r, t, &x_nominal).unwrap_or((x_nominal, Matrix3::identity())),
         (_, None) => (x_nominal, Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.1))),
         (Method::Handeye, Some(h)) => (h.x, h.cov),
         (Method::Full, Some(h)) => {
-            let (xf, cf, how, n) = refine_on_maps(h, r, t, cfg);
-            (refinement, refine_scans) = (how, n);
+            let (xf, cf, how, n, rf) = refine_on_maps(h, r, t, cfg);
+            (refinement, refine_scans, refined) = (how, n, rf);
             (xf, cf)
         }
     };
@@ -702,6 +739,8 @@ pub fn calibrate_pair(
             excitation: ex,
             pairs: pstats,
             handeye_chi2_dof: he.map(|h| h.chi2_dof),
+            handeye_estimate: he.map(|h| PlanarEstimate::new(&h.x, &h.cov)),
+            refinement_estimate: refined.map(|(x, c)| PlanarEstimate::new(&x, &c)),
             refinement,
             refine_scans,
             ground_reference: gr,
@@ -724,15 +763,16 @@ pub fn calibrate_pair(
 /// Map-level refinement (gpis-digest §8) of an excited hand-eye estimate:
 /// each sensor's scans localised in the other's maps, accepted only when
 /// consistent with the motion, then fused with it. Returns the estimate,
-/// its covariance, what became of the refinement, and the scans used.
+/// its covariance, what became of the refinement, the scans used, and the
+/// refinement's own estimate and covariance.
 fn refine_on_maps(
     h: &HandEyeSolution,
     r: &SensorData,
     t: &SensorData,
     cfg: &CalibrationConfig,
-) -> (Se2, Matrix3<f64>, &'static str, usize) {
+) -> (Se2, Matrix3<f64>, &'static str, usize, Option<(Se2, Matrix3<f64>)>) {
     if !h.excitation.observable.iter().all(|o| *o) {
-        return (h.x, h.cov, "not run", 0);
+        return (h.x, h.cov, "not run", 0, None);
     }
     fn side(d: &SensorData) -> RefineSide<'_> {
         RefineSide {
@@ -742,15 +782,16 @@ fn refine_on_maps(
         }
     }
     let Some(rf) = refine(&side(r), &side(t), &h.x, &cfg.track.map, &cfg.refine) else {
-        return (h.x, h.cov, "rejected", 0);
+        return (h.x, h.cov, "rejected", 0, None);
     };
     let (xr, cr) = (rf.x, rf.cov);
+    let own = Some((xr, cr));
     let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
     let d2 = (h.cov + cr).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
     // Accept only what stays consistent with the motion: an alignment
     // that jumps to another minimum is refused.
     if d2 > cfg.refine.chi2_accept {
-        return (h.x, h.cov, "rejected", rf.scans);
+        return (h.x, h.cov, "rejected", rf.scans, own);
     }
     // Fuse, do not replace. The weights are each estimate's observed
     // scatter: the hand-eye scaled by its own residuals (its pair
@@ -763,8 +804,8 @@ fn refine_on_maps(
     // refinement's.
     let weight = crate::handeye::inflated_to(&h.cov_fit, h.cov_cluster.as_ref());
     match crate::refine::fuse_weighted(&h.x, &weight, &h.cov, &xr, &cr, &cr) {
-        Some((xf, cf)) => (xf, cf, "accepted", rf.scans),
-        None => (h.x, h.cov, "rejected", rf.scans),
+        Some((xf, cf)) => (xf, cf, "accepted", rf.scans, own),
+        None => (h.x, h.cov, "rejected", rf.scans, own),
     }
 }
 

@@ -76,6 +76,11 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
     // the kept scans (120 per sensor over 60 s; 180 measured).
     assert_eq!(full.details.refinement, "accepted", "{:?}", full.details);
     assert!(full.details.refine_scans >= 120, "{}", full.details.refine_scans);
+    // Both estimates that were fused are in the result, consistent with
+    // each other, and the fused σ is below the hand-eye's.
+    let (he, rf) = (full.details.handeye_estimate.unwrap(), full.details.refinement_estimate.unwrap());
+    assert!(full.std.x < he.std_x && full.std.y < he.std_y, "{:?} vs hand-eye {he:?}", full.std);
+    assert!((rf.x - he.x).abs() < 3.0 * he.std_x.hypot(rf.std_x), "{rf:?} vs {he:?}");
     // The reported σ must cover the error (3σ): no confident wrong answer.
     assert!(
         delta.x.abs() <= 3.0 * full.std.x + 0.002 && delta.y.abs() <= 3.0 * full.std.y + 0.002,
