@@ -740,7 +740,7 @@ pub fn calibrate_pair(
             pairs: pstats,
             handeye_chi2_dof: he.map(|h| h.chi2_dof),
             handeye_estimate: he.map(|h| PlanarEstimate::new(&h.x, &h.cov)),
-            refinement_estimate: refined.map(|(x, c)| PlanarEstimate::new(&x, &c)),
+            refinement_estimate: refined,
             refinement,
             refine_scans,
             ground_reference: gr,
@@ -770,7 +770,7 @@ fn refine_on_maps(
     r: &SensorData,
     t: &SensorData,
     cfg: &CalibrationConfig,
-) -> (Se2, Matrix3<f64>, &'static str, usize, Option<(Se2, Matrix3<f64>)>) {
+) -> (Se2, Matrix3<f64>, &'static str, usize, Option<PlanarEstimate>) {
     if !h.excitation.observable.iter().all(|o| *o) {
         return (h.x, h.cov, "not run", 0, None);
     }
@@ -785,7 +785,7 @@ fn refine_on_maps(
         return (h.x, h.cov, "rejected", 0, None);
     };
     let (xr, cr) = (rf.x, rf.cov);
-    let own = Some((xr, cr));
+    let own = Some(PlanarEstimate::new(&xr, &cr));
     let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
     let d2 = (h.cov + cr).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
     // Accept only what stays consistent with the motion: an alignment
