@@ -586,6 +586,24 @@ fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
             r.details.refinement,
             r.details.refine_scans
         );
+        // The two estimates `full` combines, so a fused answer can be read
+        // against what it was made of (planar, levelled frames).
+        for (what, e) in [
+            ("hand-eye", &r.details.handeye_estimate),
+            ("refinement", &r.details.refinement_estimate),
+        ] {
+            if let Some(e) = e {
+                out!(
+                    "  {what:>10}: x {:.4} ± {:.4} m  y {:.4} ± {:.4} m  yaw {:.3} ± {:.3}°",
+                    e.x,
+                    e.std_x,
+                    e.y,
+                    e.std_y,
+                    e.yaw_deg,
+                    e.std_yaw_deg
+                );
+            }
+        }
         if let Some(x) = &r.details.excitation {
             out!(
                 "  excitation: yaw spread {:.1}°, {} left / {} right turns, λmin {:.3e}, κ {:.1}",
