@@ -20,7 +20,7 @@ use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, Method, ScanCa
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
-use crate::handeye::drift::{chi2_quantile, chi2_survival};
+use crate::handeye::drift::chi2_survival;
 use crate::handeye::pairs::travelled;
 use crate::handeye::TrajSample;
 use crate::ipc::{self, messages as msg};
@@ -700,8 +700,8 @@ fn pair_thread(
     let (mut wr, mut wt) = (Window::default(), Window::default());
     let mut last_test: Option<(f64, f64)> = None;
     let mut next_refit_ns = 0u64;
-    // Since when every refit has seen a drift the motion test does not cover.
-    let mut positive_since: Option<u64> = None;
+    // The run of refits that saw a drift the motion test does not cover.
+    let mut refits = crate::confirm::RefitRun::default();
     let mut segment_from: Option<u64> = None;
     let mut pending_apply = false;
     // DoF an alert found changed that no post-change estimate has determined yet.
@@ -784,7 +784,7 @@ fn pair_thread(
                     partially_applied = false;
                     pending_dofs = [false; 6];
                     segment_from = None;
-                    positive_since = None;
+                    refits.reset();
                 }
             }
         }
@@ -849,17 +849,16 @@ fn pair_thread(
                             res.std.yaw_deg,
                         ];
                         let idx: Vec<usize> = (0..6).filter(|&i| observable[i]).collect();
-                        let d2: f64 = idx
-                            .iter()
-                            .map(|&i| delta[i].powi(2) / (sd[i].powi(2) + cov_deployed[i].powi(2)))
-                            .sum();
-                        let thr = chi2_quantile(idx.len().max(1), cfg.monitor.drift.false_alarm_rate);
                         let usable = matches!(res.status, Status::Converged | Status::InsufficientExcitation);
-                        let drifted = !idx.is_empty() && d2 > thr && usable;
+                        let var: [f64; 6] = std::array::from_fn(|i| sd[i].powi(2) + cov_deployed[i].powi(2));
+                        // (While a confirmed change is being applied the run is
+                        // moot; it is reset once the apply is done.)
+                        let rt = refits.test(now, &delta, &var, &observable, usable, cfg.monitor.drift.false_alarm_rate);
+                        let (d2, thr, drifted) = (rt.statistic, rt.threshold, rt.positive);
                         tracing::info!(
-                            pair = %pair, suspect = d.suspect, pending_apply, d2 = format!("{d2:.1}"), threshold = format!("{thr:.1}"),
-                            status = ?res.status, x = res.extrinsic.x, y = res.extrinsic.y, yaw = res.extrinsic.yaw_deg,
-                            "window estimate"
+                            pair = %pair, stamp_ns = now, suspect = d.suspect, pending_apply, d2 = format!("{d2:.1}"), threshold = format!("{thr:.1}"),
+                            conclusive = rt.conclusive, status = ?res.status, x = res.extrinsic.x, y = res.extrinsic.y,
+                            yaw = res.extrinsic.yaw_deg, ?observable, "window estimate"
                         );
                         if pending_apply {
                             // The change is confirmed: the epoch's estimate of every DoF it
@@ -905,21 +904,21 @@ fn pair_thread(
                                 pending_apply = false;
                                 partially_applied = false;
                                 segment_from = None;
-                                positive_since = None;
+                                refits.reset();
                                 monitor.reset_suspicion();
                             }
                         } else {
                             // A confirmation is the refinement agreeing with the
-                            // motion test, or every refit over a whole history
-                            // (51.2 s) seeing a drift on DoF the motion test does
-                            // not cover. Two refits in a row were not enough:
-                            // both held the same 20 s of a rear track sliding,
-                            // and the road model read it as 0.19° of roll (a
-                            // false alarm on a 10-minute drive, seed 7); a stretch
-                            // like that leaves the history, a moved mount stays.
-                            positive_since = if drifted { positive_since.or(Some(now)) } else { None };
+                            // motion test, or every refit that could see it over
+                            // a whole history (51.2 s) seeing a drift on DoF the
+                            // motion test does not cover (`confirm`). Two refits
+                            // in a row were not enough: both held the same 20 s
+                            // of a rear track sliding, and the road model read it
+                            // as 0.19° of roll (a false alarm on a 10-minute
+                            // drive, seed 7); a stretch like that leaves the
+                            // history, a moved mount stays.
                             let history_ns = (crate::monitor::HISTORY as f64 / 10.0 * 1e9) as u64;
-                            let confirmed = drifted && (d.suspect || positive_since.is_some_and(|t0| now.saturating_sub(t0) >= history_ns));
+                            let confirmed = drifted && (d.suspect || refits.held(now).is_some_and(|h| h >= history_ns));
                             if confirmed {
                                 let persists = st.last_alert_pose.is_some_and(|p| {
                                     let dd = pose_delta(&res.extrinsic, &p);
@@ -968,7 +967,9 @@ fn pair_thread(
                                     }
                                     let _ = notifier.notify();
                                 }
-                            } else if d.suspect && !drifted {
+                            } else if d.suspect && !drifted && [0, 1, 5].iter().all(|&i| observable[i]) {
+                                // Only a refit that determined the planar DoF the
+                                // motion test suspects can dismiss it.
                                 tracing::info!(pair = %pair, "refinement dismissed the suspected drift");
                                 monitor.reset_suspicion();
                                 segment_from = None;

@@ -1,6 +1,7 @@
 //! selfcal: always-on extrinsic calibration of non-overlapping LiDARs.
 pub mod calibrate;
 pub mod config;
+pub mod confirm;
 pub mod daemon;
 pub mod error;
 pub mod eval;

@@ -277,6 +277,42 @@ fn straight_drive_gives_no_xy_alert() {
     assert_eq!(p.alerts, 0, "{p:?}\n{}", std::fs::read_to_string(&log).unwrap());
 }
 
+/// A knock in pitch alone: the motion test cannot see it, and the refits
+/// determine pitch only now and then (the road model flags it on short or
+/// bumpy stretches). The refits that could see it must confirm it (a
+/// refit with pitch flagged neither counts nor breaks the run); before
+/// `confirm::RefitRun`, each of those restarted the run and this 180 s
+/// drive gave no alert.
+#[test]
+fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
+    let _turn = wall_clock();
+    let tmp = TempDir::new("pitch");
+    let knock = selfcal::geometry::PoseDeg {
+        pitch_deg: 0.5,
+        ..Default::default()
+    };
+    let o = SimOptions {
+        duration_s: 180.0,
+        seed: 5,
+        change: Some((30.0, knock)),
+        ..SimOptions::default()
+    };
+    let s = sensors(&o, true);
+    let truth_after = selfcal::geometry::PoseDeg::from_iso(&(s[0].extrinsic.to_iso().inverse() * s[1].extrinsic.to_iso() * knock.to_iso()));
+    let rec = drive(&tmp, &o);
+    let cfg = config(tmp.path(), "pitch", Mode::Shadow, s);
+    let _domain = Domain(cfg.clone());
+    let log = drive_daemon(tmp.path(), &cfg, &rec, "4");
+    let p = state(tmp.path()).pairs["front-rear"].clone();
+    let log = std::fs::read_to_string(&log).unwrap();
+    assert!(p.alerts >= 1, "{p:?}\n{log}");
+    let a = p.last_alert_pose.unwrap();
+    // The alerted estimate has the knocked pitch, and nothing else moved.
+    assert!((a.pitch_deg - truth_after.pitch_deg).abs() < 0.05, "{a:?} vs {truth_after:?}");
+    assert!((a.roll_deg - truth_after.roll_deg).abs() < 0.05, "{a:?} vs {truth_after:?}");
+    assert!((a.x - truth_after.x).hypot(a.y - truth_after.y) < 0.02, "{a:?} vs {truth_after:?}");
+}
+
 #[test]
 fn sigkill_during_store_writes_leaves_a_whole_version() {
     let _turn = wall_clock();
