@@ -24,8 +24,6 @@ pub struct RefitTest {
     pub statistic: f64,
     /// χ² threshold for that many DoF.
     pub threshold: f64,
-    /// DoF tested, as [x, y, z, roll, pitch, yaw].
-    pub determined: [bool; 6],
     /// The test exceeds the threshold (and the refit was usable).
     pub positive: bool,
     /// The refit could have seen the suspected change (the last positive
@@ -45,7 +43,7 @@ pub struct RefitRun {
 impl RefitRun {
     /// Tests a refit at `now` (ns): Δ = estimate − deployed per DoF (m, °),
     /// `var` the variance of each (the estimate's plus the deployed
-    /// value's), on the DoF in `determined`. `usable`: the refit's status
+    /// value's), on the DoF in `determined` ([x, y, z, roll, pitch, yaw]). `usable`: the refit's status
     /// allows a verdict at all. Updates the run.
     pub fn test(
         &mut self,
@@ -76,7 +74,6 @@ impl RefitRun {
         RefitTest {
             statistic,
             threshold,
-            determined: *determined,
             positive,
             conclusive,
         }
