@@ -7,9 +7,10 @@
 //! Why "could have seen it": a refit determines a changing set of DoF (the
 //! road model flags pitch when the recent road is short or bumpy, x and y
 //! wait for a turn). Measured on a 180 s drive with the rear pitched 0.5°
-//! at 30 s: the refits that determined pitch saw it at d² ≈ 500, but two of
-//! every three had pitch flagged and passed the deployed value, and each of
-//! those restarted the run, so the knock was never confirmed. A refit
+//! at 30 s: the 3 refits of 10 that determined every DoF saw it at d²
+//! 234–500 (threshold 28.4); 5 had pitch flagged and 2 determined it at
+//! σ ≈ 0.2°, all 7 passed the deployed value, and each of those restarted
+//! the run, so the knock was never confirmed. A refit
 //! that did not determine the suspected change's DoF, or determined them
 //! too loosely for the change to be significant, is no evidence either
 //! way: it neither counts nor breaks the run (as `DriftTest::conclusive`
@@ -41,10 +42,10 @@ pub struct RefitRun {
 }
 
 impl RefitRun {
-    /// Tests a refit at `now` (ns): Δ = estimate − deployed per DoF (m, °),
-    /// `var` the variance of each (the estimate's plus the deployed
-    /// value's), on the DoF in `determined` ([x, y, z, roll, pitch, yaw]). `usable`: the refit's status
-    /// allows a verdict at all. Updates the run.
+    /// Tests a refit at `now` (ns): Δ = estimate − deployed per DoF (m, °;
+    /// order x, y, z, roll, pitch, yaw), `var` the variance of each (the
+    /// estimate's plus the deployed value's), on the DoF in `determined`.
+    /// `usable`: the refit's status allows a verdict at all. Updates the run.
     pub fn test(
         &mut self,
         now: u64,
