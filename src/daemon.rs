@@ -568,6 +568,10 @@ impl Window {
 
     /// The window from `from_ns` on, as the pair stage takes it.
     fn data(&self, traj: Vec<TrajSample>, from_ns: u64) -> SensorData {
+        // The ground fits are kept by count, not time, and span longer than
+        // the trajectory when some are rejected: the ones before its first
+        // pose describe a stretch (perhaps a mount) the window has no poses for.
+        let from_ns = from_ns.max(traj.first().map_or(0, |s| s.stamp_ns));
         SensorData {
             predicted: traj.iter().filter(|s| !s.ok).count() as u64,
             traj,
@@ -858,7 +862,8 @@ fn pair_thread(
                         tracing::info!(
                             pair = %pair, stamp_ns = now, suspect = d.suspect, pending_apply, d2 = format!("{d2:.1}"), threshold = format!("{thr:.1}"),
                             conclusive = rt.conclusive, status = ?res.status, x = res.extrinsic.x, y = res.extrinsic.y,
-                            yaw = res.extrinsic.yaw_deg, ?observable, "window estimate"
+                            z = res.extrinsic.z, roll = res.extrinsic.roll_deg, pitch = res.extrinsic.pitch_deg, yaw = res.extrinsic.yaw_deg,
+                            std = ?sd.map(|v| (v * 1e4).round() / 1e4), ?observable, "window estimate"
                         );
                         if pending_apply {
                             // The change is confirmed: the epoch's estimate of every DoF it

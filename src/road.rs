@@ -152,19 +152,30 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     // to 512 scans a sensor), accumulated in double.
     let mut rows: Vec<(heapless::Vec<(u32, f32), 27>, f32)> = Vec::new();
     let mut block_of: Vec<u8> = Vec::new();
-    let stamps = sensors.iter().flat_map(|s| s.grounds.iter().map(|(t, _)| *t));
+    // A ground estimate places samples only where the vehicle's pose is
+    // known: the body point, its stretch and its cell.
+    let placed = |t: u64| {
+        let (pose, seg) = (pose_at(traj, t)?, stretch_at(traj, &stretch, t)?);
+        let q = pose.apply(&body);
+        Some((pose, seg, q, corners(seg, &q)?))
+    };
+    // The blocks divide the time the placed samples span, not the
+    // estimates': fits from before the trajectory's first pose (the
+    // daemon's window kept them, by count) left those blocks empty (a 51 s
+    // window: 6–8 replicates of 10, so no jackknife, and the vertical's σ
+    // fell back to the fits' spread, 5 cm / 0.2°: undetermined).
+    let stamps = sensors
+        .iter()
+        .flat_map(|s| s.grounds.iter().map(|(t, _)| *t))
+        .filter(|t| placed(*t).is_some());
     let (t_first, t_last) = stamps.fold((u64::MAX, 0), |(a, b), t| (a.min(t), b.max(t)));
     let span = (t_last.saturating_sub(t_first)).max(1) as f64;
-    let block = |t: u64| (((t - t_first) as f64 / span * JACKKNIFE_BLOCKS as f64) as usize).min(JACKKNIFE_BLOCKS - 1) as u8;
+    let block = |t: u64| (((t.saturating_sub(t_first)) as f64 / span * JACKKNIFE_BLOCKS as f64) as usize).min(JACKKNIFE_BLOCKS - 1) as u8;
     for (si, s) in sensors.iter().enumerate() {
         let level = tilt_rotation(s.level.roll, s.level.pitch);
         let first = rows.len();
         for (t, g) in s.grounds {
-            let (Some(pose), Some(seg)) = (pose_at(traj, *t), stretch_at(traj, &stretch, *t)) else {
-                continue;
-            };
-            let q = pose.apply(&body);
-            let Some(cq) = corners(seg, &q) else { continue };
+            let Some((pose, seg, q, cq)) = placed(*t) else { continue };
             // ∇H(q) by central differences one cell apart: exact on a
             // quadratic road, where the bilinear cell's own slope is off by
             // up to curvature × half a cell (measured on the clean loop: the
@@ -500,6 +511,12 @@ mod tests {
                 "{g:?}"
             );
         }
+        // Ground fits from before the trajectory's first pose (the daemon's
+        // window keeps them by count, not time) place nothing and leave no
+        // stretch of the jackknife empty (7 replicates of 10 when the
+        // blocks divided the fits' span).
+        let late = run(&traj[200..], &grounds[1]).expect("40 s of the drive");
+        assert_eq!(late.replicates.len(), JACKKNIFE_BLOCKS);
         // Without its samples a sensor gives no answer.
         assert!(run(&traj, &[]).is_none());
         // Nor does a drive shorter than twice the ground's range (50 m).
