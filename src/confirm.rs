@@ -93,9 +93,59 @@ impl RefitRun {
     }
 }
 
+/// The DoF a change moved, by one refit: determined, and Δ beyond 2σ of
+/// the difference (`var` as in [`RefitRun::test`]).
+pub fn moved(delta: &[f64; 6], var: &[f64; 6], determined: &[bool; 6]) -> [bool; 6] {
+    std::array::from_fn(|i| determined[i] && delta[i] * delta[i] > 4.0 * var[i])
+}
+
+/// Which DoF a confirmed change writes from the epoch's estimate: of those
+/// it determined, the ones the change moved (`moved_at_alert`, by the
+/// confirming refit, or by this estimate), and the ones this estimate
+/// knows at least as well as the deployed value (`sd` against
+/// `deployed_sd`). Not a DoF that only may have moved: writing an
+/// estimate looser than the deployed value makes it worse when the DoF
+/// did not move (a roll knock's first epoch had x at σ 2.3 cm; written,
+/// a right x moved 13 mm), and the monitor, testing against the deployed
+/// σ at the window's, would not take it back. A DoF that did move and is
+/// left is still tested, and alerted when it shows.
+pub fn applied_dofs(
+    determined: &[bool; 6],
+    moved_at_alert: &[bool; 6],
+    delta: &[f64; 6],
+    var: &[f64; 6],
+    sd: &[f64; 6],
+    deployed_sd: &[f64; 6],
+) -> Vec<usize> {
+    let now = moved(delta, var, determined);
+    (0..6)
+        .filter(|&i| determined[i] && (moved_at_alert[i] || now[i] || sd[i] <= deployed_sd[i]))
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The roll knock's first epoch (seed 5, rear rolled 0.5°): Δ x 13 mm
+    /// at σ 2.3 cm, z and roll at their floors.
+    #[test]
+    fn a_confirmed_change_writes_what_moved_and_what_is_known_better() {
+        let deployed_sd = [0.005, 0.005, 0.005, 0.01, 0.01, 0.01];
+        let sd = [0.023, 0.0015, 0.005, 0.02, 0.02, 0.011];
+        let var: [f64; 6] = std::array::from_fn(|i| sd[i] * sd[i] + deployed_sd[i] * deployed_sd[i]);
+        let delta = [0.013, 0.0014, 0.0003, 0.501, -0.0007, -0.0097];
+        let alert = moved(&delta, &var, &ALL);
+        assert_eq!(alert, [false, false, false, true, false, false]);
+        // Roll moved; y and z are known better than deployed; x and yaw are not.
+        assert_eq!(applied_dofs(&ALL, &alert, &delta, &var, &sd, &deployed_sd), vec![1, 2, 3]);
+        // x seen moved by the confirming refit is written, looser or not.
+        let mut x_moved = alert;
+        x_moved[0] = true;
+        assert_eq!(applied_dofs(&ALL, &x_moved, &delta, &var, &sd, &deployed_sd), vec![0, 1, 2, 3]);
+        // Nothing undetermined is written.
+        assert_eq!(applied_dofs(&PLANAR, &x_moved, &delta, &var, &sd, &deployed_sd), vec![0, 1]);
+    }
 
     const S: u64 = 1_000_000_000;
     const ALL: [bool; 6] = [true; 6];

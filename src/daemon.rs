@@ -866,13 +866,20 @@ fn pair_thread(
                             std = ?sd.map(|v| (v * 1e4).round() / 1e4), ?observable, "window estimate"
                         );
                         if pending_apply {
-                            // The change is confirmed: the epoch's estimate of every DoF it
-                            // determined is better than the deployed value, significant or not.
-                            if usable && !idx.is_empty() {
+                            // The change is confirmed: the epoch's estimate replaces what the
+                            // change moved and what it knows better (`confirm::applied_dofs`).
+                            let apply = crate::confirm::applied_dofs(&observable, &pending_dofs, &delta, &var, &sd, &cov_deployed);
+                            if usable && !idx.is_empty() && apply.is_empty() {
+                                tracing::warn!(pair = %pair, ?delta, "the epoch's estimate moved no DoF it determined: kept as deployed");
+                                for &i in &idx {
+                                    pending_dofs[i] = false;
+                                }
+                            }
+                            if usable && !apply.is_empty() {
                                 // Only what the data determined changes; the rest stays as deployed.
                                 let mut a = msg::pose_array(&deployed);
                                 let e = msg::pose_array(&res.extrinsic);
-                                for &i in &idx {
+                                for &i in &apply {
                                     a[i] = e[i];
                                 }
                                 let new_rt = msg::array_pose(&a);
@@ -890,7 +897,7 @@ fn pair_thread(
                                         deployed_sensors = ver.sensors.clone();
                                         deployed = t_rt(&deployed_sensors);
                                         deployed_version = ver.version;
-                                        tracing::warn!(pair = %pair, version = ver.version, dofs = ?idx, "applied a confirmed extrinsic");
+                                        tracing::warn!(pair = %pair, version = ver.version, dofs = ?apply, determined = ?idx, "applied a confirmed extrinsic");
                                         for &i in &idx {
                                             pending_dofs[i] = false;
                                         }
@@ -938,7 +945,9 @@ fn pair_thread(
                                     if mode == Mode::Active {
                                         pending_apply = true;
                                         partially_applied = false;
-                                        pending_dofs = observable;
+                                        // What the confirming refit found moved: applied
+                                        // when the epoch's estimate determines it.
+                                        pending_dofs = crate::confirm::moved(&delta, &var, &observable);
                                     } else {
                                         st.would_apply += 1;
                                         tracing::warn!(pair = %pair, ?delta, "shadow mode: would apply a confirmed extrinsic");

@@ -281,8 +281,10 @@ fn straight_drive_gives_no_xy_alert() {
 /// determine pitch only now and then (the road model flags it on short or
 /// bumpy stretches). The refits that could see it must confirm it (a
 /// refit with pitch flagged neither counts nor breaks the run); before
-/// `confirm::RefitRun`, each of those restarted the run and this 180 s
-/// drive gave no alert.
+/// `confirm::RefitRun`, each of those restarted the run and 180 s of this
+/// drive gave no alert. In active mode the knock is written to pitch, and
+/// the DoF it did not move keep their (true) deployed values
+/// (`confirm::applied_dofs`).
 #[test]
 fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
     let _turn = wall_clock();
@@ -292,7 +294,7 @@ fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
         ..Default::default()
     };
     let o = SimOptions {
-        duration_s: 180.0,
+        duration_s: 200.0,
         seed: 5,
         change: Some((30.0, knock)),
         ..SimOptions::default()
@@ -300,7 +302,8 @@ fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
     let s = sensors(&o, true);
     let truth_after = selfcal::geometry::PoseDeg::from_iso(&(s[0].extrinsic.to_iso().inverse() * s[1].extrinsic.to_iso() * knock.to_iso()));
     let rec = drive(&tmp, &o);
-    let cfg = config(tmp.path(), "pitch", Mode::Shadow, s);
+    let rear_after = selfcal::geometry::PoseDeg::from_iso(&(s[1].extrinsic.to_iso() * knock.to_iso()));
+    let cfg = config(tmp.path(), "pitch", Mode::Active, s);
     let _domain = Domain(cfg.clone());
     let log = drive_daemon(tmp.path(), &cfg, &rec, "4");
     let p = state(tmp.path()).pairs["front-rear"].clone();
@@ -311,6 +314,16 @@ fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
     assert!((a.pitch_deg - truth_after.pitch_deg).abs() < 0.05, "{a:?} vs {truth_after:?}");
     assert!((a.roll_deg - truth_after.roll_deg).abs() < 0.05, "{a:?} vs {truth_after:?}");
     assert!((a.x - truth_after.x).hypot(a.y - truth_after.y) < 0.02, "{a:?} vs {truth_after:?}");
+    // Written: the pitch, to a few hundredths; the rest as it was, to
+    // millimetres (an estimate looser than the deployed value is not written).
+    let cur = Store::open(&tmp.path().join("store")).unwrap().current().unwrap().unwrap();
+    let r = cur.sensors["rear"];
+    assert!(cur.version >= 2, "{cur:?}\n{log}");
+    assert!((r.pitch_deg - rear_after.pitch_deg).abs() < 0.02, "{r:?} vs {rear_after:?}");
+    assert!((r.roll_deg - rear_after.roll_deg).abs() < 0.02, "{r:?} vs {rear_after:?}");
+    assert!((r.x - rear_after.x).hypot(r.y - rear_after.y) < 0.005, "{r:?} vs {rear_after:?}");
+    assert!((r.z - rear_after.z).abs() < 0.005, "{r:?} vs {rear_after:?}");
+    assert!((r.yaw_deg - rear_after.yaw_deg).abs() < 0.01, "{r:?} vs {rear_after:?}");
 }
 
 #[test]
