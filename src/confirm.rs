@@ -14,7 +14,10 @@
 //! that did not determine the suspected change's DoF, or determined them
 //! too loosely for the change to be significant, is no evidence either
 //! way: it neither counts nor breaks the run (as `DriftTest::conclusive`
-//! in the motion test).
+//! in the motion test). (Most of those 7 were a bug since fixed, empty
+//! jackknife blocks in `road::solve`: now every refit of that drive
+//! determines pitch. The rule stands for the stretches whose road does
+//! not pin the vertical, and for x and y between turns.)
 
 use crate::handeye::drift::chi2_quantile;
 

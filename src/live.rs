@@ -512,6 +512,7 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
     };
     let mut alerts_after_knock = Vec::new();
     let mut last_err = None;
+    let mut last_deployed: Option<(f64, f64, u32)> = None;
     let mut last_print = Instant::now() - Duration::from_secs(10);
     let mut finished_at: Option<Instant> = None;
     loop {
@@ -550,10 +551,12 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
                 if s.source != msg::SOURCE_DEPLOYED {
                     last_err = Some((planar, yaw.abs(), t));
                 }
+                let d = msg::array_pose(&s.deployed);
+                let dep = (d.x - truth.x).hypot(d.y - truth.y);
+                let dep_yaw = (d.yaw_deg - truth.yaw_deg + 540.0).rem_euclid(360.0) - 180.0;
+                last_deployed = Some((dep, dep_yaw.abs(), s.deployed_version));
                 if last_print.elapsed() >= Duration::from_secs(2) {
                     last_print = Instant::now();
-                    let d = msg::array_pose(&s.deployed);
-                    let dep = (d.x - truth.x).hypot(d.y - truth.y);
                     println!(
                         "demo: t = {t:5.1} s  estimate off truth {:6.2} cm / {:.3}°  deployed v{} off {:6.2} cm  (scans {}+{}, dropped {}+{})",
                         planar * 100.0,
@@ -597,8 +600,14 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
         ),
         None => println!("demo: no estimate was made"),
     }
-    if !st.success() || !ok_alert || last_err.is_none_or(|(p, y, _)| p > 0.03 || y > 0.1) {
-        eprintln!("demo: FAILED (expected the knock alerted within 20 s and a final estimate within 3 cm / 0.1°)");
+    if let Some((p, y, v)) = last_deployed {
+        println!("demo: deployed v{v} at the end off truth by {:.2} cm / {y:.3}°", p * 100.0);
+    }
+    // Active mode: what perception uses is the deployed version, so the
+    // knock must have been written to it, not only estimated.
+    let off = |e: Option<(f64, f64)>| e.is_none_or(|(p, y)| p > 0.03 || y > 0.1);
+    if !st.success() || !ok_alert || off(last_err.map(|(p, y, _)| (p, y))) || off(last_deployed.map(|(p, y, _)| (p, y))) {
+        eprintln!("demo: FAILED (expected the knock alerted within 20 s, and the final estimate and deployed version within 3 cm / 0.1°)");
         return Ok(ExitCode::from(1));
     }
     println!("demo: OK");
