@@ -103,26 +103,20 @@ pub fn moved(delta: &[f64; 6], var: &[f64; 6], determined: &[bool; 6]) -> [bool;
 }
 
 /// Which DoF a confirmed change writes from the epoch's estimate: of those
-/// it determined, the ones the change moved (`moved_at_alert`, by the
-/// confirming refit, or by this estimate), and the ones this estimate
-/// knows at least as well as the deployed value (`sd` against
-/// `deployed_sd`). Not a DoF that only may have moved: writing an
-/// estimate looser than the deployed value makes it worse when the DoF
-/// did not move (a roll knock's first epoch had x at σ 2.3 cm; written,
-/// a right x moved 13 mm), and the monitor, testing against the deployed
-/// σ at the window's, would not take it back. A DoF that did move and is
-/// left is still tested, and alerted when it shows.
-pub fn applied_dofs(
-    determined: &[bool; 6],
-    moved_at_alert: &[bool; 6],
-    delta: &[f64; 6],
-    var: &[f64; 6],
-    sd: &[f64; 6],
-    deployed_sd: &[f64; 6],
-) -> Vec<usize> {
-    let now = moved(delta, var, determined);
+/// it determined, the ones where the estimate is expected nearer the
+/// truth than the deployed value. Writing leaves the estimate's error
+/// (σ² = `sd`²); keeping leaves the change plus the deployed value's own
+/// error, estimated by Δ² + `deployed_sd`². So a DoF is written when
+/// Δ² + σ_d² > σ²: whenever the estimate is at least as certain as the
+/// deployed value, and a looser one only when the change it sees is
+/// larger than its σ. Writing every determined DoF moved a right x by
+/// 13 mm on a roll knock (the epoch's x at σ 2.3 cm) that the monitor,
+/// testing against the deployed σ at the window's, would not take back;
+/// writing only what moved beyond 2σ left a 5 cm x change unwritten (Δ
+/// 4.0 cm at σ 2.2 cm, every refit within 6 mm of the truth).
+pub fn applied_dofs(determined: &[bool; 6], delta: &[f64; 6], sd: &[f64; 6], deployed_sd: &[f64; 6]) -> Vec<usize> {
     (0..6)
-        .filter(|&i| determined[i] && (moved_at_alert[i] || now[i] || sd[i] <= deployed_sd[i]))
+        .filter(|&i| determined[i] && delta[i] * delta[i] + deployed_sd[i] * deployed_sd[i] > sd[i] * sd[i])
         .collect()
 }
 
@@ -131,23 +125,25 @@ mod tests {
     use super::*;
 
     /// The roll knock's first epoch (seed 5, rear rolled 0.5°): Δ x 13 mm
-    /// at σ 2.3 cm, z and roll at their floors.
+    /// at σ 2.3 cm, z and roll at their floors; and a 5 cm x change seen
+    /// at Δ 4.0 cm, σ 2.2 cm.
     #[test]
-    fn a_confirmed_change_writes_what_moved_and_what_is_known_better() {
+    fn a_confirmed_change_writes_what_the_estimate_knows_better() {
         let deployed_sd = [0.005, 0.005, 0.005, 0.01, 0.01, 0.01];
         let sd = [0.023, 0.0015, 0.005, 0.02, 0.02, 0.011];
         let var: [f64; 6] = std::array::from_fn(|i| sd[i] * sd[i] + deployed_sd[i] * deployed_sd[i]);
         let delta = [0.013, 0.0014, 0.0003, 0.501, -0.0007, -0.0097];
-        let alert = moved(&delta, &var, &ALL);
-        assert_eq!(alert, [false, false, false, true, false, false]);
-        // Roll moved; y and z are known better than deployed; x and yaw are not.
-        assert_eq!(applied_dofs(&ALL, &alert, &delta, &var, &sd, &deployed_sd), vec![1, 2, 3]);
-        // x seen moved by the confirming refit is written, looser or not.
-        let mut x_moved = alert;
-        x_moved[0] = true;
-        assert_eq!(applied_dofs(&ALL, &x_moved, &delta, &var, &sd, &deployed_sd), vec![0, 1, 2, 3]);
+        assert_eq!(moved(&delta, &var, &ALL), [false, false, false, true, false, false]);
+        // Roll moved; y and z are known better than deployed; a loose x and
+        // pitch that barely moved are not written; yaw is a toss-up, written.
+        assert_eq!(applied_dofs(&ALL, &delta, &sd, &deployed_sd), vec![1, 2, 3, 5]);
+        // A change larger than the estimate's σ is written, looser or not.
+        let mut x_moved = delta;
+        x_moved[0] = -0.040;
+        let sd_x = [0.022, 0.0015, 0.005, 0.02, 0.02, 0.011];
+        assert_eq!(applied_dofs(&ALL, &x_moved, &sd_x, &deployed_sd), vec![0, 1, 2, 3, 5]);
         // Nothing undetermined is written.
-        assert_eq!(applied_dofs(&PLANAR, &x_moved, &delta, &var, &sd, &deployed_sd), vec![0, 1]);
+        assert_eq!(applied_dofs(&PLANAR, &x_moved, &sd_x, &deployed_sd), vec![0, 1, 5]);
     }
 
     const S: u64 = 1_000_000_000;

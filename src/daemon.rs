@@ -866,11 +866,11 @@ fn pair_thread(
                             std = ?sd.map(|v| (v * 1e4).round() / 1e4), ?observable, "window estimate"
                         );
                         if pending_apply {
-                            // The change is confirmed: the epoch's estimate replaces what the
-                            // change moved and what it knows better (`confirm::applied_dofs`).
-                            let apply = crate::confirm::applied_dofs(&observable, &pending_dofs, &delta, &var, &sd, &cov_deployed);
+                            // The change is confirmed: the epoch's estimate replaces what it
+                            // is expected to know better (`confirm::applied_dofs`).
+                            let apply = crate::confirm::applied_dofs(&observable, &delta, &sd, &cov_deployed);
                             if usable && !idx.is_empty() && apply.is_empty() {
-                                tracing::warn!(pair = %pair, ?delta, "the epoch's estimate moved no DoF it determined: kept as deployed");
+                                tracing::warn!(pair = %pair, ?delta, "the epoch's estimate is no better on any DoF it determined: kept as deployed");
                                 for &i in &idx {
                                     pending_dofs[i] = false;
                                 }
@@ -945,8 +945,8 @@ fn pair_thread(
                                     if mode == Mode::Active {
                                         pending_apply = true;
                                         partially_applied = false;
-                                        // What the confirming refit found moved: applied
-                                        // when the epoch's estimate determines it.
+                                        // What the confirming refit found moved (2σ) is
+                                        // waited for until the epoch's estimate determines it.
                                         pending_dofs = crate::confirm::moved(&delta, &var, &observable);
                                     } else {
                                         st.would_apply += 1;

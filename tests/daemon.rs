@@ -283,8 +283,7 @@ fn straight_drive_gives_no_xy_alert() {
 /// refit with pitch flagged neither counts nor breaks the run); before
 /// `confirm::RefitRun`, each of those restarted the run and 180 s of this
 /// drive gave no alert. In active mode the knock is written to pitch, and
-/// the DoF it did not move keep their (true) deployed values
-/// (`confirm::applied_dofs`).
+/// the other DoF stay near their (true) deployed values.
 #[test]
 fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
     let _turn = wall_clock();
@@ -314,16 +313,19 @@ fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
     assert!((a.pitch_deg - truth_after.pitch_deg).abs() < 0.05, "{a:?} vs {truth_after:?}");
     assert!((a.roll_deg - truth_after.roll_deg).abs() < 0.05, "{a:?} vs {truth_after:?}");
     assert!((a.x - truth_after.x).hypot(a.y - truth_after.y) < 0.02, "{a:?} vs {truth_after:?}");
-    // Written: the pitch, to a few hundredths; the rest as it was, to
-    // millimetres (an estimate looser than the deployed value is not written).
+    // Written: the pitch, to a few hundredths; the rest where the deployed
+    // (true) value was, or where the window's estimate puts it (written
+    // only where it is expected nearer the truth, `confirm::applied_dofs`:
+    // measured 0 mm / 0.000° here, and x, y 9.7 mm off when every
+    // determined DoF was written; the bound is the estimate's accuracy).
     let cur = Store::open(&tmp.path().join("store")).unwrap().current().unwrap().unwrap();
     let r = cur.sensors["rear"];
     assert!(cur.version >= 2, "{cur:?}\n{log}");
     assert!((r.pitch_deg - rear_after.pitch_deg).abs() < 0.02, "{r:?} vs {rear_after:?}");
     assert!((r.roll_deg - rear_after.roll_deg).abs() < 0.02, "{r:?} vs {rear_after:?}");
-    assert!((r.x - rear_after.x).hypot(r.y - rear_after.y) < 0.005, "{r:?} vs {rear_after:?}");
+    assert!((r.x - rear_after.x).hypot(r.y - rear_after.y) < 0.015, "{r:?} vs {rear_after:?}");
     assert!((r.z - rear_after.z).abs() < 0.005, "{r:?} vs {rear_after:?}");
-    assert!((r.yaw_deg - rear_after.yaw_deg).abs() < 0.01, "{r:?} vs {rear_after:?}");
+    assert!((r.yaw_deg - rear_after.yaw_deg).abs() < 0.02, "{r:?} vs {rear_after:?}");
 }
 
 #[test]
