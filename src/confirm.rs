@@ -18,6 +18,10 @@
 //! jackknife blocks in `road::solve`: now every refit of that drive
 //! determines pitch. The rule stands for the stretches whose road does
 //! not pin the vertical, and for x and y between turns.)
+//!
+//! Once a change is confirmed, active mode writes the epoch's estimate
+//! only on the DoF where it is expected nearer the truth than the
+//! deployed value (`applied_dofs`).
 
 use crate::handeye::drift::chi2_quantile;
 
