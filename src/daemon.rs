@@ -874,8 +874,7 @@ fn pair_thread(
                                 for &i in &idx {
                                     pending_dofs[i] = false;
                                 }
-                            }
-                            if usable && !apply.is_empty() {
+                            } else if usable && !apply.is_empty() {
                                 // Only what the data determined changes; the rest stays as deployed.
                                 let mut a = msg::pose_array(&deployed);
                                 let e = msg::pose_array(&res.extrinsic);

@@ -154,28 +154,31 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     let mut block_of: Vec<u8> = Vec::new();
     // A ground estimate places samples only where the vehicle's pose is
     // known: the body point, its stretch and its cell.
-    let placed = |t: u64| {
-        let (pose, seg) = (pose_at(traj, t)?, stretch_at(traj, &stretch, t)?);
-        let q = pose.apply(&body);
-        Some((pose, seg, q, corners(seg, &q)?))
-    };
+    let placed: Vec<Vec<_>> = sensors
+        .iter()
+        .map(|s| {
+            s.grounds
+                .iter()
+                .filter_map(|(t, g)| {
+                    let (pose, seg) = (pose_at(traj, *t)?, stretch_at(traj, &stretch, *t)?);
+                    let q = pose.apply(&body);
+                    Some((*t, g, pose, seg, q, corners(seg, &q)?))
+                })
+                .collect()
+        })
+        .collect();
     // The blocks divide the time the placed samples span, not the
     // estimates': fits from before the trajectory's first pose (the
     // daemon's window kept them, by count) left those blocks empty (a 51 s
     // window: 6–8 replicates of 10, so no jackknife, and the vertical's σ
     // fell back to the fits' spread, 5 cm / 0.2°: undetermined).
-    let stamps = sensors
-        .iter()
-        .flat_map(|s| s.grounds.iter().map(|(t, _)| *t))
-        .filter(|t| placed(*t).is_some());
-    let (t_first, t_last) = stamps.fold((u64::MAX, 0), |(a, b), t| (a.min(t), b.max(t)));
+    let (t_first, t_last) = placed.iter().flatten().fold((u64::MAX, 0), |(a, b), p| (a.min(p.0), b.max(p.0)));
     let span = (t_last.saturating_sub(t_first)).max(1) as f64;
     let block = |t: u64| (((t.saturating_sub(t_first)) as f64 / span * JACKKNIFE_BLOCKS as f64) as usize).min(JACKKNIFE_BLOCKS - 1) as u8;
-    for (si, s) in sensors.iter().enumerate() {
+    for (si, (s, ps)) in sensors.iter().zip(&placed).enumerate() {
         let level = tilt_rotation(s.level.roll, s.level.pitch);
         let first = rows.len();
-        for (t, g) in s.grounds {
-            let Some((pose, seg, q, cq)) = placed(*t) else { continue };
+        for &(t, g, pose, seg, q, cq) in ps {
             // ∇H(q) by central differences one cell apart: exact on a
             // quadratic road, where the bilinear cell's own slope is off by
             // up to curvature × half a cell (measured on the clean loop: the
@@ -218,7 +221,7 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
                     add(*c, -g.dot(&(w - q)));
                 }
                 rows.push((row, p.z as f32));
-                block_of.push(block(*t));
+                block_of.push(block(t));
             }
         }
         if rows.len() - first < MIN_SAMPLES {
