@@ -44,8 +44,25 @@ sim pptf8 --per-point-time --path figure-eight --seed 3
 sim seed9 --seed 9
 sim seed11 --seed 11 --noise 0.03
 sim stopgo --stops 3 --duration 90
+# Other sensors and mounts: beam layouts, scan rates, tilted and far-apart mounts.
+sim vlp16 --beams 16 --elevation 15,-15 --fov 360
+sim vlp16fov --beams 16 --elevation 15,-15 --fov 120
+sim os1 --beams 64 --elevation 22.5,-22.5 --fov 360 --az-step 0.35
+sim wide40 --beams 40 --elevation 15,-25 --fov 180 --noise 0.03 --seed 3
+sim rate20 --rate 20
+sim rate5 --rate 5
+sim van --mount=front=3.5,0,2.6,0,0,0 --mount=rear=-4.5,0.1,2.4,0,0,180
+sim frontpitch5 --mount=front=1.6,0,1.9,0,5,0
+sim rearpitch8 --mount=rear=-1.2,0.05,1.88,0.3,8,179.2
+sim rearroll10 --mount=rear=-1.2,0.05,1.88,10,0,179.2
+sim rearpitch15 --mount=rear=-1.2,0.05,1.88,0.3,15,179.2
+sim rearpitch15wide --beams 40 --elevation 15,-25 --fov 180 --mount=rear=-1.2,0.05,1.88,0.3,15,179.2
+sim rearup8 --mount=rear=-1.2,0.05,1.88,0.3,-8,179.2
+sim lrpitch10 --rig left-right --mount=left=0.3,0.85,2.0,0,10.4,90 --mount=right=0.25,-0.9,1.95,-0.3,10.2,-89.4
+sim lrpitch10wide --rig left-right --beams 40 --elevation 15,-25 --fov 180 --mount=left=0.3,0.85,2.0,0,10.4,90 --mount=right=0.25,-0.9,1.95,-0.3,10.2,-89.4
 echo "== other rigs and drives (every target against the reference; status, observability, errors)"
-for r in three leftright fov360 slow fast b64 ppt ppt9 pptnoisy pptnoisy10 pptsparse pptf8 seed9 seed11 stopgo; do
+for r in three leftright fov360 slow fast b64 ppt ppt9 pptnoisy pptnoisy10 pptsparse pptf8 seed9 seed11 stopgo \
+  vlp16 vlp16fov os1 wide40 rate20 rate5 van frontpitch5 rearpitch8 rearroll10 rearpitch15 rearpitch15wide rearup8 lrpitch10 lrpitch10wide; do
   echo "-- $r"
   "$B" calibrate "$W/$r" --out "$W/$r.json" | grep -E "→|observable" || true
   "$B" eval "$W/$r" "$W/$r.json" | grep -E "→|error" | tr -s ' '

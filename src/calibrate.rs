@@ -690,7 +690,17 @@ pub fn calibrate_pair(
     let t_rt = compose(&x, &gr_, &gt_);
     let vsig = road.as_ref().map_or(fits_sigma, |s| s.sigma);
     let ex = he.map(|h| h.excitation);
-    let obs = ex.map_or([false; 3], |e| e.observable);
+    // The excitation's flags, re-judged on the σ that is reported (a
+    // refused refinement widens it).
+    let planar_sigma = [
+        cov[(0, 0)].max(0.0).sqrt(),
+        cov[(1, 1)].max(0.0).sqrt(),
+        cov[(2, 2)].max(0.0).sqrt().to_degrees(),
+    ];
+    let judged = crate::handeye::solve::determined(&planar_sigma, &cfg.handeye);
+    let obs = ex.map_or([false; 3], |e| {
+        [0, 1, 2].map(|i| e.observable[i] && (method != Method::Full || judged[i]))
+    });
     let (observable, ground_on_path) = observability((rs, r, &gr), (ts, t, &gt), &obs, &vsig);
     // The baseline has no uncertainty of its own worth the name: hold it
     // against the motion, and call a disagreement what it is.
@@ -790,8 +800,15 @@ fn refine_on_maps(
     let d2 = (h.cov + cr).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
     // Accept only what stays consistent with the motion: an alignment
     // that jumps to another minimum is refused.
+    // Refused, it still says something: two estimates from the same tracks
+    // that disagree beyond their σ mean one σ is wrong, and nothing here
+    // says which. The hand-eye stands, its σ per DoF at least the
+    // disagreement (correlations kept), as the vertical's two tracks are
+    // held. A left/right rig pitched 10° outward: the hand-eye's x 22 cm off
+    // at σ 4.5 cm, the refinement 2 cm off, refused at d² 21; reported as
+    // determined before.
     if d2 > cfg.refine.chi2_accept {
-        return (h.x, h.cov, "rejected", rf.scans, own);
+        return (h.x, widened_to(&h.cov, &d), "rejected", rf.scans, own);
     }
     // Fuse, do not replace. The weights are each estimate's observed
     // scatter: the hand-eye scaled by its own residuals (its pair
@@ -807,6 +824,24 @@ fn refine_on_maps(
         Some((xf, cf)) => (xf, cf, "accepted", rf.scans, own),
         None => (h.x, h.cov, "rejected", rf.scans, own),
     }
+}
+
+/// `cov` with each DoF's σ raised to at least |d_i|, keeping the correlations.
+fn widened_to(cov: &Matrix3<f64>, d: &Vector3<f64>) -> Matrix3<f64> {
+    let s = Matrix3::from_fn(|i, j| {
+        if i != j {
+            0.0
+        } else if cov[(i, i)] > 0.0 {
+            (d[i].abs() / cov[(i, i)].sqrt()).max(1.0)
+        } else {
+            1.0
+        }
+    });
+    let mut c = s * cov * s;
+    for i in 0..3 {
+        c[(i, i)] = c[(i, i)].max(d[i] * d[i]);
+    }
+    c
 }
 
 /// One sensor as the observability check sees it: its nominal, its run
@@ -906,6 +941,22 @@ fn pca_normals(cloud: &[nalgebra::Vector2<f64>]) -> Vec<Option<nalgebra::Vector2
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_disagreement_widens_only_the_dof_it_exceeds() {
+        // σ 4 cm, 5 cm, 0.01 rad, x and y correlated at 0.5; the refinement
+        // 20 cm off in x, 1 cm in y, nothing in yaw.
+        let cov = Matrix3::new(16e-4, 10e-4, 0.0, 10e-4, 25e-4, 0.0, 0.0, 0.0, 1e-4);
+        let w = widened_to(&cov, &Vector3::new(-0.2, 0.01, 0.0));
+        assert!((w[(0, 0)].sqrt() - 0.2).abs() < 1e-12, "{w}");
+        assert_eq!(w[(1, 1)], cov[(1, 1)]);
+        assert_eq!(w[(2, 2)], cov[(2, 2)]);
+        let rho = |c: &Matrix3<f64>| c[(0, 1)] / (c[(0, 0)] * c[(1, 1)]).sqrt();
+        assert!((rho(&w) - rho(&cov)).abs() < 1e-12, "{w}");
+        // A DoF with no variance at all still reaches the disagreement.
+        let w = widened_to(&Matrix3::zeros(), &Vector3::new(0.0, 0.03, 0.0));
+        assert!((w[(1, 1)] - 9e-4).abs() < 1e-15 && w[(0, 0)] == 0.0, "{w}");
+    }
 
     #[test]
     fn an_untrusted_lock_gets_a_sigma_that_covers_the_nominal() {

@@ -147,6 +147,27 @@ fn parse_pose(s: &str) -> std::result::Result<PoseDeg, String> {
     })
 }
 
+/// "NAME=x,y,z,roll,pitch,yaw" (m, deg).
+fn parse_mount(s: &str) -> std::result::Result<(String, PoseDeg), String> {
+    let (name, pose) = s
+        .split_once('=')
+        .ok_or_else(|| format!("expected \"NAME=x,y,z,roll,pitch,yaw\", got {s:?}"))?;
+    Ok((name.trim().to_string(), parse_pose(pose)?))
+}
+
+/// "highest,lowest" beam elevations in degrees.
+fn parse_elevation(s: &str) -> std::result::Result<(f64, f64), String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| e.to_string())?;
+    match v[..] {
+        [hi, lo] if hi.is_finite() && lo.is_finite() => Ok((hi, lo)),
+        _ => Err(format!("expected \"highest,lowest\" in degrees, got {s:?}")),
+    }
+}
+
 #[derive(Args)]
 struct SimulateArgs {
     /// Output recording directory.
@@ -191,12 +212,27 @@ struct SimulateArgs {
     /// Horizontal FoV per sensor (deg).
     #[arg(long, default_value_t = 120.0)]
     fov: f64,
+    /// Beam elevations "highest,lowest" (deg), evenly spaced: the default is
+    /// a CH32-like +6…−4°; "15,-15" is a VLP-16-like, "22.5,-22.5" an OS1-like.
+    #[arg(long, value_parser = parse_elevation, default_value = "6,-4", allow_hyphen_values = true)]
+    elevation: (f64, f64),
+    /// Azimuth step (deg).
+    #[arg(long, default_value_t = 0.2)]
+    az_step: f64,
+    /// Scan rate (Hz).
+    #[arg(long, default_value_t = 10.0)]
+    rate: f64,
     /// Per-point time with motion during the sweep.
     #[arg(long)]
     per_point_time: bool,
     /// Where the LiDARs sit (the first named is the reference).
     #[arg(long, value_enum, default_value_t = sim::Rig::FrontRear)]
     rig: sim::Rig,
+    /// A sensor of the rig mounted elsewhere, "NAME=x,y,z,roll,pitch,yaw"
+    /// (m, deg, in the vehicle frame); repeatable. E.g. "rear=-4.5,0,2.4,0,8,180"
+    /// for a pitched-down LiDAR at the back of a van.
+    #[arg(long = "mount", value_parser = parse_mount)]
+    mounts: Vec<(String, PoseDeg)>,
     /// Deployed-extrinsic error of every target sensor, applied as truth·error.
     #[arg(long, value_parser = parse_pose)]
     nominal_error: Option<PoseDeg>,
@@ -222,6 +258,10 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         range_noise: a.noise,
         dropout: a.dropout,
         beams: a.beams,
+        elev_max_deg: a.elevation.0,
+        elev_min_deg: a.elevation.1,
+        az_step_deg: a.az_step,
+        rate_hz: a.rate,
         fov_deg: a.fov,
         per_point_time: a.per_point_time,
         ..SimOptions::default()
@@ -230,7 +270,19 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
     o.scene.movers = a.movers;
     o.scene.slope = a.slope;
     o.scene.undulation = a.undulation;
-    o = o.with_rig(a.rig, &a.nominal_error.unwrap_or(sim::DEFAULT_NOMINAL_ERROR));
+    let mut sensors = a.rig.sensors();
+    for (name, pose) in &a.mounts {
+        let Some(s) = sensors.iter_mut().find(|s| &s.name == name) else {
+            let names: Vec<&str> = sensors.iter().map(|s| s.name.as_str()).collect();
+            bail!(selfcal::error::Error::Input(format!(
+                "simulate: --mount {name}: the rig has {}",
+                names.join(", ")
+            )));
+        };
+        s.truth = *pose;
+        s.nominal = *pose;
+    }
+    o = o.with_sensors(sensors, &a.nominal_error.unwrap_or(sim::DEFAULT_NOMINAL_ERROR));
     if let (Some(at), Some(d)) = (a.change_at, a.change) {
         o.change = Some((at, d));
     }
@@ -240,10 +292,19 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         && (0.0..1.0).contains(&a.dropout)
         && a.beams > 0
         && a.fov > 0.0
-        && a.fov <= 360.0)
+        && a.fov <= 360.0
+        && a.elevation.0 >= a.elevation.1
+        && a.elevation.0 < 90.0
+        && a.elevation.1 > -90.0
+        && a.az_step >= 0.01
+        && a.az_step <= 10.0
+        && a.rate > 0.0
+        && a.rate <= 100.0)
     {
         bail!(selfcal::error::Error::Input(
-            "simulate: duration > 0, speed ≥ 0, noise ≥ 0, 0 ≤ dropout < 1, beams > 0, 0 < fov ≤ 360".into()
+            "simulate: duration > 0, speed ≥ 0, noise ≥ 0, 0 ≤ dropout < 1, beams > 0, 0 < fov ≤ 360, \
+             −90 < lowest ≤ highest elevation < 90, 0.01 ≤ az step ≤ 10, 0 < rate ≤ 100"
+                .into()
         ));
     }
     if a.force {

@@ -541,17 +541,22 @@ impl SensorTrack {
         Ok(upd)
     }
 
-    /// The 6-DoF sensor pose of an update in the odometry frame (identity at
-    /// the first scan): planar odometry for x, y, yaw; the ground estimate
-    /// for z (height change over the ground), roll and pitch.
+    /// The 6-DoF sensor pose of an update in the odometry frame: planar
+    /// odometry for x, y, yaw; the ground estimate for z (height change over
+    /// the ground), roll and pitch.
+    ///
+    /// The frame is the first scan's levelled frame (z along the ground's
+    /// normal, origin at the sensor), not its sensor frame: the first pose
+    /// carries the sensor's tilt over the ground. In a tilted sensor's own
+    /// frame the planar motion is tilted as well, so its x–y projection is
+    /// not the motion (a sensor pitched 10° across its travel read 1.6 %
+    /// short and 1.8° off in heading after a 90° turn).
     pub fn pose3d(&self, u: &TrackUpdate) -> Isometry3<f64> {
         let l0 = self.level0.unwrap_or(u.level);
         let lk = tilt_rotation(u.level.roll, u.level.pitch);
-        let l0r = tilt_rotation(l0.roll, l0.pitch);
         let planar = iso_of_se2(&u.pose) * iso_from_xyzrpy(0.0, 0.0, u.level.height - l0.height, 0.0, 0.0, 0.0);
         let lk_iso = Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_rotation_matrix(&lk));
-        let l0_iso = Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_rotation_matrix(&l0r));
-        l0_iso.inverse() * planar * lk_iso
+        planar * lk_iso
     }
 
     /// The BEV points of the last processed scan (levelled sensor frame).

@@ -442,3 +442,38 @@ fn a_reference_track_lost_in_open_land_gives_no_confident_vertical() {
         assert!(!determined || e.abs() <= 3.0 * s, "{e} vs σ {s}: {delta:?} vs {:?}", r.std);
     }
 }
+
+#[test]
+fn a_refinement_refused_as_inconsistent_widens_what_it_disagrees_on() {
+    // Left/right roof-edge LiDARs pitched 10° outward, toward the road
+    // beside the car: each sees the ground to 28 m and little of the
+    // block, and the right track is poor in the turns. The hand-eye put x
+    // 22 cm off at σ 4.5 cm; the refinement, 2 cm off, was refused at d² 21
+    // and x was reported as determined. Now what is reported determined is
+    // within 3σ, and x is not among it.
+    let mut sensors = selfcal::sim::Rig::LeftRight.sensors();
+    for s in sensors.iter_mut() {
+        s.truth.pitch_deg += 10.0;
+        s.nominal = s.truth;
+    }
+    let o = SimOptions::default().with_sensors(sensors, &selfcal::sim::DEFAULT_NOMINAL_ERROR);
+    let d = drive("calpitchedlr", &o);
+    let rec = Recording::open(d.path()).unwrap();
+    let r = calibrate(&rec, &CalibrationConfig::default(), Method::Full, &|_| {})
+        .unwrap()
+        .remove(0);
+    let (_, _, delta) = errors_of(d.path(), &r, "left", "right");
+    eprintln!(
+        "pitched left/right: {:?} {:?}, {delta:?}, std {:?}",
+        r.status, r.details.observable, r.std
+    );
+    assert_ne!(r.status, Status::Converged, "{:?}", r.details);
+    let ob = r.details.observable;
+    for (determined, e, s) in [
+        (ob.x, delta.x, r.std.x),
+        (ob.y, delta.y, r.std.y),
+        (ob.yaw, delta.yaw_deg, r.std.yaw_deg),
+    ] {
+        assert!(!determined || e.abs() <= 3.0 * s, "{e} vs σ {s}: {delta:?} vs {:?}", r.std);
+    }
+}

@@ -74,3 +74,30 @@ fn a_slow_sparse_drive_does_not_slide_along_what_it_sees() {
     assert!(e.trans_pct <= 3.0, "relative translation {:.3} %", e.trans_pct);
     assert!(e.yaw_rms_1s_deg <= 1.5, "1 s yaw RMS {:.3}°", e.yaw_rms_1s_deg);
 }
+
+#[test]
+fn a_pitched_sensor_is_reported_in_its_levelled_frame() {
+    // The rear pitched 8° (a LiDAR tilted toward the road), 30 s with the
+    // loop's first turn. The track is planar in the ground-levelled frame;
+    // written in its first sensor frame, the motion after the turn ran along
+    // a tilted axis and its planar part read short by 1 − cos 8° (1 %) and
+    // off in heading (0.97 %, 0.35° RMS over 1 s). In the levelled frame:
+    // 0.05 %, 0.03° (the truth's heading of a sensor tilted on a sloped
+    // road is itself off by a few hundredths of a degree, hence 0.05°).
+    let dir = common::TempDir::new("odotilt");
+    let mut o = SimOptions {
+        duration_s: 30.0,
+        ..SimOptions::default()
+    };
+    o.sensors[1].truth.pitch_deg = 8.0;
+    o.sensors[1].nominal.pitch_deg = 8.0;
+    simulate(&o, dir.path()).unwrap();
+    let rec = Recording::open(dir.path()).unwrap();
+    let est = common::run_odometry(&rec, "rear");
+    let gt = tum::read(&dir.path().join("rear.tum")).unwrap();
+    let e = odometry_errors(&est, &gt);
+    eprintln!("pitched rear: {e:?}");
+    assert!(e.segments > 100, "{e:?}");
+    assert!(e.trans_pct <= 0.3, "relative translation {:.3} %", e.trans_pct);
+    assert!(e.yaw_rms_1s_deg <= 0.05, "1 s yaw RMS {:.4}°", e.yaw_rms_1s_deg);
+}

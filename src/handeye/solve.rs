@@ -236,7 +236,7 @@ fn widen_by_jackknife(sol: &mut HandEyeSolution, jk: &Matrix3<f64>, cfg: &HandEy
 }
 
 /// Which of x, y, yaw a σ (m, m, deg) counts as determined.
-fn determined(sigma: &[f64; 3], cfg: &HandEyeConfig) -> [bool; 3] {
+pub fn determined(sigma: &[f64; 3], cfg: &HandEyeConfig) -> [bool; 3] {
     [
         sigma[0] < cfg.observable_sigma_m,
         sigma[1] < cfg.observable_sigma_m,

@@ -160,8 +160,14 @@ impl Rig {
 impl SimOptions {
     /// These options with `rig`'s sensors, every target's deployed value
     /// off by `err` (truth · err).
-    pub fn with_rig(mut self, rig: Rig, err: &PoseDeg) -> SimOptions {
-        self.sensors = rig.sensors();
+    pub fn with_rig(self, rig: Rig, err: &PoseDeg) -> SimOptions {
+        self.with_sensors(rig.sensors(), err)
+    }
+
+    /// These options with the given sensors (the first is the reference),
+    /// every target's deployed value off by `err` (truth · err).
+    pub fn with_sensors(mut self, sensors: Vec<SimSensor>, err: &PoseDeg) -> SimOptions {
+        self.sensors = sensors;
         for t in self.sensors.iter_mut().skip(1) {
             t.nominal = compose_deg(&t.truth, err);
         }
