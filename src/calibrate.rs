@@ -6,6 +6,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::{iso_from_xyzrpy, se2_of_iso, tilt_rotation, PoseDeg, Se2};
 use crate::gpis::cell::SurfacePoint;
+use crate::handeye::clock::{clock_offset, shifted, ClockConfig, ClockOffset};
 use crate::handeye::pairs::travelled;
 use crate::handeye::{motion_pairs, solve, Excitation, HandEyeConfig, HandEyeSolution, PairConfig, PairStats, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
@@ -54,6 +55,8 @@ pub struct CalibrationConfig {
     pub handeye: HandEyeConfig,
     /// Refinement.
     pub refine: RefineConfig,
+    /// The target's clock against the reference's.
+    pub clock: ClockConfig,
     /// Seconds between surface snapshots for the refinement.
     pub snapshot_interval_s: f64,
 }
@@ -65,6 +68,7 @@ impl Default for CalibrationConfig {
             pairs: PairConfig::default(),
             handeye: HandEyeConfig::default(),
             refine: RefineConfig::default(),
+            clock: ClockConfig::default(),
             snapshot_interval_s: 5.0,
         }
     }
@@ -100,6 +104,10 @@ pub struct Details {
     pub pairs: PairStats,
     /// Hand-eye χ²/dof.
     pub handeye_chi2_dof: Option<f64>,
+    /// How late the target's stamps run against the reference's, from the
+    /// two tracks' rotations; where `applied`, the target's stamps were
+    /// corrected by it before the pairs, the vertical and the refinement.
+    pub clock_offset: Option<ClockOffset>,
     /// The hand-eye's own X (levelled frames) and its conservative σ.
     pub handeye_estimate: Option<PlanarEstimate>,
     /// The map-level refinement's own X and σ (batch means), accepted or
@@ -654,6 +662,21 @@ pub fn calibrate_pair(
             rs.name, ts.name
         )));
     }
+    // The target's clock first: every later stage pairs the two sensors'
+    // poses by stamp.
+    let clock = if cfg.clock.enabled {
+        clock_offset(&r.traj, &t.traj, &cfg.clock)
+    } else {
+        None
+    };
+    let t_on_reference_clock;
+    let t = match clock {
+        Some(c) if c.applied => {
+            t_on_reference_clock = on_reference_clock(t, c.offset_s);
+            &t_on_reference_clock
+        }
+        _ => t,
+    };
     let nominal = rs.nominal.to_iso().inverse() * ts.nominal.to_iso();
     let (gr, gt) = (summarize(&r.grounds, travelled(&r.traj)), summarize(&t.grounds, travelled(&t.traj)));
     let gr_ = gr.unwrap_or_else(|| nominal_ground(&rs.nominal));
@@ -672,6 +695,17 @@ pub fn calibrate_pair(
             (refinement, refine_scans, refined) = (how, n, rf);
             (xf, cf)
         }
+    };
+    // A corrected clock is known to its σ, and a timing error places the
+    // target along the reference's travel by the distance driven in it.
+    let cov = match (clock, motion_axis(&r.traj)) {
+        (Some(c), Some(u)) if c.applied => {
+            let span_s = r.traj.last().map_or(0, |l| l.stamp_ns - r.traj[0].stamp_ns) as f64 * 1e-9;
+            let along = travelled(&r.traj) / span_s.max(1e-3) * c.std_s;
+            let a = along * along;
+            cov + Matrix3::new(a * u.x * u.x, a * u.x * u.y, 0.0, a * u.x * u.y, a * u.y * u.y, 0.0, 0.0, 0.0, 0.0)
+        }
+        _ => cov,
     };
     // σ of z, roll, pitch (m, °, °) from the spread of the per-scan fits
     // over the road patches seen: what stands when the road model does not
@@ -749,6 +783,7 @@ pub fn calibrate_pair(
             excitation: ex,
             pairs: pstats,
             handeye_chi2_dof: he.map(|h| h.chi2_dof),
+            clock_offset: clock,
             handeye_estimate: he.map(|h| PlanarEstimate::new(&h.x, &h.cov)),
             refinement_estimate: refined,
             refinement,
@@ -768,6 +803,25 @@ pub fn calibrate_pair(
             },
         },
     })
+}
+
+/// A sensor's data with every stamp moved back by `offset_s` (its clock
+/// runs that much late).
+fn on_reference_clock(d: &SensorData, offset_s: f64) -> SensorData {
+    let mut d = d.clone();
+    for s in &mut d.traj {
+        s.stamp_ns = shifted(s.stamp_ns, offset_s);
+    }
+    for (t, _) in &mut d.grounds {
+        *t = shifted(*t, offset_s);
+    }
+    for (t, _, _) in &mut d.snapshots {
+        *t = shifted(*t, offset_s);
+    }
+    for s in &mut d.scans {
+        s.stamp_ns = shifted(s.stamp_ns, offset_s);
+    }
+    d
 }
 
 /// Map-level refinement (gpis-digest §8) of an excited hand-eye estimate:
@@ -808,7 +862,8 @@ fn refine_on_maps(
     // at σ 4.5 cm, the refinement 2 cm off, refused at d² 21; reported as
     // determined before.
     if d2 > cfg.refine.chi2_accept {
-        return (h.x, widened_to(&h.cov, &d), "rejected", rf.scans, own);
+        let cov = if cfg.refine.refusal_widens { widened_to(&h.cov, &d) } else { h.cov };
+        return (h.x, cov, "rejected", rf.scans, own);
     }
     // Fuse, do not replace. The weights are each estimate's observed
     // scatter: the hand-eye scaled by its own residuals (its pair

@@ -73,6 +73,10 @@ impl Config {
             ("calibration.track.odometry.regate_m", t.odometry.regate_m),
             ("calibration.pairs.interval_s", self.calibration.pairs.interval_s),
             ("calibration.pairs.step_s", self.calibration.pairs.step_s),
+            ("calibration.clock.max_offset_s", self.calibration.clock.max_offset_s),
+            ("calibration.clock.interval_s", self.calibration.clock.interval_s),
+            ("calibration.clock.significance", self.calibration.clock.significance),
+            ("calibration.clock.min_offset_s", self.calibration.clock.min_offset_s),
             ("calibration.refine.gate_m", self.calibration.refine.gate_m),
             ("calibration.refine.chi2_accept", self.calibration.refine.chi2_accept),
             ("calibration.refine.scan_interval_s", self.calibration.refine.scan_interval_s),
@@ -92,6 +96,10 @@ impl Config {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(k, "must be a positive number");
             }
+        }
+        if self.calibration.clock.max_offset_s > 1.0 {
+            // The search is a 1 ms grid: a second each way is 2,000 costs.
+            return bad("calibration.clock.max_offset_s", "must be at most 1 s");
         }
         if t.map.max_cells < 16 {
             return bad("calibration.track.map.max_cells", "must be at least 16");

@@ -717,11 +717,19 @@ fn pair_thread(
     // after a knock disagree by the knock. The jackknife would report that
     // as noise and leave the knocked DoF undetermined (measured: the demo's
     // knock alerted 40 s after it instead of 16 s, and not applied); the
-    // drift test and the epochs are what handle a change here.
+    // drift test and the epochs are what handle a change here. For the
+    // same reason a refinement refused by the hand-eye does not widen its
+    // σ here: the maps and the pairs of a straddling window disagree by the
+    // knock (with the widening the demo's knock was alerted 31 s after it,
+    // not 17 s).
     let window_cal = crate::calibrate::CalibrationConfig {
         handeye: crate::handeye::HandEyeConfig {
             jackknife_blocks: 0,
             ..cfg.calibration.handeye
+        },
+        refine: crate::refine::RefineConfig {
+            refusal_widens: false,
+            ..cfg.calibration.refine
         },
         ..cfg.calibration
     };

@@ -155,6 +155,16 @@ fn parse_mount(s: &str) -> std::result::Result<(String, PoseDeg), String> {
     Ok((name.trim().to_string(), parse_pose(pose)?))
 }
 
+/// "NAME=SECONDS".
+fn parse_clock_error(s: &str) -> std::result::Result<(String, f64), String> {
+    let (name, v) = s.split_once('=').ok_or_else(|| format!("expected \"NAME=SECONDS\", got {s:?}"))?;
+    let e: f64 = v.trim().parse().map_err(|e| format!("{e}"))?;
+    if !e.is_finite() {
+        return Err(format!("not a finite number of seconds: {v:?}"));
+    }
+    Ok((name.trim().to_string(), e))
+}
+
 /// "highest,lowest" beam elevations in degrees.
 fn parse_elevation(s: &str) -> std::result::Result<(f64, f64), String> {
     let v: Vec<f64> = s
@@ -233,6 +243,10 @@ struct SimulateArgs {
     /// for a pitched-down LiDAR at the back of a van.
     #[arg(long = "mount", value_parser = parse_mount)]
     mounts: Vec<(String, PoseDeg)>,
+    /// A sensor's clock error, "NAME=SECONDS": its scans are stamped that
+    /// much late (negative: early); repeatable.
+    #[arg(long = "clock-error", value_parser = parse_clock_error, allow_hyphen_values = true)]
+    clock_errors: Vec<(String, f64)>,
     /// Deployed-extrinsic error of every target sensor, applied as truth·error.
     #[arg(long, value_parser = parse_pose)]
     nominal_error: Option<PoseDeg>,
@@ -281,6 +295,19 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         };
         s.truth = *pose;
         s.nominal = *pose;
+    }
+    for (name, e) in &a.clock_errors {
+        let Some(s) = sensors.iter_mut().find(|s| &s.name == name) else {
+            bail!(selfcal::error::Error::Input(format!(
+                "simulate: --clock-error {name}: no such sensor in the rig"
+            )));
+        };
+        if e.abs() > 1.0 {
+            bail!(selfcal::error::Error::Input(format!(
+                "simulate: --clock-error {name}: |{e}| s > 1 s"
+            )));
+        }
+        s.clock_error_s = *e;
     }
     o = o.with_sensors(sensors, &a.nominal_error.unwrap_or(sim::DEFAULT_NOMINAL_ERROR));
     if let (Some(at), Some(d)) = (a.change_at, a.change) {
@@ -664,6 +691,17 @@ fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
                     e.std_yaw_deg
                 );
             }
+        }
+        if let Some(c) = &r.details.clock_offset {
+            out!(
+                "  clock: {}'s stamps {:+.1} ± {:.1} ms against {}'s ({} yaw increments){}",
+                r.target,
+                c.offset_s * 1e3,
+                c.std_s * 1e3,
+                r.reference,
+                c.samples,
+                if c.applied { ", corrected" } else { "" }
+            );
         }
         if let Some(x) = &r.details.excitation {
             out!(

@@ -54,6 +54,9 @@ pub struct RefineConfig {
     /// χ²(3) bound for accepting a refinement against the hand-eye
     /// estimate (16.27 = 99.9 %).
     pub chi2_accept: f64,
+    /// A refinement refused by that bound raises the hand-eye's σ per DoF
+    /// to at least their disagreement: one of the two is wrong.
+    pub refusal_widens: bool,
     /// Seconds between the scans each sensor keeps for localisation in the
     /// other's map.
     pub scan_interval_s: f64,
@@ -79,6 +82,7 @@ impl Default for RefineConfig {
             radius_m: 60.0,
             min_points: 100,
             chi2_accept: 16.27,
+            refusal_widens: true,
             scan_interval_s: 0.5,
             facing_cos: 0.0,
             max_scan_sigma_m: 0.02,

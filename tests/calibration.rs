@@ -63,6 +63,9 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
     assert_eq!(full.status, Status::Converged, "{:?}", full.details);
     let (planar, yaw, delta) = errors(d, &full);
     eprintln!("full: planar {planar:.4} m, yaw {yaw:.4} deg, {delta:?}");
+    // The clocks agree, and the estimate leaves them alone.
+    let c = full.details.clock_offset.expect("clock offset");
+    assert!(!c.applied && c.offset_s.abs() < 1e-3, "{c:?}");
     // Targets: ≤ 1 cm and ≤ 0.02°; measured 2.8 mm and 0.005° (README).
     assert!(planar <= 0.01, "planar error {planar}");
     assert!(yaw <= 0.03, "yaw error {yaw}");
@@ -476,4 +479,28 @@ fn a_refinement_refused_as_inconsistent_widens_what_it_disagrees_on() {
     ] {
         assert!(!determined || e.abs() <= 3.0 * s, "{e} vs σ {s}: {delta:?} vs {:?}", r.std);
     }
+}
+
+#[test]
+fn a_late_clock_is_measured_from_the_rotations_and_corrected() {
+    // The rear's scans stamped 20 ms late (an unsynchronised clock, a
+    // driver's latency). Pairing poses by stamp put the rear where the
+    // front was 20 ms later: x 15 cm off at 8 m/s, "converged". The two
+    // tracks' yaw increments give the offset; corrected, the clean loop's
+    // targets hold.
+    let mut o = SimOptions::default();
+    o.sensors[1].clock_error_s = 0.02;
+    let d = drive("calclock", &o);
+    let r = run(d.path(), Method::Full);
+    let (planar, yaw, delta) = errors(d.path(), &r);
+    let c = r.details.clock_offset.expect("clock offset");
+    eprintln!("rear 20 ms late: {c:?}, {delta:?}, std {:?}", r.std);
+    assert!(c.applied && (c.offset_s - 0.02).abs() < 1e-3 && c.std_s < 2e-3, "{c:?}");
+    assert_eq!(r.status, Status::Converged, "{:?}", r.details);
+    assert!(planar <= 0.01 && yaw <= 0.02, "{delta:?}");
+    assert!(
+        delta.x.abs() <= 3.0 * r.std.x && delta.y.abs() <= 3.0 * r.std.y,
+        "{delta:?} vs {:?}",
+        r.std
+    );
 }

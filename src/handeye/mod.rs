@@ -3,6 +3,7 @@
 //! Levenberg–Marquardt refinement of X = (x, y, yaw) in A X = X B, and the
 //! excitation metrics that say which DoF the data determined.
 
+pub mod clock;
 pub mod drift;
 pub mod pairs;
 pub mod solve;

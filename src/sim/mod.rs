@@ -28,6 +28,9 @@ pub struct SimSensor {
     pub nominal: PoseDeg,
     /// Stamp offset from the common scan clock (s): sensors need not share stamps.
     pub stamp_offset_s: f64,
+    /// Error of this sensor's clock (s): a scan taken at t is stamped
+    /// t + error (an unsynchronised clock, a driver's latency).
+    pub clock_error_s: f64,
 }
 
 /// Everything that defines a simulated drive.
@@ -135,6 +138,7 @@ impl Rig {
             truth,
             nominal: truth,
             stamp_offset_s,
+            clock_error_s: 0.0,
         };
         let p = |x, y, z, roll_deg, pitch_deg, yaw_deg| PoseDeg {
             x,
@@ -422,7 +426,8 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
                         let mut rng = Rng::fork(o.seed, k as u64);
                         render_scan(o, world, si, t, &mut rng, &mut pts);
                         encode_points(&pts, fields, &mut buf);
-                        let p = writer.dir().join(&o.sensors[si].name).join(format!("{}.bin", stamp_ns(t)));
+                        let stamp = stamp_ns(t + o.sensors[si].clock_error_s);
+                        let p = writer.dir().join(&o.sensors[si].name).join(format!("{stamp}.bin"));
                         std::fs::write(&p, &buf).map_err(|e| crate::error::Error::io(&p, e))?;
                         n += pts.len() as u64;
                     }
@@ -440,7 +445,10 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
         let poses: Vec<tum::TimedPose> = (0..nscan)
             .map(|i| {
                 let t = i as f64 / o.rate_hz + s.stamp_offset_s;
-                (stamp_ns(t) as f64 * 1e-9, world.vehicle(t) * truth_at(o, si, t).to_iso())
+                (
+                    stamp_ns(t + s.clock_error_s) as f64 * 1e-9,
+                    world.vehicle(t) * truth_at(o, si, t).to_iso(),
+                )
             })
             .collect();
         tum::write(&dir.join(format!("{}.tum", s.name)), &poses)?;
@@ -454,7 +462,8 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
 
 /// Absolute stamp (ns) of simulation time `t` (s).
 pub fn stamp_ns(t: f64) -> u64 {
-    START_NS + (t * 1e9).round() as u64
+    // Signed: a clock that runs behind stamps the first scans before t = 0.
+    (START_NS as i64 + (t * 1e9).round() as i64) as u64
 }
 
 #[cfg(test)]

@@ -1,0 +1,282 @@
+//! The offset between two sensors' clocks, from their rotations. A rigid
+//! rig turns as one body: over any interval both sensors turn by the same
+//! angle, whatever X is (θ_A = θ_B). A target whose stamps run δ late turns
+//! by what the reference turned δ earlier, so matching the two tracks'
+//! yaw increments over a shifted window measures δ, from the changes of
+//! the yaw rate (turn entries and exits); a straight or a steady arc
+//! carries no timing.
+//!
+//! Why it matters: the motion pairs and the refinement take both sensors'
+//! poses at the same stamp. With δ unaccounted, the refinement places the
+//! target where the reference was δ later, v·δ along the travel (8 mm per
+//! millisecond at 8 m/s), and the pairs' arcs disagree by as much.
+
+use super::pairs::TrajSample;
+use crate::geometry::{wrap_angle, Se2};
+
+/// Clock-offset estimation settings.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ClockConfig {
+    /// Estimate the offset and, when it is significant, correct the target's
+    /// stamps by it before the pairs and the refinement.
+    pub enabled: bool,
+    /// Largest offset searched (s).
+    pub max_offset_s: f64,
+    /// Interval of the yaw increments compared (s).
+    pub interval_s: f64,
+    /// Applied only beyond this many σ (and `min_offset_s`).
+    pub significance: f64,
+    /// Applied only beyond this size (s): below it, the stamps stand.
+    pub min_offset_s: f64,
+}
+
+impl Default for ClockConfig {
+    fn default() -> Self {
+        ClockConfig {
+            enabled: true,
+            max_offset_s: 0.25,
+            interval_s: 0.5,
+            significance: 4.0,
+            min_offset_s: 0.5e-3,
+        }
+    }
+}
+
+/// What the rotations say about the target's clock.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ClockOffset {
+    /// The target's stamps run this much late (s; negative: early).
+    pub offset_s: f64,
+    /// Its σ (s).
+    pub std_s: f64,
+    /// Yaw increments compared.
+    pub samples: usize,
+    /// Whether the target's stamps were corrected by it.
+    pub applied: bool,
+}
+
+/// Grid step of the search (s); refined by a parabola through the best
+/// three.
+const STEP_S: f64 = 1e-3;
+
+/// Residuals beyond this (rad) count at this: a failed registration's step
+/// must not pick the offset.
+const TRUNCATE_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
+
+/// The pose at `t` (ns; `None` before or beyond the track), interpolated.
+/// The target is taken as it is, failed registrations too: the truncation
+/// bounds what a bad step can do.
+fn yaw_at(tr: &[TrajSample], t: i128) -> Option<Se2> {
+    if t < 0 {
+        return None;
+    }
+    let t = t as u64;
+    let i = tr.partition_point(|s| s.stamp_ns <= t);
+    if i == 0 || i >= tr.len() {
+        return None;
+    }
+    let (a, b) = (&tr[i - 1], &tr[i]);
+    Some(
+        a.pose
+            .interpolate(&b.pose, (t - a.stamp_ns) as f64 / (b.stamp_ns - a.stamp_ns) as f64),
+    )
+}
+
+/// Estimates how late the target's stamps run against the reference's.
+/// `None` when the tracks share too little time to compare.
+pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &ClockConfig) -> Option<ClockOffset> {
+    let (t0, t1) = (target.first()?.stamp_ns as i128, target.last()?.stamp_ns as i128);
+    let max = (cfg.max_offset_s * 1e9) as i128;
+    let lag = (cfg.interval_s * 1e9) as i128;
+    // Reference increments over [t, t + lag] between two registered poses,
+    // wherever the target covers them at every offset searched.
+    let mut keys: Vec<(i128, f64)> = Vec::new();
+    for (i, a) in reference.iter().enumerate() {
+        let t = a.stamp_ns as i128;
+        if !a.ok || t - max < t0 || t + lag + max > t1 {
+            continue;
+        }
+        // The window must end on a registered pose not far past it.
+        let j = reference[i..].partition_point(|s| (s.stamp_ns as i128) < t + lag) + i;
+        if !reference.get(j).is_some_and(|b| b.ok && b.stamp_ns as i128 - t <= lag + lag / 4) {
+            continue;
+        }
+        let Some(end) = yaw_at(reference, t + lag) else { continue };
+        keys.push((t, wrap_angle(end.theta - a.pose.theta)));
+    }
+    if keys.len() < 20 {
+        return None;
+    }
+    let increments = |d: i128| -> Vec<f64> {
+        keys.iter()
+            .map(|&(t, a)| match (yaw_at(target, t + d), yaw_at(target, t + lag + d)) {
+                (Some(p), Some(q)) => wrap_angle(q.theta - p.theta) - a,
+                _ => TRUNCATE_RAD,
+            })
+            .collect()
+    };
+    let cost = |d: i128| -> f64 { increments(d).iter().map(|r| r.abs().min(TRUNCATE_RAD).powi(2)).sum() };
+    let step = (STEP_S * 1e9) as i128;
+    let n = (max / step) as i64;
+    let costs: Vec<f64> = (-n..=n).map(|k| cost(k as i128 * step)).collect();
+    let (kbest, _) = costs.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+    // The parabola through the best grid point and its neighbours.
+    let frac = if kbest > 0 && kbest + 1 < costs.len() {
+        let (cm, c0, cp) = (costs[kbest - 1], costs[kbest], costs[kbest + 1]);
+        let den = cm - 2.0 * c0 + cp;
+        if den > 0.0 {
+            (0.5 * (cm - cp) / den).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        }
+    } else {
+        0.0
+    };
+    let offset_s = ((kbest as i64 - n) as f64 + frac) * STEP_S;
+    // σ from the offsets the data cannot tell from the best one. Moving δ
+    // slides the target's registration noise under the interpolation, so
+    // the cost wanders even where the motion carries no timing: a
+    // straight drive's best δ is noise (one "found" 70 ms at a profile σ of
+    // 7 ms). An offset stays in the set while its cost exceeds the best
+    // one's by less than two standard errors of that excess, taken over
+    // 1 s blocks of increments (they overlap and share drift); the set's
+    // half-width is 2σ. A straight or a steady arc keeps every offset in.
+    let d = (offset_s * 1e9).round() as i128;
+    let best: Vec<f64> = increments(d).iter().map(|r| r.abs().min(TRUNCATE_RAD).powi(2)).collect();
+    let m = increments(d).iter().filter(|r| r.abs() < TRUNCATE_RAD).count();
+    if m < 20 {
+        return None;
+    }
+    let period = (keys[keys.len() - 1].0 - keys[0].0) as f64 / (keys.len() - 1) as f64;
+    let block = ((1e9 / period).round() as usize).max(1);
+    let mut half = 0.0f64;
+    for k in -n..=n {
+        let dk = k as f64 * STEP_S - offset_s;
+        if dk.abs() <= half {
+            continue;
+        }
+        let q: Vec<f64> = increments(k as i128 * step)
+            .iter()
+            .map(|r| r.abs().min(TRUNCATE_RAD).powi(2))
+            .collect();
+        let sums: Vec<f64> = q
+            .chunks(block)
+            .zip(best.chunks(block))
+            .map(|(a, b)| a.iter().sum::<f64>() - b.iter().sum::<f64>())
+            .collect();
+        let excess: f64 = sums.iter().sum();
+        let mean = excess / sums.len() as f64;
+        let se = (sums.iter().map(|s| (s - mean).powi(2)).sum::<f64>() * sums.len() as f64 / (sums.len() - 1).max(1) as f64).sqrt();
+        if excess < 2.0 * se {
+            half = dk.abs();
+        }
+    }
+    let std_s = (0.5 * half).max(STEP_S / 2.0);
+    let applied = cfg.enabled && offset_s.abs() > (cfg.significance * std_s).max(cfg.min_offset_s);
+    Some(ClockOffset {
+        offset_s,
+        std_s,
+        samples: m,
+        applied,
+    })
+}
+
+/// A target stamp moved back by `offset_s` onto the reference's clock.
+pub fn shifted(stamp_ns: u64, offset_s: f64) -> u64 {
+    (stamp_ns as i128 - (offset_s * 1e9).round() as i128).max(0) as u64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Matrix3;
+
+    /// A drive at 8 m/s with turns whose yaw rate ramps in and out over 1 s,
+    /// sampled at 10 Hz from `t0`, with registration noise in yaw.
+    fn track(t0_s: f64, late_s: f64, noise_rad: f64, seed: u64) -> Vec<TrajSample> {
+        let mut rng = crate::sim::rng::Rng::fork(seed, 0);
+        let rate = |t: f64| -> f64 {
+            // Turns of 90° every 15 s: 1 s ramp up, 1.4 s at the peak, 1 s down.
+            let u = t.rem_euclid(15.0) - 5.0;
+            let peak = 0.66;
+            if !(0.0..3.4).contains(&u) {
+                0.0
+            } else if u < 1.0 {
+                peak * u
+            } else if u < 2.4 {
+                peak
+            } else {
+                peak * (3.4 - u)
+            }
+        };
+        let (mut x, mut y, mut th, mut t) = (0.0, 0.0, 0.0, 0.0);
+        let dt = 1e-3;
+        let mut out = Vec::new();
+        let mut next = t0_s;
+        while t < 60.0 {
+            if t >= next {
+                let z = noise_rad * rng.normal();
+                out.push(TrajSample {
+                    stamp_ns: crate::sim::stamp_ns(t + late_s),
+                    pose: Se2::new(x, y, th + z),
+                    cov: Matrix3::identity() * 1e-6,
+                    ok: true,
+                });
+                next += 0.1;
+            }
+            x += 8.0 * th.cos() * dt;
+            y += 8.0 * th.sin() * dt;
+            th += rate(t) * dt;
+            t += dt;
+        }
+        out
+    }
+
+    #[test]
+    fn finds_a_late_clock_and_leaves_a_true_one_alone() {
+        // 0.01° of registration noise per pose.
+        let r = track(0.0, 0.0, 1.7e-4, 1);
+        for (i, late) in [0.0, 0.004, -0.012, 0.05].into_iter().enumerate() {
+            // Sampled at another phase of the scan clock, as real sensors are.
+            let t = track(0.037, late, 1.7e-4, 2 + i as u64);
+            let c = clock_offset(&r, &t, &ClockConfig::default()).unwrap();
+            assert!((c.offset_s - late).abs() < 0.5e-3, "{late}: {c:?}");
+            assert!(c.std_s < 1e-3, "{c:?}");
+            assert_eq!(c.applied, late != 0.0, "{late}: {c:?}");
+        }
+    }
+
+    #[test]
+    fn a_drive_without_turns_says_nothing() {
+        // Registration noise in yaw, 0.01°: alternating (periodic), or
+        // pseudo-random.
+        let straight = |late: f64, seed: u64| -> Vec<TrajSample> {
+            let mut rng = crate::sim::rng::Rng::fork(seed, 0);
+            (0..600)
+                .map(|k| TrajSample {
+                    stamp_ns: crate::sim::stamp_ns(k as f64 * 0.1 + late),
+                    pose: Se2::new(
+                        0.8 * k as f64,
+                        0.0,
+                        if seed == 0 {
+                            if k % 2 == 0 {
+                                1.7e-4
+                            } else {
+                                -1.7e-4
+                            }
+                        } else {
+                            1.7e-4 * rng.normal()
+                        },
+                    ),
+                    cov: Matrix3::identity() * 1e-6,
+                    ok: true,
+                })
+                .collect()
+        };
+        for seed in [0, 1, 2, 3] {
+            let c = clock_offset(&straight(0.0, seed), &straight(0.02, seed + 10), &ClockConfig::default());
+            assert!(c.is_none_or(|c| !c.applied && c.std_s > 0.01), "seed {seed}: {c:?}");
+        }
+    }
+}
