@@ -853,14 +853,14 @@ fn refine_on_maps(
     let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
     let d2 = (h.cov + cr).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
     // Accept only what stays consistent with the motion: an alignment
-    // that jumps to another minimum is refused.
-    // Refused, it still says something: two estimates from the same tracks
-    // that disagree beyond their σ mean one σ is wrong, and nothing here
-    // says which. The hand-eye stands, its σ per DoF at least the
-    // disagreement (correlations kept), as the vertical's two tracks are
-    // held. A left/right rig pitched 10° outward: the hand-eye's x 22 cm off
-    // at σ 4.5 cm, the refinement 2 cm off, refused at d² 21; reported as
-    // determined before.
+    // that jumps to another minimum is refused. Refused, it still says
+    // something: two estimates from the same tracks that disagree beyond
+    // their σ mean one σ is wrong, and nothing here says which. The
+    // hand-eye stands, its σ per DoF at least the disagreement
+    // (correlations kept), as the vertical's two tracks are held. A
+    // left/right rig pitched 10° outward: the hand-eye's x 22 cm off at σ
+    // 4.5 cm, the refinement 1.5 cm off, refused at d² 21; x was reported
+    // as determined before.
     if d2 > cfg.refine.chi2_accept {
         let cov = if cfg.refine.refusal_widens { widened_to(&h.cov, &d) } else { h.cov };
         return (h.x, cov, "rejected", rf.scans, own);

@@ -65,8 +65,6 @@ const STEP_S: f64 = 1e-3;
 const TRUNCATE_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 
 /// The pose at `t` (ns; `None` before or beyond the track), interpolated.
-/// The target is taken as it is, failed registrations too: the truncation
-/// bounds what a bad step can do.
 fn yaw_at(tr: &[TrajSample], t: i128) -> Option<Se2> {
     if t < 0 {
         return None;
@@ -81,6 +79,30 @@ fn yaw_at(tr: &[TrajSample], t: i128) -> Option<Se2> {
         a.pose
             .interpolate(&b.pose, (t - a.stamp_ns) as f64 / (b.stamp_ns - a.stamp_ns) as f64),
     )
+}
+
+/// Yaw along a track at increasing times: a cursor, not a search per
+/// lookup (the grid asks for every key at every offset). The target is
+/// taken as it is, failed registrations too: the truncation bounds what a
+/// bad step can do.
+struct YawCursor<'a> {
+    tr: &'a [TrajSample],
+    i: usize,
+}
+
+impl YawCursor<'_> {
+    /// Yaw at `t` (ns), not before the previous call's `t`; `None` outside the track.
+    fn at(&mut self, t: i128) -> Option<f64> {
+        while self.i < self.tr.len() && (self.tr[self.i].stamp_ns as i128) <= t {
+            self.i += 1;
+        }
+        if self.i == 0 || self.i >= self.tr.len() {
+            return None;
+        }
+        let (a, b) = (&self.tr[self.i - 1], &self.tr[self.i]);
+        let u = (t - a.stamp_ns as i128) as f64 / (b.stamp_ns - a.stamp_ns) as f64;
+        Some(a.pose.theta + u * wrap_angle(b.pose.theta - a.pose.theta))
+    }
 }
 
 /// Estimates how late the target's stamps run against the reference's.
@@ -108,22 +130,37 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
     if keys.len() < 20 {
         return None;
     }
-    let increments = |d: i128| -> Vec<f64> {
-        keys.iter()
-            .map(|&(t, a)| match (yaw_at(target, t + d), yaw_at(target, t + lag + d)) {
-                (Some(p), Some(q)) => wrap_angle(q.theta - p.theta) - a,
-                _ => TRUNCATE_RAD,
-            })
-            .collect()
-    };
-    let cost = |d: i128| -> f64 { increments(d).iter().map(|r| r.abs().min(TRUNCATE_RAD).powi(2)).sum() };
+    let period = (keys[keys.len() - 1].0 - keys[0].0) as f64 / (keys.len() - 1) as f64;
+    // 1 s blocks of increments: they overlap and share drift.
+    let block = ((1e9 / period).round() as usize).max(1);
+    let nblocks = keys.len().div_ceil(block);
     let step = (STEP_S * 1e9) as i128;
     let n = (max / step) as i64;
-    let costs: Vec<f64> = (-n..=n).map(|k| cost(k as i128 * step)).collect();
-    let (kbest, _) = costs.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+    let grid = (2 * n + 1) as usize;
+    // Per offset on the grid: the truncated cost, the residuals inside the
+    // truncation, and the cost per block. Each key walks the grid once
+    // with two cursors into the target.
+    let mut cost = vec![0.0; grid];
+    let mut inside = vec![0usize; grid];
+    let mut blocks = vec![0.0; grid * nblocks];
+    for (k, &(t, a)) in keys.iter().enumerate() {
+        let (mut p, mut q) = (YawCursor { tr: target, i: 0 }, YawCursor { tr: target, i: 0 });
+        for g in 0..grid {
+            let d = (g as i64 - n) as i128 * step;
+            let r = match (p.at(t + d), q.at(t + lag + d)) {
+                (Some(y0), Some(y1)) => wrap_angle(y1 - y0 - a).abs(),
+                _ => TRUNCATE_RAD,
+            };
+            let c = r.min(TRUNCATE_RAD).powi(2);
+            cost[g] += c;
+            inside[g] += usize::from(r < TRUNCATE_RAD);
+            blocks[g * nblocks + k / block] += c;
+        }
+    }
+    let (kbest, _) = cost.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
     // The parabola through the best grid point and its neighbours.
-    let frac = if kbest > 0 && kbest + 1 < costs.len() {
-        let (cm, c0, cp) = (costs[kbest - 1], costs[kbest], costs[kbest + 1]);
+    let frac = if kbest > 0 && kbest + 1 < grid {
+        let (cm, c0, cp) = (cost[kbest - 1], cost[kbest], cost[kbest + 1]);
         let den = cm - 2.0 * c0 + cp;
         if den > 0.0 {
             (0.5 * (cm - cp) / den).clamp(-0.5, 0.5)
@@ -134,40 +171,33 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
         0.0
     };
     let offset_s = ((kbest as i64 - n) as f64 + frac) * STEP_S;
+    let m = inside[kbest];
+    if m < 20 {
+        return None;
+    }
     // σ from the offsets the data cannot tell from the best one. Moving δ
     // slides the target's registration noise under the interpolation, so
     // the cost wanders even where the motion carries no timing: a
     // straight drive's best δ is noise (one "found" 70 ms at a profile σ of
     // 7 ms). An offset stays in the set while its cost exceeds the best
-    // one's by less than two standard errors of that excess, taken over
-    // 1 s blocks of increments (they overlap and share drift); the set's
-    // half-width is 2σ. A straight or a steady arc keeps every offset in.
-    let d = (offset_s * 1e9).round() as i128;
-    let best: Vec<f64> = increments(d).iter().map(|r| r.abs().min(TRUNCATE_RAD).powi(2)).collect();
-    let m = increments(d).iter().filter(|r| r.abs() < TRUNCATE_RAD).count();
-    if m < 20 {
-        return None;
-    }
-    let period = (keys[keys.len() - 1].0 - keys[0].0) as f64 / (keys.len() - 1) as f64;
-    let block = ((1e9 / period).round() as usize).max(1);
+    // one's by less than two standard errors of that excess, over the 1 s
+    // blocks; the set's half-width is 2σ. A straight or a steady arc keeps
+    // every offset in.
+    let best = &blocks[kbest * nblocks..(kbest + 1) * nblocks];
     let mut half = 0.0f64;
-    for k in -n..=n {
-        let dk = k as f64 * STEP_S - offset_s;
+    for g in 0..grid {
+        let dk = (g as i64 - n) as f64 * STEP_S - offset_s;
         if dk.abs() <= half {
             continue;
         }
-        let q: Vec<f64> = increments(k as i128 * step)
+        let sums: Vec<f64> = blocks[g * nblocks..(g + 1) * nblocks]
             .iter()
-            .map(|r| r.abs().min(TRUNCATE_RAD).powi(2))
-            .collect();
-        let sums: Vec<f64> = q
-            .chunks(block)
-            .zip(best.chunks(block))
-            .map(|(a, b)| a.iter().sum::<f64>() - b.iter().sum::<f64>())
+            .zip(best)
+            .map(|(a, b)| a - b)
             .collect();
         let excess: f64 = sums.iter().sum();
-        let mean = excess / sums.len() as f64;
-        let se = (sums.iter().map(|s| (s - mean).powi(2)).sum::<f64>() * sums.len() as f64 / (sums.len() - 1).max(1) as f64).sqrt();
+        let mean = excess / nblocks as f64;
+        let se = (sums.iter().map(|s| (s - mean).powi(2)).sum::<f64>() * nblocks as f64 / (nblocks - 1).max(1) as f64).sqrt();
         if excess < 2.0 * se {
             half = dk.abs();
         }
