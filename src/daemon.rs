@@ -871,7 +871,9 @@ fn pair_thread(
                             pair = %pair, stamp_ns = now, suspect = d.suspect, pending_apply, d2 = format!("{d2:.1}"), threshold = format!("{thr:.1}"),
                             conclusive = rt.conclusive, status = ?res.status, x = res.extrinsic.x, y = res.extrinsic.y,
                             z = res.extrinsic.z, roll = res.extrinsic.roll_deg, pitch = res.extrinsic.pitch_deg, yaw = res.extrinsic.yaw_deg,
-                            std = ?sd.map(|v| (v * 1e4).round() / 1e4), ?observable, "window estimate"
+                            std = ?sd.map(|v| (v * 1e4).round() / 1e4), ?observable,
+                            clock_ms = ?res.details.clock_offset.map(|c| (format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3), c.applied)),
+                            "window estimate"
                         );
                         if pending_apply {
                             // The change is confirmed: the epoch's estimate replaces what it
