@@ -43,6 +43,25 @@ fn run(dir: &std::path::Path, method: Method) -> CalibrationResult {
     calibrate(&rec, &CalibrationConfig::default(), method, &|_| {}).unwrap().remove(0)
 }
 
+/// Every DoF the result calls determined (the planar ones, and with
+/// `vertical` z, roll and pitch too) is within 3σ of the truth.
+fn assert_determined_within_3_sigma(r: &CalibrationResult, delta: &PoseDeg, vertical: bool) {
+    let ob = r.details.observable;
+    let planar = [
+        (ob.x, delta.x, r.std.x),
+        (ob.y, delta.y, r.std.y),
+        (ob.yaw, delta.yaw_deg, r.std.yaw_deg),
+    ];
+    let upright = [
+        (ob.z, delta.z, r.std.z),
+        (ob.roll, delta.roll_deg, r.std.roll_deg),
+        (ob.pitch, delta.pitch_deg, r.std.pitch_deg),
+    ];
+    for (determined, e, s) in planar.into_iter().chain(upright.into_iter().filter(|_| vertical)) {
+        assert!(!determined || e.abs() <= 3.0 * s, "{e} vs σ {s}: {delta:?} vs {:?}", r.std);
+    }
+}
+
 fn errors(dir: &std::path::Path, r: &CalibrationResult) -> (f64, f64, PoseDeg) {
     errors_of(dir, r, "front", "rear")
 }
@@ -433,17 +452,7 @@ fn a_reference_track_lost_in_open_land_gives_no_confident_vertical() {
     let (_, _, delta) = errors(d.path(), &r);
     eprintln!("slow figure-eight: {:?}, {delta:?}, std {:?}", r.details.observable, r.std);
     assert_ne!(r.status, Status::Converged);
-    let ob = r.details.observable;
-    for (determined, e, s) in [
-        (ob.x, delta.x, r.std.x),
-        (ob.y, delta.y, r.std.y),
-        (ob.yaw, delta.yaw_deg, r.std.yaw_deg),
-        (ob.z, delta.z, r.std.z),
-        (ob.roll, delta.roll_deg, r.std.roll_deg),
-        (ob.pitch, delta.pitch_deg, r.std.pitch_deg),
-    ] {
-        assert!(!determined || e.abs() <= 3.0 * s, "{e} vs σ {s}: {delta:?} vs {:?}", r.std);
-    }
+    assert_determined_within_3_sigma(&r, &delta, true);
 }
 
 #[test]
@@ -451,7 +460,7 @@ fn a_refinement_refused_as_inconsistent_widens_what_it_disagrees_on() {
     // Left/right roof-edge LiDARs pitched 10° outward, toward the road
     // beside the car: each sees the ground to 28 m and little of the
     // block, and the right track is poor in the turns. The hand-eye put x
-    // 22 cm off at σ 4.5 cm; the refinement, 2 cm off, was refused at d² 21
+    // 22 cm off at σ 4.5 cm; the refinement, 1.5 cm off, was refused at d² 21
     // and x was reported as determined. Now what is reported determined is
     // within 3σ, and x is not among it.
     let mut sensors = selfcal::sim::Rig::LeftRight.sensors();
@@ -471,14 +480,7 @@ fn a_refinement_refused_as_inconsistent_widens_what_it_disagrees_on() {
         r.status, r.details.observable, r.std
     );
     assert_ne!(r.status, Status::Converged, "{:?}", r.details);
-    let ob = r.details.observable;
-    for (determined, e, s) in [
-        (ob.x, delta.x, r.std.x),
-        (ob.y, delta.y, r.std.y),
-        (ob.yaw, delta.yaw_deg, r.std.yaw_deg),
-    ] {
-        assert!(!determined || e.abs() <= 3.0 * s, "{e} vs σ {s}: {delta:?} vs {:?}", r.std);
-    }
+    assert_determined_within_3_sigma(&r, &delta, false);
 }
 
 #[test]

@@ -12,7 +12,7 @@
 //! millisecond at 8 m/s), and the pairs' arcs disagree by as much.
 
 use super::pairs::TrajSample;
-use crate::geometry::{wrap_angle, Se2};
+use crate::geometry::wrap_angle;
 
 /// Clock-offset estimation settings.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -64,23 +64,6 @@ const STEP_S: f64 = 1e-3;
 /// must not pick the offset.
 const TRUNCATE_RAD: f64 = 0.5 * std::f64::consts::PI / 180.0;
 
-/// The pose at `t` (ns; `None` before or beyond the track), interpolated.
-fn yaw_at(tr: &[TrajSample], t: i128) -> Option<Se2> {
-    if t < 0 {
-        return None;
-    }
-    let t = t as u64;
-    let i = tr.partition_point(|s| s.stamp_ns <= t);
-    if i == 0 || i >= tr.len() {
-        return None;
-    }
-    let (a, b) = (&tr[i - 1], &tr[i]);
-    Some(
-        a.pose
-            .interpolate(&b.pose, (t - a.stamp_ns) as f64 / (b.stamp_ns - a.stamp_ns) as f64),
-    )
-}
-
 /// Yaw along a track at increasing times: a cursor, not a search per
 /// lookup (the grid asks for every key at every offset). The target is
 /// taken as it is, failed registrations too: the truncation bounds what a
@@ -124,7 +107,9 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
         if !reference.get(j).is_some_and(|b| b.ok && b.stamp_ns as i128 - t <= lag + lag / 4) {
             continue;
         }
-        let Some(end) = yaw_at(reference, t + lag) else { continue };
+        let Some(end) = crate::calibrate::pose_at(reference, (t + lag) as u64) else {
+            continue;
+        };
         keys.push((t, wrap_angle(end.theta - a.pose.theta)));
     }
     if keys.len() < 20 {
@@ -220,6 +205,7 @@ pub fn shifted(stamp_ns: u64, offset_s: f64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Se2;
     use nalgebra::Matrix3;
 
     /// A drive at 8 m/s with turns whose yaw rate ramps in and out over 1 s,
