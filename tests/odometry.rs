@@ -3,23 +3,32 @@
 
 mod common;
 
-use selfcal::eval::odometry_errors;
+use selfcal::eval::{odometry_errors, OdometryErrors};
 use selfcal::recording::{tum, Recording};
 use selfcal::sim::{simulate, SimOptions};
 
+/// Simulates `o` and returns each sensor's odometry errors against its truth.
+fn drive_errors(tag: &str, o: &SimOptions, sensors: &[&str]) -> Vec<OdometryErrors> {
+    let dir = common::TempDir::new(tag);
+    simulate(o, dir.path()).unwrap();
+    let rec = Recording::open(dir.path()).unwrap();
+    sensors
+        .iter()
+        .map(|s| {
+            let est = common::run_odometry(&rec, s);
+            let gt = tum::read(&dir.path().join(format!("{s}.tum"))).unwrap();
+            odometry_errors(&est, &gt)
+        })
+        .collect()
+}
+
 fn check(noise: f64, seed: u64, sensors: &[&str], max_trans_pct: f64, max_rot: f64, max_yaw_1s: Option<f64>) {
-    let dir = common::TempDir::new(&format!("odo{seed}"));
     let o = SimOptions {
         seed,
         range_noise: noise,
         ..SimOptions::default()
     };
-    simulate(&o, dir.path()).unwrap();
-    let rec = Recording::open(dir.path()).unwrap();
-    for s in sensors {
-        let est = common::run_odometry(&rec, s);
-        let gt = tum::read(&dir.path().join(format!("{s}.tum"))).unwrap();
-        let e = odometry_errors(&est, &gt);
+    for (s, e) in sensors.iter().zip(drive_errors(&format!("odo{seed}"), &o, sensors)) {
         eprintln!("noise {noise} {s}: {e:?}");
         assert!(e.segments > 400, "{e:?}");
         assert!(
@@ -58,17 +67,12 @@ fn a_slow_sparse_drive_does_not_slide_along_what_it_sees() {
     // slides (33 % drift over 10–100 m segments, 14° yaw RMS over 1 s with
     // `kinematic.enabled = false`); the vehicle's learned no-sideways-slip
     // prior holds it (0.8 %, 0.5°).
-    let dir = common::TempDir::new("odoslow");
     let mut o = SimOptions {
         speed: 3.0,
         ..SimOptions::default()
     };
     o.scene.density = 0.15;
-    simulate(&o, dir.path()).unwrap();
-    let rec = Recording::open(dir.path()).unwrap();
-    let est = common::run_odometry(&rec, "front");
-    let gt = tum::read(&dir.path().join("front.tum")).unwrap();
-    let e = odometry_errors(&est, &gt);
+    let e = drive_errors("odoslow", &o, &["front"])[0];
     eprintln!("slow front: {e:?}");
     assert!(e.segments > 300, "{e:?}");
     assert!(e.trans_pct <= 3.0, "relative translation {:.3} %", e.trans_pct);
@@ -84,18 +88,13 @@ fn a_pitched_sensor_is_reported_in_its_levelled_frame() {
     // off in heading (0.97 %, 0.35° RMS over 1 s). In the levelled frame:
     // 0.05 %, 0.03° (the truth's heading of a sensor tilted on a sloped
     // road is itself off by a few hundredths of a degree, hence 0.05°).
-    let dir = common::TempDir::new("odotilt");
     let mut o = SimOptions {
         duration_s: 30.0,
         ..SimOptions::default()
     };
     o.sensors[1].truth.pitch_deg = 8.0;
     o.sensors[1].nominal.pitch_deg = 8.0;
-    simulate(&o, dir.path()).unwrap();
-    let rec = Recording::open(dir.path()).unwrap();
-    let est = common::run_odometry(&rec, "rear");
-    let gt = tum::read(&dir.path().join("rear.tum")).unwrap();
-    let e = odometry_errors(&est, &gt);
+    let e = drive_errors("odotilt", &o, &["rear"])[0];
     eprintln!("pitched rear: {e:?}");
     assert!(e.segments > 100, "{e:?}");
     assert!(e.trans_pct <= 0.3, "relative translation {:.3} %", e.trans_pct);
