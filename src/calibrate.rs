@@ -6,7 +6,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::{iso_from_xyzrpy, se2_of_iso, tilt_rotation, PoseDeg, Se2};
 use crate::gpis::cell::SurfacePoint;
-use crate::handeye::clock::{clock_offset, shifted, ClockConfig, ClockOffset};
+use crate::handeye::clock::{clock_offset, or_carried, shifted, ClockConfig, ClockOffset};
 use crate::handeye::pairs::travelled;
 use crate::handeye::{motion_pairs, solve, Excitation, HandEyeConfig, HandEyeSolution, PairConfig, PairStats, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
@@ -635,7 +635,7 @@ pub fn calibrate(
             name: rec.meta.sensors[i].name.clone(),
             nominal: rec.meta.sensors[i].nominal,
         };
-        out.push(calibrate_pair(&info(ri), &info(ti), r, t, cfg, method)?);
+        out.push(calibrate_pair(&info(ri), &info(ti), r, t, cfg, method, None)?);
     }
     Ok(out)
 }
@@ -650,6 +650,7 @@ pub fn calibrate_pair(
     t: &SensorData,
     cfg: &CalibrationConfig,
     method: Method,
+    carried_clock: Option<ClockOffset>,
 ) -> Result<CalibrationResult> {
     if r.traj.len() < 2 || t.traj.len() < 2 {
         return Err(Error::Input(format!("sensors {:?} and {:?}: too few poses", rs.name, ts.name)));
@@ -663,9 +664,10 @@ pub fn calibrate_pair(
         )));
     }
     // The target's clock first: every later stage pairs the two sensors'
-    // poses by stamp.
+    // poses by stamp. An offset resolved on earlier data (the daemon's
+    // previous windows) stands unless these data resolve or contradict it.
     let clock = if cfg.clock.enabled {
-        clock_offset(&r.traj, &t.traj, &cfg.clock)
+        or_carried(clock_offset(&r.traj, &t.traj, &cfg.clock), carried_clock, &cfg.clock)
     } else {
         None
     };

@@ -20,6 +20,7 @@ use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, Method, ScanCa
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
+use crate::handeye::clock::{clock_offset, or_carried, ClockOffset};
 use crate::handeye::drift::chi2_survival;
 use crate::handeye::pairs::travelled;
 use crate::handeye::TrajSample;
@@ -42,6 +43,11 @@ use std::time::{Duration, Instant};
 
 /// How often every thread looks at the stop flag.
 const POLL: Duration = Duration::from_millis(100);
+
+/// Samples per sensor of the track the clock offset is timed on: 5 min at
+/// 10 Hz, a dozen turns or more in town where a window's 51 s hold two or
+/// three. 112 bytes a sample: 0.7 MB a pair, allocated at start.
+const CLOCK_TRACK: usize = 3000;
 
 /// What the daemon does with a confirmed drift.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -197,6 +203,10 @@ pub struct PairState {
     pub last_alert_pose: Option<PoseDeg>,
     /// The latest estimate and its σ.
     pub estimate: Option<(PoseDeg, PoseDeg, String)>,
+    /// The target's clock offset as last resolved. Kept across restarts:
+    /// what makes a clock run late (a driver stamping the end of the sweep,
+    /// a fixed transport delay) is in the setup, not in the drive.
+    pub clock: Option<ClockOffset>,
 }
 
 /// `state.json`.
@@ -712,6 +722,16 @@ fn pair_thread(
     let mut pending_dofs = [false; 6];
     let mut partially_applied = false;
     let mut epoch_from = 0u64;
+    // The target's clock offset as last resolved: a clock does not move
+    // with the mount, so it spans epochs (`clock::or_carried`).
+    let mut carried_clock = st.clock;
+    let mut clock_tracks = (
+        std::collections::VecDeque::with_capacity(CLOCK_TRACK),
+        std::collections::VecDeque::with_capacity(CLOCK_TRACK),
+    );
+    if let Some(c) = carried_clock {
+        tracing::info!(pair = %pair, offset_ms = c.offset_s * 1e3, std_ms = c.std_s * 1e3, "the target's clock offset from the saved state stands until data contradict it");
+    }
     // The window's estimates without the hand-eye's block jackknife: until
     // a change is confirmed, a window straddles it, and blocks before and
     // after a knock disagree by the knock. The jackknife would report that
@@ -769,12 +789,18 @@ fn pair_thread(
                 cov: m.update.cov,
                 ok: m.update.source != PoseSource::Predicted,
             };
-            if is_ref {
-                monitor.push_reference(s);
+            let (track, fresh) = if is_ref {
                 wr.push(&m, cfg.daemon.snapshots_kept);
+                (&mut clock_tracks.0, monitor.push_reference(s))
             } else {
-                monitor.push_target(s);
                 wt.push(&m, cfg.daemon.snapshots_kept);
+                (&mut clock_tracks.1, monitor.push_target(s))
+            };
+            if fresh {
+                if track.len() == CLOCK_TRACK {
+                    track.pop_front();
+                }
+                track.push_back(s);
             }
         }
         // A version someone else deployed (`selfcal store rollback`, an
@@ -840,6 +866,16 @@ fn pair_thread(
                 st.refinements += 1;
                 let cut = |v: &[TrajSample]| v.iter().filter(|s| s.stamp_ns >= from).copied().collect::<Vec<_>>();
                 let (r, t) = (wr.data(cut(&hr), from), wt.data(cut(&ht), from));
+                // The clock on minutes of turns, not on the window's few: it
+                // spans epochs, the mount does not move it.
+                if window_cal.clock.enabled {
+                    let long = clock_offset(
+                        clock_tracks.0.make_contiguous(),
+                        clock_tracks.1.make_contiguous(),
+                        &window_cal.clock,
+                    );
+                    carried_clock = or_carried(long, carried_clock, &window_cal.clock);
+                }
                 match calibrate_pair(
                     &info(&deployed_sensors, rs),
                     &info(&deployed_sensors, ts),
@@ -847,8 +883,12 @@ fn pair_thread(
                     &t,
                     &window_cal,
                     Method::Full,
+                    carried_clock,
                 ) {
                     Ok(res) => {
+                        // Unapplied here means these data contradicted the carried offset.
+                        carried_clock = res.details.clock_offset.filter(|c| c.applied);
+                        st.clock = carried_clock;
                         let o = res.details.observable;
                         let observable = [o.x, o.y, o.z, o.roll, o.pitch, o.yaw];
                         let delta = pose_delta(&res.extrinsic, &deployed);
@@ -872,7 +912,7 @@ fn pair_thread(
                             conclusive = rt.conclusive, status = ?res.status, x = res.extrinsic.x, y = res.extrinsic.y,
                             z = res.extrinsic.z, roll = res.extrinsic.roll_deg, pitch = res.extrinsic.pitch_deg, yaw = res.extrinsic.yaw_deg,
                             std = ?sd.map(|v| (v * 1e4).round() / 1e4), ?observable,
-                            clock_ms = ?res.details.clock_offset.map(|c| (format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3), c.applied)),
+                            clock_ms = ?res.details.clock_offset.map(|c| (format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3), c.applied, c.carried)),
                             "window estimate"
                         );
                         if pending_apply {
