@@ -86,10 +86,35 @@ impl YawCursor<'_> {
         if self.i == 0 || self.i >= self.tr.len() {
             return None;
         }
-        let (a, b) = (&self.tr[self.i - 1], &self.tr[self.i]);
-        let u = (t - a.stamp_ns as i128) as f64 / (b.stamp_ns - a.stamp_ns) as f64;
-        Some(a.pose.theta + u * wrap_angle(b.pose.theta - a.pose.theta))
+        Some(hermite_yaw(self.tr, self.i, t))
     }
+}
+
+/// Yaw at `t` between samples `i − 1` and `i`, on the cubic Hermite
+/// through them with three-point slopes (exact on a quadratic). Linear
+/// interpolation is off by u(1 − u)/2 · h² · θ̈ between samples h apart,
+/// and two sensors sampled at different phases are off differently: at
+/// 5 Hz, turn entries at 0.66 rad/s² put that at up to 3 mrad, what
+/// 5 ms of clock makes at the turn's yaw rate, and an on-time rear 50 ms
+/// out of phase read +7.5 ± 1.3 ms, corrected, x 5.2 cm off.
+fn hermite_yaw(tr: &[TrajSample], i: usize, t: i128) -> f64 {
+    let (a, b) = (&tr[i - 1], &tr[i]);
+    let h = (b.stamp_ns - a.stamp_ns) as f64;
+    let u = (t - a.stamp_ns as i128) as f64 / h;
+    let dy = wrap_angle(b.pose.theta - a.pose.theta);
+    // Slope at a sample from its neighbours' chords, weighted by the other
+    // chord's length; a track's end takes the chord.
+    let slope = |h0: f64, d0: f64, h1: f64, d1: f64| (d0 / h0 * h1 + d1 / h1 * h0) / (h0 + h1);
+    let m0 = match i.checked_sub(2).map(|k| &tr[k]) {
+        Some(p) => slope((a.stamp_ns - p.stamp_ns) as f64, wrap_angle(a.pose.theta - p.pose.theta), h, dy),
+        None => dy / h,
+    };
+    let m1 = match tr.get(i + 1) {
+        Some(n) => slope(h, dy, (n.stamp_ns - b.stamp_ns) as f64, wrap_angle(n.pose.theta - b.pose.theta)),
+        None => dy / h,
+    };
+    let (u2, u3) = (u * u, u * u * u);
+    a.pose.theta + (u3 - 2.0 * u2 + u) * h * m0 + (3.0 * u2 - 2.0 * u3) * dy + (u3 - u2) * h * m1
 }
 
 /// Estimates how late the target's stamps run against the reference's.
@@ -101,6 +126,7 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
     // Reference increments over [t, t + lag] between two registered poses,
     // wherever the target covers them at every offset searched.
     let mut keys: Vec<(i128, f64)> = Vec::new();
+    let mut ends = YawCursor { tr: reference, i: 0 };
     for (i, a) in reference.iter().enumerate() {
         let t = a.stamp_ns as i128;
         if !a.ok || t - max < t0 || t + lag + max > t1 {
@@ -111,10 +137,10 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
         if !reference.get(j).is_some_and(|b| b.ok && b.stamp_ns as i128 - t <= lag + lag / 4) {
             continue;
         }
-        let Some(end) = crate::calibrate::pose_at(reference, (t + lag) as u64) else {
+        let Some(end) = ends.at(t + lag) else {
             continue;
         };
-        keys.push((t, wrap_angle(end.theta - a.pose.theta)));
+        keys.push((t, wrap_angle(end - a.pose.theta)));
     }
     if keys.len() < 20 {
         return None;
@@ -250,6 +276,11 @@ mod tests {
     /// A drive at 8 m/s with turns whose yaw rate ramps in and out over 1 s,
     /// sampled at 10 Hz from `t0`, with registration noise in yaw.
     fn track(t0_s: f64, late_s: f64, noise_rad: f64, seed: u64) -> Vec<TrajSample> {
+        track_at(0.1, t0_s, late_s, noise_rad, seed)
+    }
+
+    /// The same drive sampled every `period_s`.
+    fn track_at(period_s: f64, t0_s: f64, late_s: f64, noise_rad: f64, seed: u64) -> Vec<TrajSample> {
         let mut rng = crate::sim::rng::Rng::fork(seed, 0);
         let rate = |t: f64| -> f64 {
             // Turns of 90° every 15 s: 1 s ramp up, 1.4 s at the peak, 1 s down.
@@ -278,7 +309,7 @@ mod tests {
                     cov: Matrix3::identity() * 1e-6,
                     ok: true,
                 });
-                next += 0.1;
+                next += period_s;
             }
             x += 8.0 * th.cos() * dt;
             y += 8.0 * th.sin() * dt;
@@ -298,6 +329,19 @@ mod tests {
             let c = clock_offset(&r, &t, &ClockConfig::default()).unwrap();
             assert!((c.offset_s - late).abs() < 0.5e-3, "{late}: {c:?}");
             assert!(c.std_s < 1e-3, "{c:?}");
+            assert_eq!(c.applied, late != 0.0, "{late}: {c:?}");
+        }
+    }
+
+    #[test]
+    fn a_slow_sensor_out_of_phase_is_not_read_as_late() {
+        // 5 Hz, the target sampled 50 ms after the reference: linear
+        // interpolation read the on-time clock as +7.5 ms late, applied.
+        let r = track_at(0.2, 0.0, 0.0, 1.7e-4, 1);
+        for (i, late) in [0.0, 0.02].into_iter().enumerate() {
+            let t = track_at(0.2, 0.05, late, 1.7e-4, 2 + i as u64);
+            let c = clock_offset(&r, &t, &ClockConfig::default()).unwrap();
+            assert!((c.offset_s - late).abs() < 1e-3, "{late}: {c:?}");
             assert_eq!(c.applied, late != 0.0, "{late}: {c:?}");
         }
     }
