@@ -698,12 +698,16 @@ pub fn calibrate_pair(
             (xf, cf)
         }
     };
-    // A corrected clock is known to its σ, and a timing error places the
-    // target along the reference's travel by the distance driven in it.
+    // A timing error places the target along the reference's travel by the
+    // distance driven in it. A corrected clock is known to its σ; one left
+    // alone may still be off by the offset the data point to but could not
+    // resolve (a few turns: +19.5 ± 135 ms on a 51 s window of a rear 20 ms
+    // late, whose x then converged 8.6 cm off at σ 2.5 cm), and a clock
+    // resolved near zero adds its fraction of a millisecond.
     let cov = match (clock, motion_axis(&r.traj)) {
-        (Some(c), Some(u)) if c.applied => {
+        (Some(c), Some(u)) => {
             let span_s = r.traj.last().map_or(0, |l| l.stamp_ns - r.traj[0].stamp_ns) as f64 * 1e-9;
-            let along = travelled(&r.traj) / span_s.max(1e-3) * c.std_s;
+            let along = travelled(&r.traj) / span_s.max(1e-3) * if c.applied { c.std_s } else { c.offset_s.abs() };
             let a = along * along;
             cov + Matrix3::new(a * u.x * u.x, a * u.x * u.y, 0.0, a * u.x * u.y, a * u.y * u.y, 0.0, 0.0, 0.0, 0.0)
         }
