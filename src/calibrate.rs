@@ -698,21 +698,7 @@ pub fn calibrate_pair(
             (xf, cf)
         }
     };
-    // A timing error places the target along the reference's travel by the
-    // distance driven in it. A corrected clock is known to its σ; one left
-    // alone may still be off by the offset the data point to but could not
-    // resolve (a few turns: +19.5 ± 135 ms on a 51 s window of a rear 20 ms
-    // late, whose x then converged 8.6 cm off at σ 2.5 cm), and a clock
-    // resolved near zero adds its fraction of a millisecond.
-    let cov = match (clock, motion_axis(&r.traj)) {
-        (Some(c), Some(u)) => {
-            let span_s = r.traj.last().map_or(0, |l| l.stamp_ns - r.traj[0].stamp_ns) as f64 * 1e-9;
-            let along = travelled(&r.traj) / span_s.max(1e-3) * if c.applied { c.std_s } else { c.offset_s.abs() };
-            let a = along * along;
-            cov + Matrix3::new(a * u.x * u.x, a * u.x * u.y, 0.0, a * u.x * u.y, a * u.y * u.y, 0.0, 0.0, 0.0, 0.0)
-        }
-        _ => cov,
-    };
+    let cov = cov + clock_covariance(clock.as_ref(), &r.traj);
     // σ of z, roll, pitch (m, °, °) from the spread of the per-scan fits
     // over the road patches seen: what stands when the road model does not
     // run (the road model's mounts keep the summaries' σ, and it runs only
@@ -809,6 +795,23 @@ pub fn calibrate_pair(
             },
         },
     })
+}
+
+/// The planar covariance a clock adds: a timing error places the target
+/// along the reference's travel by the distance driven in it. A corrected
+/// clock is known to its σ; one left alone may still be off by the offset
+/// the data point to but could not resolve (a few turns: +19.9 ± 135 ms on
+/// a 51 s daemon window of a rear 20 ms late, whose x then converged
+/// 8.6 cm off at σ 2.5 cm), and a clock resolved near zero adds its
+/// fraction of a millisecond.
+fn clock_covariance(clock: Option<&ClockOffset>, reference: &[TrajSample]) -> Matrix3<f64> {
+    let (Some(c), Some(u), Some(first), Some(last)) = (clock, motion_axis(reference), reference.first(), reference.last()) else {
+        return Matrix3::zeros();
+    };
+    let span_s = (last.stamp_ns - first.stamp_ns) as f64 * 1e-9;
+    let along = travelled(reference) / span_s.max(1e-3) * if c.applied { c.std_s } else { c.offset_s.abs() };
+    let a = along * along;
+    Matrix3::new(a * u.x * u.x, a * u.x * u.y, 0.0, a * u.x * u.y, a * u.y * u.y, 0.0, 0.0, 0.0, 0.0)
 }
 
 /// A sensor's data with every stamp moved back by `offset_s` (its clock
@@ -1001,6 +1004,35 @@ fn pca_normals(cloud: &[nalgebra::Vector2<f64>]) -> Vec<Option<nalgebra::Vector2
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn a_clock_widens_along_the_travel_by_its_sigma_or_by_what_it_left_alone() {
+        use crate::handeye::clock::ClockOffset;
+        // 8 m/s along the reference's x for 10 s.
+        let traj: Vec<TrajSample> = (0..=100)
+            .map(|k| TrajSample {
+                stamp_ns: k * 100_000_000,
+                pose: crate::geometry::Se2::new(0.8 * k as f64, 0.0, 0.0),
+                cov: Matrix3::identity() * 1e-6,
+                ok: true,
+            })
+            .collect();
+        let c = |offset_s: f64, std_s: f64, applied: bool| ClockOffset {
+            offset_s,
+            std_s,
+            samples: 100,
+            applied,
+            carried: false,
+        };
+        let sx = |c: Option<ClockOffset>| {
+            let m = super::clock_covariance(c.as_ref(), &traj);
+            assert!(m[(1, 1)].abs() < 1e-12 && m[(2, 2)] == 0.0 && m[(0, 1)].abs() < 1e-12, "{m}");
+            m[(0, 0)].sqrt()
+        };
+        assert!((sx(Some(c(0.02, 0.001, true))) - 0.008).abs() < 1e-6);
+        assert!((sx(Some(c(0.0195, 0.135, false))) - 0.156).abs() < 1e-6);
+        assert_eq!(sx(None), 0.0);
+    }
+
     use super::*;
 
     #[test]
