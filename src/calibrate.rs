@@ -1004,9 +1004,10 @@ fn pca_normals(cloud: &[nalgebra::Vector2<f64>]) -> Vec<Option<nalgebra::Vector2
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
     #[test]
     fn a_clock_widens_along_the_travel_by_its_sigma_or_by_what_it_left_alone() {
-        use crate::handeye::clock::ClockOffset;
         // 8 m/s along the reference's x for 10 s.
         let traj: Vec<TrajSample> = (0..=100)
             .map(|k| TrajSample {
@@ -1024,7 +1025,7 @@ mod tests {
             carried: false,
         };
         let sx = |c: Option<ClockOffset>| {
-            let m = super::clock_covariance(c.as_ref(), &traj);
+            let m = clock_covariance(c.as_ref(), &traj);
             assert!(m[(1, 1)].abs() < 1e-12 && m[(2, 2)] == 0.0 && m[(0, 1)].abs() < 1e-12, "{m}");
             m[(0, 0)].sqrt()
         };
@@ -1032,8 +1033,6 @@ mod tests {
         assert!((sx(Some(c(0.0195, 0.135, false))) - 0.156).abs() < 1e-6);
         assert_eq!(sx(None), 0.0);
     }
-
-    use super::*;
 
     #[test]
     fn a_disagreement_widens_only_the_dof_it_exceeds() {

@@ -886,7 +886,7 @@ fn pair_thread(
                     carried_clock,
                 ) {
                     Ok(res) => {
-                        // Unapplied here means these data contradicted the carried offset.
+                        // Not applied: nothing resolved yet, or these data contradicted the carried offset.
                         carried_clock = res.details.clock_offset.filter(|c| c.applied);
                         st.clock = carried_clock;
                         let o = res.details.observable;

@@ -245,7 +245,8 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
 /// estimate contradicts it. A sensor's clock does not move with its mount,
 /// and a short window (the daemon's 51 s hold two or three turns) cannot
 /// time its few turn entries to a millisecond, while 20 ms unaccounted put
-/// its refinement 9–14 cm off at a σ of 1–2.5 cm (README, Known limits).
+/// its refinement 8.6–13.5 cm off at a σ of 1.2–2.5 cm (README, "Clocks
+/// that disagree").
 /// A clock that does move (a resynchronised driver) shows as a
 /// contradiction or as a newly resolved offset, and replaces the carried
 /// one.
