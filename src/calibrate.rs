@@ -6,7 +6,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::{iso_from_xyzrpy, se2_of_iso, tilt_rotation, PoseDeg, Se2};
 use crate::gpis::cell::SurfacePoint;
-use crate::handeye::clock::{clock_offset, or_carried, shifted, ClockConfig, ClockOffset};
+use crate::handeye::clock::{clock_offset, shifted, ClockConfig, ClockOffset};
 use crate::handeye::pairs::travelled;
 use crate::handeye::{motion_pairs, solve, Excitation, HandEyeConfig, HandEyeSolution, PairConfig, PairStats, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
@@ -635,7 +635,7 @@ pub fn calibrate(
             name: rec.meta.sensors[i].name.clone(),
             nominal: rec.meta.sensors[i].nominal,
         };
-        out.push(calibrate_pair(&info(ri), &info(ti), r, t, cfg, method, None)?);
+        out.push(calibrate_pair(&info(ri), &info(ti), r, t, cfg, method)?);
     }
     Ok(out)
 }
@@ -650,7 +650,6 @@ pub fn calibrate_pair(
     t: &SensorData,
     cfg: &CalibrationConfig,
     method: Method,
-    carried_clock: Option<ClockOffset>,
 ) -> Result<CalibrationResult> {
     if r.traj.len() < 2 || t.traj.len() < 2 {
         return Err(Error::Input(format!("sensors {:?} and {:?}: too few poses", rs.name, ts.name)));
@@ -664,10 +663,11 @@ pub fn calibrate_pair(
         )));
     }
     // The target's clock first: every later stage pairs the two sensors'
-    // poses by stamp. An offset resolved on earlier data (the daemon's
-    // previous windows) stands unless these data resolve or contradict it.
+    // poses by stamp. (The daemon corrects the target's stamps as they
+    // arrive, by the offset its longer tracks resolved: what is left here
+    // is the residual.)
     let clock = if cfg.clock.enabled {
-        or_carried(clock_offset(&r.traj, &t.traj, &cfg.clock), carried_clock, &cfg.clock)
+        clock_offset(&r.traj, &t.traj, &cfg.clock)
     } else {
         None
     };
@@ -1022,7 +1022,6 @@ mod tests {
             std_s,
             samples: 100,
             applied,
-            carried: false,
         };
         let sx = |c: Option<ClockOffset>| {
             let m = clock_covariance(c.as_ref(), &traj);

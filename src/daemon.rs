@@ -20,7 +20,7 @@ use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, Method, ScanCa
 use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
-use crate::handeye::clock::{clock_offset, or_carried, ClockOffset};
+use crate::handeye::clock::{clock_offset, shifted, ClockOffset};
 use crate::handeye::drift::chi2_survival;
 use crate::handeye::pairs::travelled;
 use crate::handeye::TrajSample;
@@ -722,15 +722,21 @@ fn pair_thread(
     let mut pending_dofs = [false; 6];
     let mut partially_applied = false;
     let mut epoch_from = 0u64;
-    // The target's clock offset as last resolved: a clock does not move
-    // with the mount, so it spans epochs (`clock::or_carried`).
-    let mut carried_clock = st.clock;
+    // The target's clock, corrected as its messages arrive, by what the
+    // last minutes of both tracks resolved (`clock_tracks`, on the corrected
+    // stamps, measure what is left). Correcting at the door, not per
+    // window, because every consumer pairs by stamp: the drift test's
+    // motion pairs too, whose rotation gate rejects every turn at 50 ms
+    // (no window excited, so no refit, ever). A clock does not move with
+    // the mount: the offset spans epochs, and restarts (`state.json`).
+    let mut clock_shift: Option<ClockOffset> = st.clock.filter(|c| c.applied);
     let mut clock_tracks = (
         std::collections::VecDeque::with_capacity(CLOCK_TRACK),
         std::collections::VecDeque::with_capacity(CLOCK_TRACK),
     );
-    if let Some(c) = carried_clock {
-        tracing::info!(pair = %pair, offset_ms = c.offset_s * 1e3, std_ms = c.std_s * 1e3, "the target's clock offset from the saved state stands until data contradict it");
+    let mut next_clock_ns = 0u64;
+    if let Some(c) = clock_shift {
+        tracing::info!(pair = %pair, offset_ms = c.offset_s * 1e3, std_ms = c.std_s * 1e3, "the target's stamps are corrected by the clock offset saved in the state");
     }
     // The window's estimates without the hand-eye's block jackknife: until
     // a change is confirmed, a window straddles it, and blocks before and
@@ -782,7 +788,16 @@ fn pair_thread(
         }
         got.extend(rx_ref.try_iter().map(|m| (true, m)));
         got.extend(rx_tgt.try_iter().map(|m| (false, m)));
-        for (is_ref, m) in got {
+        for (is_ref, mut m) in got {
+            if let (false, Some(c)) = (is_ref, clock_shift) {
+                m.update.stamp_ns = shifted(m.update.stamp_ns, c.offset_s);
+                if let Some(sn) = &mut m.snapshot {
+                    sn.0 = shifted(sn.0, c.offset_s);
+                }
+                if let Some(sc) = &mut m.scan {
+                    sc.stamp_ns = shifted(sc.stamp_ns, c.offset_s);
+                }
+            }
             let s = TrajSample {
                 stamp_ns: m.update.stamp_ns,
                 pose: m.update.pose,
@@ -801,6 +816,37 @@ fn pair_thread(
                     track.pop_front();
                 }
                 track.push_back(s);
+            }
+        }
+        // The clock, every refit period, excited or not. A newly resolved
+        // offset moves every later target stamp: what the windows hold on
+        // the old stamps starts a new epoch, as after a confirmed change.
+        if window_cal.clock.enabled && wr.newest_ns >= next_clock_ns {
+            next_clock_ns = wr.newest_ns + (cfg.daemon.refit_period_s.max(1.0) * 1e9) as u64;
+            let left = clock_offset(
+                clock_tracks.0.make_contiguous(),
+                clock_tracks.1.make_contiguous(),
+                &window_cal.clock,
+            );
+            if let Some(r) = left.filter(|r| r.applied) {
+                let total = ClockOffset {
+                    offset_s: clock_shift.map_or(0.0, |c| c.offset_s) + r.offset_s,
+                    ..r
+                };
+                tracing::warn!(pair = %pair, offset_ms = total.offset_s * 1e3, std_ms = total.std_s * 1e3, "the target's clock is off: its stamps are corrected from here on, and the pair's windows restart");
+                for s in clock_tracks.1.iter_mut() {
+                    s.stamp_ns = shifted(s.stamp_ns, r.offset_s);
+                }
+                clock_shift = Some(total);
+                st.clock = clock_shift;
+                monitor = PairMonitor::new(Se2::IDENTITY, cfg.monitor);
+                wt = Window::default();
+                epoch_from = wr.newest_ns;
+                segment_from = None;
+                pending_apply = false;
+                partially_applied = false;
+                pending_dofs = [false; 6];
+                refits.reset();
             }
         }
         // A version someone else deployed (`selfcal store rollback`, an
@@ -866,16 +912,6 @@ fn pair_thread(
                 st.refinements += 1;
                 let cut = |v: &[TrajSample]| v.iter().filter(|s| s.stamp_ns >= from).copied().collect::<Vec<_>>();
                 let (r, t) = (wr.data(cut(&hr), from), wt.data(cut(&ht), from));
-                // The clock on minutes of turns, not on the window's few: it
-                // spans epochs, the mount does not move it.
-                if window_cal.clock.enabled {
-                    let long = clock_offset(
-                        clock_tracks.0.make_contiguous(),
-                        clock_tracks.1.make_contiguous(),
-                        &window_cal.clock,
-                    );
-                    carried_clock = or_carried(long, carried_clock, &window_cal.clock);
-                }
                 match calibrate_pair(
                     &info(&deployed_sensors, rs),
                     &info(&deployed_sensors, ts),
@@ -883,12 +919,8 @@ fn pair_thread(
                     &t,
                     &window_cal,
                     Method::Full,
-                    carried_clock,
                 ) {
                     Ok(res) => {
-                        // Not applied: nothing resolved yet, or these data contradicted the carried offset.
-                        carried_clock = res.details.clock_offset.filter(|c| c.applied);
-                        st.clock = carried_clock;
                         let o = res.details.observable;
                         let observable = [o.x, o.y, o.z, o.roll, o.pitch, o.yaw];
                         let delta = pose_delta(&res.extrinsic, &deployed);
@@ -912,7 +944,8 @@ fn pair_thread(
                             conclusive = rt.conclusive, status = ?res.status, x = res.extrinsic.x, y = res.extrinsic.y,
                             z = res.extrinsic.z, roll = res.extrinsic.roll_deg, pitch = res.extrinsic.pitch_deg, yaw = res.extrinsic.yaw_deg,
                             std = ?sd.map(|v| (v * 1e4).round() / 1e4), ?observable,
-                            clock_ms = ?res.details.clock_offset.map(|c| (format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3), c.applied, c.carried)),
+                            clock_ms = ?res.details.clock_offset.map(|c| (format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3), c.applied)),
+                            corrected_ms = clock_shift.map(|c| format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3)),
                             "window estimate"
                         );
                         if pending_apply {

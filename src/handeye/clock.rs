@@ -54,10 +54,6 @@ pub struct ClockOffset {
     pub samples: usize,
     /// Whether the target's stamps were corrected by it.
     pub applied: bool,
-    /// Whether it was resolved on earlier data and carried here
-    /// ([`or_carried`]), not resolved on this data.
-    #[serde(default)]
-    pub carried: bool,
 }
 
 /// Grid step of the search (s); refined by a parabola through the best
@@ -236,31 +232,7 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
         std_s,
         samples: m,
         applied,
-        carried: false,
     })
-}
-
-/// The offset to use on data that follow an earlier resolved one: the
-/// data's own when they resolve it; else the earlier, unless the data's own
-/// estimate contradicts it. A sensor's clock does not move with its mount,
-/// and a short window (the daemon's 51 s hold two or three turns) cannot
-/// time its few turn entries to a millisecond, while 20 ms unaccounted put
-/// its refinement 8.6–13.5 cm off at a σ of 1.2–2.5 cm (README, "Clocks
-/// that disagree").
-/// A clock that does move (a resynchronised driver) shows as a
-/// contradiction or as a newly resolved offset, and replaces the carried
-/// one.
-pub fn or_carried(own: Option<ClockOffset>, carried: Option<ClockOffset>, cfg: &ClockConfig) -> Option<ClockOffset> {
-    let Some(c) = carried.filter(|c| cfg.enabled && c.applied) else {
-        return own;
-    };
-    match own {
-        Some(o) if (o.offset_s - c.offset_s).abs() > cfg.significance * o.std_s.hypot(c.std_s) => Some(o),
-        // Both resolved and consistent: the sharper (the daemon's carried
-        // offset is timed on minutes of turns, a window on two or three).
-        Some(o) if o.applied && o.std_s <= c.std_s => Some(o),
-        _ => Some(ClockOffset { carried: true, ..c }),
-    }
 }
 
 /// A target stamp moved back by `offset_s` onto the reference's clock.
@@ -345,35 +317,6 @@ mod tests {
             assert!((c.offset_s - late).abs() < 1e-3, "{late}: {c:?}");
             assert_eq!(c.applied, late != 0.0, "{late}: {c:?}");
         }
-    }
-
-    #[test]
-    fn a_resolved_offset_is_carried_until_data_resolve_or_contradict_another() {
-        let cfg = ClockConfig::default();
-        let c = |offset_ms: f64, std_ms: f64| ClockOffset {
-            offset_s: offset_ms * 1e-3,
-            std_s: std_ms * 1e-3,
-            samples: 500,
-            applied: offset_ms.abs() > (cfg.significance * std_ms).max(cfg.min_offset_s * 1e3),
-            carried: false,
-        };
-        let late = Some(c(20.0, 1.0));
-        // A window with too few turns to time: the earlier offset stands.
-        for own in [None, Some(c(19.5, 130.0))] {
-            let got = or_carried(own, late, &cfg).unwrap();
-            assert!(got.applied && got.carried && got.offset_s == 0.02, "{got:?}");
-        }
-        // Sharper and consistent: the data's own.
-        assert_eq!(or_carried(Some(c(20.4, 0.5)), late, &cfg), Some(c(20.4, 0.5)));
-        // Resolved but blunter: the carried one.
-        assert!(or_carried(Some(c(21.0, 2.0)), late, &cfg).unwrap().carried);
-        // The clock moved (resynchronised): the data's own, applied or not.
-        assert_eq!(or_carried(Some(c(0.1, 0.5)), late, &cfg), Some(c(0.1, 0.5)));
-        assert_eq!(or_carried(Some(c(45.0, 1.0)), late, &cfg), Some(c(45.0, 1.0)));
-        // Only a resolved offset is carried, and only while the clock is estimated at all.
-        assert_eq!(or_carried(Some(c(0.2, 0.6)), Some(c(0.3, 0.5)), &cfg), Some(c(0.2, 0.6)));
-        let off = ClockConfig { enabled: false, ..cfg };
-        assert_eq!(or_carried(None, late, &off), None);
     }
 
     #[test]
