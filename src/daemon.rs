@@ -980,7 +980,12 @@ fn pair_thread(
                                         deployed = t_rt(&deployed_sensors);
                                         deployed_version = ver.version;
                                         tracing::warn!(pair = %pair, version = ver.version, dofs = ?apply, determined = ?idx, "applied a confirmed extrinsic");
-                                        for &i in &idx {
+                                        // A DoF found moved stays awaited until written: one
+                                        // determined but looser than its change is not evidence
+                                        // that it stayed (the demo: x 3.8 cm off the deployed at
+                                        // σ 4.2 cm, dropped, and never written; the next refit
+                                        // had it at σ 2.7 cm).
+                                        for &i in &apply {
                                             pending_dofs[i] = false;
                                         }
                                     }
