@@ -277,6 +277,35 @@ fn straight_drive_gives_no_xy_alert() {
     assert_eq!(p.alerts, 0, "{p:?}\n{}", std::fs::read_to_string(&log).unwrap());
 }
 
+/// A rear whose stamps run 50 ms late, the truth deployed. On the raw
+/// stamps the drift test's rotation gate rejects every turn, so no window
+/// is excited and no refit runs (the version that timed the clock in the
+/// refits never timed it). The pair thread times it on its longer tracks,
+/// corrects the stamps as they arrive and saves the offset; the windows
+/// after it agree with the truth.
+#[test]
+fn a_late_clock_is_timed_corrected_and_saved() {
+    let _turn = wall_clock();
+    let tmp = TempDir::new("clock");
+    let mut o = SimOptions {
+        duration_s: 180.0,
+        seed: 5,
+        ..SimOptions::default()
+    };
+    o.sensors[1].clock_error_s = 0.05;
+    let s = sensors(&o, true);
+    let rec = drive(&tmp, &o);
+    let cfg = config(tmp.path(), "clock", Mode::Shadow, s);
+    let _domain = Domain(cfg.clone());
+    let log = drive_daemon(tmp.path(), &cfg, &rec, "3");
+    let text = std::fs::read_to_string(&log).unwrap();
+    let p = state(tmp.path()).pairs["front-rear"].clone();
+    let c = p.clock.unwrap_or_else(|| panic!("no clock offset saved: {p:?}\n{text}"));
+    assert!((c.offset_s - 0.05).abs() < 2e-3 && c.std_s < 2e-3, "{c:?}");
+    assert!(p.refinements > 0, "{p:?}");
+    assert_eq!(p.alerts, 0, "{p:?}\n{text}");
+}
+
 /// A knock in pitch alone: the motion test cannot see it, and the refits
 /// determine pitch only now and then (the road model flags it on short or
 /// bumpy stretches). The refits that could see it must confirm it (a
