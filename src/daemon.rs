@@ -722,20 +722,20 @@ fn pair_thread(
     let mut pending_dofs = [false; 6];
     let mut partially_applied = false;
     let mut epoch_from = 0u64;
-    // The target's clock, corrected as its messages arrive, by what the
+    // The target's clock (`st.clock`), corrected as its messages arrive, by what the
     // last minutes of both tracks resolved (`clock_tracks`, on the corrected
     // stamps, measure what is left). Correcting at the door, not per
     // window, because every consumer pairs by stamp: the drift test's
     // motion pairs too, whose rotation gate rejects every turn at 50 ms
     // (no window excited, so no refit, ever). A clock does not move with
     // the mount: the offset spans epochs, and restarts (`state.json`).
-    let mut clock_shift: Option<ClockOffset> = st.clock.filter(|c| c.applied);
+    st.clock = st.clock.filter(|c| c.applied);
     let mut clock_tracks = (
         std::collections::VecDeque::with_capacity(CLOCK_TRACK),
         std::collections::VecDeque::with_capacity(CLOCK_TRACK),
     );
     let mut next_clock_ns = 0u64;
-    if let Some(c) = clock_shift {
+    if let Some(c) = st.clock {
         tracing::info!(pair = %pair, offset_ms = c.offset_s * 1e3, std_ms = c.std_s * 1e3, "the target's stamps are corrected by the clock offset saved in the state");
     }
     // The window's estimates without the hand-eye's block jackknife: until
@@ -789,7 +789,7 @@ fn pair_thread(
         got.extend(rx_ref.try_iter().map(|m| (true, m)));
         got.extend(rx_tgt.try_iter().map(|m| (false, m)));
         for (is_ref, mut m) in got {
-            if let (false, Some(c)) = (is_ref, clock_shift) {
+            if let (false, Some(c)) = (is_ref, st.clock) {
                 m.update.stamp_ns = shifted(m.update.stamp_ns, c.offset_s);
                 if let Some(sn) = &mut m.snapshot {
                     sn.0 = shifted(sn.0, c.offset_s);
@@ -830,15 +830,14 @@ fn pair_thread(
             );
             if let Some(r) = left.filter(|r| r.applied) {
                 let total = ClockOffset {
-                    offset_s: clock_shift.map_or(0.0, |c| c.offset_s) + r.offset_s,
+                    offset_s: st.clock.map_or(0.0, |c| c.offset_s) + r.offset_s,
                     ..r
                 };
                 tracing::warn!(pair = %pair, offset_ms = total.offset_s * 1e3, std_ms = total.std_s * 1e3, "the target's clock is off: its stamps are corrected from here on, and the pair's windows restart");
                 for s in clock_tracks.1.iter_mut() {
                     s.stamp_ns = shifted(s.stamp_ns, r.offset_s);
                 }
-                clock_shift = Some(total);
-                st.clock = clock_shift;
+                st.clock = Some(total);
                 monitor = PairMonitor::new(Se2::IDENTITY, cfg.monitor);
                 wt = Window::default();
                 epoch_from = wr.newest_ns;
@@ -945,7 +944,7 @@ fn pair_thread(
                             z = res.extrinsic.z, roll = res.extrinsic.roll_deg, pitch = res.extrinsic.pitch_deg, yaw = res.extrinsic.yaw_deg,
                             std = ?sd.map(|v| (v * 1e4).round() / 1e4), ?observable,
                             clock_ms = ?res.details.clock_offset.map(|c| (format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3), c.applied)),
-                            corrected_ms = clock_shift.map(|c| format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3)),
+                            corrected_ms = st.clock.map(|c| format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3)),
                             "window estimate"
                         );
                         if pending_apply {
