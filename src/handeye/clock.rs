@@ -73,7 +73,15 @@ struct YawCursor<'a> {
     i: usize,
 }
 
-impl YawCursor<'_> {
+impl<'a> YawCursor<'a> {
+    /// A cursor for times after `t` (ns): one search places it, calls walk it.
+    fn after(tr: &'a [TrajSample], t: i128) -> Self {
+        YawCursor {
+            tr,
+            i: tr.partition_point(|s| (s.stamp_ns as i128) <= t),
+        }
+    }
+
     /// Yaw at `t` (ns), not before the previous call's `t`; `None` outside the track.
     fn at(&mut self, t: i128) -> Option<f64> {
         while self.i < self.tr.len() && (self.tr[self.i].stamp_ns as i128) <= t {
@@ -157,17 +165,7 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
     for (k, &(t, a)) in keys.iter().enumerate() {
         // Both cursors start where the grid's first offset needs them: on a
         // long track, walking from its start would dominate.
-        let from = |u: i128| target.partition_point(|s| (s.stamp_ns as i128) <= u);
-        let (mut p, mut q) = (
-            YawCursor {
-                tr: target,
-                i: from(t - max),
-            },
-            YawCursor {
-                tr: target,
-                i: from(t + lag - max),
-            },
-        );
+        let (mut p, mut q) = (YawCursor::after(target, t - max), YawCursor::after(target, t + lag - max));
         for g in 0..grid {
             let d = (g as i64 - n) as i128 * step;
             let r = match (p.at(t + d), q.at(t + lag + d)) {
