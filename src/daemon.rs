@@ -576,6 +576,15 @@ impl Window {
         self.newest_ns = self.newest_ns.max(m.update.stamp_ns);
     }
 
+    /// Moves every stamp held through `f` (a clock offset resolved later).
+    fn restamp(&mut self, f: impl Fn(u64) -> u64) {
+        self.grounds.iter_mut().for_each(|(t, _)| *t = f(*t));
+        self.ground_rejected.iter_mut().for_each(|(t, _)| *t = f(*t));
+        self.snapshots.iter_mut().for_each(|s| s.0 = f(s.0));
+        self.scans.iter_mut().for_each(|s| s.stamp_ns = f(s.stamp_ns));
+        self.newest_ns = f(self.newest_ns);
+    }
+
     /// The window from `from_ns` on, as the pair stage takes it.
     fn data(&self, traj: Vec<TrajSample>, from_ns: u64) -> SensorData {
         // The ground fits are kept by count, not time, and span longer than
@@ -833,14 +842,16 @@ fn pair_thread(
                     offset_s: st.clock.map_or(0.0, |c| c.offset_s) + r.offset_s,
                     ..r
                 };
-                tracing::warn!(pair = %pair, offset_ms = total.offset_s * 1e3, std_ms = total.std_s * 1e3, "the target's clock is off: its stamps are corrected from here on, and the pair's windows restart");
-                for s in clock_tracks.1.iter_mut() {
-                    s.stamp_ns = shifted(s.stamp_ns, r.offset_s);
-                }
+                tracing::warn!(pair = %pair, stamp_ns = wr.newest_ns, offset_ms = total.offset_s * 1e3, std_ms = total.std_s * 1e3, "the target's clock is off: its stamps are corrected, those held too, from here on");
+                // What the windows hold is re-stamped, not dropped: dropped,
+                // the pair saw nothing for a window's length (51 s) after a
+                // correction. Verdicts taken on the old stamps are not kept.
+                let fix = |t: u64| shifted(t, r.offset_s);
+                clock_tracks.1.iter_mut().for_each(|s| s.stamp_ns = fix(s.stamp_ns));
+                monitor.restamp_target(fix);
+                monitor.reset_suspicion();
+                wt.restamp(fix);
                 st.clock = Some(total);
-                monitor = PairMonitor::new(Se2::IDENTITY, cfg.monitor);
-                wt = Window::default();
-                epoch_from = wr.newest_ns;
                 segment_from = None;
                 pending_apply = false;
                 partially_applied = false;

@@ -121,6 +121,17 @@ impl PairMonitor {
         )
     }
 
+    /// Moves every target stamp held through `f` (a clock offset resolved
+    /// later), keeping the detector's state. `f` must keep the order.
+    pub fn restamp_target(&mut self, f: impl Fn(u64) -> u64) {
+        let held: Vec<TrajSample> = self.target.oldest_ordered().copied().collect();
+        self.target.clear();
+        for mut s in held {
+            s.stamp_ns = f(s.stamp_ns);
+            self.target.write(s);
+        }
+    }
+
     /// Adds a reference sample; out-of-order samples are ignored (false).
     pub fn push_reference(&mut self, s: TrajSample) -> bool {
         push(&mut self.reference, s)

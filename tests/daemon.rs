@@ -281,8 +281,8 @@ fn straight_drive_gives_no_xy_alert() {
 /// stamps the drift test's rotation gate rejects every turn, so no window
 /// is excited and no refit runs (the version that timed the clock in the
 /// refits never timed it). The pair thread times it on its longer tracks,
-/// corrects the stamps as they arrive and saves the offset; the windows
-/// after it agree with the truth.
+/// corrects the stamps as they arrive, and those its windows hold, and
+/// saves the offset; the windows after it agree with the truth.
 #[test]
 fn a_late_clock_is_timed_corrected_and_saved() {
     let _turn = wall_clock();
@@ -304,6 +304,20 @@ fn a_late_clock_is_timed_corrected_and_saved() {
     assert!((c.offset_s - 0.05).abs() < 2e-3 && c.std_s < 2e-3, "{c:?}");
     assert!(p.refinements > 0, "{p:?}");
     assert_eq!(p.alerts, 0, "{p:?}\n{text}");
+    // The windows are re-stamped, not dropped: the next excited window is
+    // refitted at the next refit period (10 s), not after a window's refill
+    // (51 s; this drive's next turns then came 59 s after the correction).
+    let stamp = |l: &str| l.split("stamp_ns=").nth(1)?.split(' ').next()?.parse::<u64>().ok();
+    let mut lines = text.lines().skip_while(|l| !l.contains("clock is off"));
+    let fixed = lines
+        .next()
+        .and_then(stamp)
+        .unwrap_or_else(|| panic!("no correction logged:\n{text}"));
+    let refit = lines.find(|l| l.contains("window estimate")).and_then(stamp);
+    assert!(
+        refit.is_some_and(|t| t < fixed + 25_000_000_000),
+        "correction at {fixed}, next refit at {refit:?}\n{text}"
+    );
 }
 
 /// A knock in pitch alone: the motion test cannot see it, and the refits
