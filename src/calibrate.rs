@@ -727,6 +727,7 @@ pub fn calibrate_pair(
     let obs = ex.map_or([false; 3], |e| {
         [0, 1, 2].map(|i| e.observable[i] && (method != Method::Full || judged[i]))
     });
+    let cov = undetermined_widened(&cov, &x, &x_nominal, &obs);
     let (observable, ground_on_path) = observability((rs, r, &gr), (ts, t, &gt), &obs, &vsig);
     // The baseline has no uncertainty of its own worth the name: hold it
     // against the motion, and call a disagreement what it is.
@@ -890,6 +891,16 @@ fn refine_on_maps(
     }
 }
 
+/// `cov` of the estimate `x` with the σ of each planar DoF the data did not
+/// determine raised to at least how far `x` moved it from the start `x0`.
+/// Such a DoF has no σ of its own worth the name: what moved it is as likely
+/// a broken track as the mount (a sparse suburb, both tracks broken in
+/// turns: x 5.0 m off at σ 0.38 m, y 3.9 m at 0.77 m, both flagged).
+fn undetermined_widened(cov: &Matrix3<f64>, x: &Se2, x0: &Se2, determined: &[bool; 3]) -> Matrix3<f64> {
+    let moved = Vector3::new(x.x - x0.x, x.y - x0.y, crate::geometry::wrap_angle(x.theta - x0.theta));
+    widened_to(cov, &Vector3::from_fn(|i, _| if determined[i] { 0.0 } else { moved[i] }))
+}
+
 /// `cov` with each DoF's σ raised to at least |d_i|, keeping the correlations.
 fn widened_to(cov: &Matrix3<f64>, d: &Vector3<f64>) -> Matrix3<f64> {
     let s = Matrix3::from_fn(|i, j| {
@@ -1047,6 +1058,22 @@ mod tests {
         // A DoF with no variance at all still reaches the disagreement.
         let w = widened_to(&Matrix3::zeros(), &Vector3::new(0.0, 0.03, 0.0));
         assert!((w[(1, 1)] - 9e-4).abs() < 1e-15 && w[(0, 0)] == 0.0, "{w}");
+    }
+
+    #[test]
+    fn an_undetermined_dof_is_at_least_as_uncertain_as_its_move() {
+        let cov = Matrix3::from_diagonal(&Vector3::new(0.38f64.powi(2), 0.01f64.powi(2), 1e-6));
+        // x flagged and moved 5 m; y determined and moved 2 cm; yaw flagged,
+        // moved 0.02 rad across ±π.
+        let x0 = Se2::new(-2.8, 0.05, 3.13);
+        let x = Se2::new(2.2, 0.07, -3.133);
+        let w = undetermined_widened(&cov, &x, &x0, &[false, true, false]);
+        assert!((w[(0, 0)].sqrt() - 5.0).abs() < 1e-9, "{w}");
+        assert_eq!(w[(1, 1)], cov[(1, 1)]);
+        let dyaw = crate::geometry::wrap_angle(-3.133 - 3.13);
+        assert!((w[(2, 2)].sqrt() - dyaw.abs()).abs() < 1e-9 && dyaw.abs() < 0.03, "{w}");
+        // Every DoF determined: nothing changes.
+        assert_eq!(undetermined_widened(&cov, &x, &x0, &[true; 3]), cov);
     }
 
     #[test]
