@@ -282,6 +282,38 @@ mod tests {
         assert!(d[first..].iter().all(|d| d.suspect), "cleared after driving on");
     }
 
+    /// A clock resolved late moves the held target samples, not the
+    /// verdicts: every sample is kept, in order, on the new stamps, and a
+    /// suspicion raised before stays (the daemon decides what to forget).
+    #[test]
+    fn restamped_target_history_keeps_every_sample_and_the_state() {
+        let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
+        let wrong = Se2::new(x.x + 0.05, x.y, x.theta - 0.5f64.to_radians());
+        let mut mon = PairMonitor::new(wrong, MonitorConfig::default());
+        let mut rng = crate::sim::rng::Rng::new(7);
+        // `drive` stamps the target 30 ms after the reference.
+        let d = drive(&mut mon, 0.0, 30.0, x, &mut rng);
+        assert!(d.last().is_some_and(|d| d.suspect), "drift not detected");
+        let (r0, t0) = mon.histories();
+        mon.restamp_target(|t| t - 30_000_000);
+        let (r1, t1) = mon.histories();
+        assert_eq!(r0, r1);
+        assert_eq!(t0.len(), t1.len());
+        for (a, b) in t0.iter().zip(&t1) {
+            assert_eq!(b.stamp_ns + 30_000_000, a.stamp_ns);
+            assert_eq!((a.pose, a.ok), (b.pose, b.ok));
+        }
+        // The target's stamps are now the reference's.
+        let tail = r1.len().min(t1.len());
+        assert!(r1[r1.len() - tail..]
+            .iter()
+            .zip(&t1[t1.len() - tail..])
+            .all(|(r, t)| r.stamp_ns == t.stamp_ns));
+        assert!(mon.is_suspect());
+        let more = drive(&mut mon, 30.0, 32.0, x, &mut rng);
+        assert!(!more.is_empty() && more.iter().all(|d| d.suspect));
+    }
+
     #[test]
     fn out_of_order_samples_are_ignored() {
         let mut mon = PairMonitor::new(Se2::IDENTITY, MonitorConfig::default());
