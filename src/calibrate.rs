@@ -894,8 +894,8 @@ fn refine_on_maps(
 /// `cov` of the estimate `x` with the σ of each planar DoF the data did not
 /// determine raised to at least how far `x` moved it from the start `x0`.
 /// Such a DoF has no σ of its own worth the name: what moved it is as likely
-/// a broken track as the mount (a sparse suburb, both tracks broken in
-/// turns: x 5.0 m off at σ 0.38 m, y 3.9 m at 0.77 m, both flagged).
+/// a broken track as the mount (a sparse suburb whose front track broke
+/// in turns: x 5.0 m off at σ 0.38 m, y 3.9 m at 0.77 m, both flagged).
 fn undetermined_widened(cov: &Matrix3<f64>, x: &Se2, x0: &Se2, determined: &[bool; 3]) -> Matrix3<f64> {
     let moved = Vector3::new(x.x - x0.x, x.y - x0.y, crate::geometry::wrap_angle(x.theta - x0.theta));
     widened_to(cov, &Vector3::from_fn(|i, _| if determined[i] { 0.0 } else { moved[i] }))

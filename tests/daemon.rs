@@ -304,9 +304,10 @@ fn a_late_clock_is_timed_corrected_and_saved() {
     assert!((c.offset_s - 0.05).abs() < 2e-3 && c.std_s < 2e-3, "{c:?}");
     assert!(p.refinements > 0, "{p:?}");
     assert_eq!(p.alerts, 0, "{p:?}\n{text}");
-    // The windows are re-stamped, not dropped: the next excited window is
-    // refitted at the next refit period (10 s), not after a window's refill
-    // (51 s; this drive's next turns then came 59 s after the correction).
+    // The windows are re-stamped, not dropped: an excited window is refitted
+    // at the next refit period (here 2 s after the correction). Dropped, as
+    // before, the window refilled for 51 s and the first refit came 60 s
+    // after it, at this drive's next turns.
     let stamp = |l: &str| l.split("stamp_ns=").nth(1)?.split(' ').next()?.parse::<u64>().ok();
     let mut lines = text.lines().skip_while(|l| !l.contains("clock is off"));
     let fixed = lines
