@@ -891,14 +891,18 @@ fn refine_on_maps(
     }
 }
 
-/// `cov` of the estimate `x` with the σ of each planar DoF the data did not
-/// determine raised to at least how far `x` moved it from the start `x0`.
-/// Such a DoF has no σ of its own worth the name: what moved it is as likely
-/// a broken track as the mount (a sparse suburb whose front track broke
-/// in turns: x 5.0 m off at σ 0.38 m, y 3.9 m at 0.77 m, both flagged).
+/// `cov` of the estimate `x` with the σ of x and y, where the data did not
+/// determine them, raised to at least how far `x` moved them from the start
+/// `x0`. They enter A·X = X·B only through (R_A − I)·t_X: with the little
+/// rotation that leaves them undetermined, a bias in the pairs (a broken
+/// track) moves them without bound, and their σ says nothing of it (a
+/// sparse suburb whose front track broke in turns: x 5.0 m off at σ 0.38 m,
+/// y 3.9 m at 0.77 m, both flagged). Yaw is pinned by the translations'
+/// directions, and its σ holds when it is flagged (the KITTI split: 0.07°
+/// off at σ 0.31°, 2° from the start).
 fn undetermined_widened(cov: &Matrix3<f64>, x: &Se2, x0: &Se2, determined: &[bool; 3]) -> Matrix3<f64> {
-    let moved = Vector3::new(x.x - x0.x, x.y - x0.y, crate::geometry::wrap_angle(x.theta - x0.theta));
-    widened_to(cov, &Vector3::from_fn(|i, _| if determined[i] { 0.0 } else { moved[i] }))
+    let moved = |i: usize| if determined[i] { 0.0 } else { [x.x - x0.x, x.y - x0.y][i] };
+    widened_to(cov, &Vector3::new(moved(0), moved(1), 0.0))
 }
 
 /// `cov` with each DoF's σ raised to at least |d_i|, keeping the correlations.
@@ -1061,17 +1065,19 @@ mod tests {
     }
 
     #[test]
-    fn an_undetermined_dof_is_at_least_as_uncertain_as_its_move() {
-        let cov = Matrix3::from_diagonal(&Vector3::new(0.38f64.powi(2), 0.01f64.powi(2), 1e-6));
-        // x flagged and moved 5 m; y determined and moved 2 cm; yaw flagged,
-        // moved 0.02 rad across ±π.
+    fn an_undetermined_lever_arm_is_at_least_as_uncertain_as_its_move() {
+        let cov = Matrix3::from_diagonal(&Vector3::new(0.38f64.powi(2), 0.01f64.powi(2), 0.005f64.powi(2)));
+        // x flagged and moved 5 m; y determined and moved 2 cm; yaw flagged
+        // and moved 0.035 rad (across ±π), seven times its σ.
         let x0 = Se2::new(-2.8, 0.05, 3.13);
-        let x = Se2::new(2.2, 0.07, -3.133);
+        let x = Se2::new(2.2, 0.07, -3.118);
         let w = undetermined_widened(&cov, &x, &x0, &[false, true, false]);
         assert!((w[(0, 0)].sqrt() - 5.0).abs() < 1e-9, "{w}");
         assert_eq!(w[(1, 1)], cov[(1, 1)]);
-        let dyaw = crate::geometry::wrap_angle(-3.133 - 3.13);
-        assert!((w[(2, 2)].sqrt() - dyaw.abs()).abs() < 1e-9 && dyaw.abs() < 0.03, "{w}");
+        assert_eq!(w[(2, 2)], cov[(2, 2)]);
+        // Flagged y moved the other way: its σ reaches that too.
+        let w = undetermined_widened(&cov, &Se2::new(-2.8, -3.85, 3.13), &x0, &[true, false, true]);
+        assert!((w[(1, 1)].sqrt() - 3.9).abs() < 1e-9 && w[(0, 0)] == cov[(0, 0)], "{w}");
         // Every DoF determined: nothing changes.
         assert_eq!(undetermined_widened(&cov, &x, &x0, &[true; 3]), cov);
     }
