@@ -21,7 +21,7 @@ use crate::config::Config;
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
 use crate::handeye::clock::{clock_offset, shifted, ClockOffset};
-use crate::handeye::drift::chi2_survival;
+use crate::handeye::drift::{chi2_quantile, chi2_survival};
 use crate::handeye::pairs::travelled;
 use crate::handeye::TrajSample;
 use crate::ipc::{self, messages as msg};
@@ -771,6 +771,16 @@ fn pair_thread(
     let margin_ns = (cfg.daemon.change_margin_s.max(0.0) * 1e9) as u64;
     let min_apply_ns = (cfg.daemon.min_apply_s.max(1.0) * 1e9) as u64;
     let mut last_alert_at: Option<Instant> = None;
+    // The last alert's estimate has been written (active mode): a drift
+    // against the deployed value is then a new change, whatever the last
+    // alert said. Without this, a knock after an applied correction was
+    // taken for the old drift persisting: its first confirming refit (d²
+    // 51.6 > 28.4) was within the persistence test's doubled variance of
+    // the last alert, and the demo's knock was alerted 19.4 s after it,
+    // not 16.7 s. (Not saved: after a restart the old, cautious rule holds.)
+    let mut alert_deployed = false;
+    // The DoF the last alert determined (after a restart: all of them).
+    let mut last_alert_determined = [true; 6];
     let mut next_publish = Instant::now();
     let mut next_save = Instant::now() + Duration::from_secs_f64(cfg.daemon.state_period_s.max(1.0));
     let mut estimate: Option<Verdict> = None;
@@ -910,7 +920,17 @@ fn pair_thread(
             }
             let excited = d.test.window.excitation.observable.iter().all(|o| *o);
             // Estimates use the current epoch only: data from before a confirmed change describe another mount.
-            let from = epoch_from;
+            // A suspected change is tested on what followed its change point:
+            // a window straddling it blends the two mounts and is no test of
+            // either. (Measured on the demo: the first refit after the knock
+            // was suspected, 12 s after it, held 18 s of the old mount, found
+            // d² 0.4 and dismissed it; the alert came 5 s later.) A short
+            // segment determines yaw at once and x, y once it holds a turn;
+            // what it did not determine neither confirms nor dismisses.
+            let from = match segment_from {
+                Some(c) if d.suspect && !pending_apply => c.max(epoch_from),
+                _ => epoch_from,
+            };
             let segment_ready = !pending_apply || now.saturating_sub(from.max(hr.first().map_or(now, |s| s.stamp_ns))) >= min_apply_ns;
             let want = if pending_apply {
                 segment_ready && (!partially_applied || now >= next_refit_ns)
@@ -962,12 +982,18 @@ fn pair_thread(
                             // The change is confirmed: the epoch's estimate replaces what it
                             // is expected to know better (`confirm::applied_dofs`).
                             let apply = crate::confirm::applied_dofs(&observable, &delta, &sd, &cov_deployed);
+                            // A retry writes a version only for a DoF still awaited: the
+                            // others ride along then, but alone they are the last
+                            // apply's values moved by the estimate's noise (the demo
+                            // wrote a fifth version, z by 0.1 mm, waiting for a y
+                            // that the epoch determined and found unmoved).
+                            let writes_awaited = !partially_applied || apply.iter().any(|&i| pending_dofs[i]);
                             if usable && !idx.is_empty() && apply.is_empty() {
                                 tracing::warn!(pair = %pair, ?delta, "the epoch's estimate is no better on any DoF it determined: kept as deployed");
                                 for &i in &idx {
                                     pending_dofs[i] = false;
                                 }
-                            } else if usable && !apply.is_empty() {
+                            } else if usable && !apply.is_empty() && writes_awaited {
                                 // Only what the data determined changes; the rest stays as deployed.
                                 let mut a = msg::pose_array(&deployed);
                                 let e = msg::pose_array(&res.extrinsic);
@@ -998,6 +1024,7 @@ fn pair_thread(
                                         for &i in &apply {
                                             pending_dofs[i] = false;
                                         }
+                                        alert_deployed = true;
                                     }
                                     Err(e) => tracing::error!(pair = %pair, "store write failed, nothing applied: {e}"),
                                 }
@@ -1008,7 +1035,7 @@ fn pair_thread(
                             partially_applied = true;
                             if !pending_dofs.iter().any(|p| *p) || span > crate::monitor::HISTORY as f64 / 10.0 {
                                 if pending_dofs.iter().any(|p| *p) {
-                                    tracing::warn!(pair = %pair, dofs = ?pending_dofs, "not determined since the change: kept as deployed");
+                                    tracing::warn!(pair = %pair, dofs = ?pending_dofs, "awaited since the change and not written (undetermined, or never expected nearer the truth): kept as deployed");
                                 }
                                 pending_apply = false;
                                 partially_applied = false;
@@ -1029,22 +1056,32 @@ fn pair_thread(
                             let history_ns = (crate::monitor::HISTORY as f64 / 10.0 * 1e9) as u64;
                             let confirmed = drifted && (d.suspect || refits.held(now).is_some_and(|h| h >= history_ns));
                             if confirmed {
-                                let persists = st.last_alert_pose.is_some_and(|p| {
-                                    let dd = pose_delta(&res.extrinsic, &p);
-                                    idx.iter()
-                                        .map(|&i| dd[i].powi(2) / (2.0 * sd[i].powi(2) + cov_deployed[i].powi(2)))
-                                        .sum::<f64>()
-                                        <= thr
-                                });
+                                // Compared on the DoF both determined: a refit on a
+                                // short segment alerts on yaw alone, and its x and
+                                // pitch are no value to compare against (the rear
+                                // yawed 0.3°, shadow mode: a second alert 2 s after the
+                                // first, on a pitch the first had not determined).
+                                let persists = !alert_deployed
+                                    && st.last_alert_pose.is_some_and(|p| {
+                                        let dd = pose_delta(&res.extrinsic, &p);
+                                        let both: Vec<usize> = idx.iter().copied().filter(|&i| last_alert_determined[i]).collect();
+                                        both.iter()
+                                            .map(|&i| dd[i].powi(2) / (2.0 * sd[i].powi(2) + cov_deployed[i].powi(2)))
+                                            .sum::<f64>()
+                                            <= chi2_quantile(both.len().max(1), cfg.monitor.drift.false_alarm_rate)
+                                    });
                                 let realert = last_alert_at.is_none_or(|t| t.elapsed().as_secs_f64() >= cfg.daemon.realert_period_s);
                                 if !persists || realert {
                                     epoch_from = segment_from.unwrap_or(epoch_from);
                                     if mode == Mode::Active {
                                         pending_apply = true;
                                         partially_applied = false;
-                                        // What the confirming refit found moved (2σ) is
+                                        // What the confirming refit found moved (2σ), and
+                                        // what it could not see (a refit on the segment after
+                                        // the change point holds yaw long before x and y), is
                                         // waited for until the epoch's estimate determines it.
-                                        pending_dofs = crate::confirm::moved(&delta, &var, &observable);
+                                        let moved = crate::confirm::moved(&delta, &var, &observable);
+                                        pending_dofs = std::array::from_fn(|i| moved[i] || !observable[i]);
                                     } else {
                                         st.would_apply += 1;
                                         tracing::warn!(pair = %pair, ?delta, "shadow mode: would apply a confirmed extrinsic");
@@ -1052,6 +1089,8 @@ fn pair_thread(
                                     st.alerts += 1;
                                     st.last_alert_pose = Some(res.extrinsic);
                                     last_alert_at = Some(Instant::now());
+                                    alert_deployed = false;
+                                    last_alert_determined = observable;
                                     let a = msg::DriftAlert {
                                         version: msg::IPC_VERSION,
                                         severity: if idx.iter().any(|&i| delta[i].abs() >= if i < 3 { 0.1 } else { 1.0 }) {
@@ -1072,7 +1111,7 @@ fn pair_thread(
                                         applied: 0,
                                         new_version: 0,
                                     };
-                                    tracing::warn!(pair = %pair, d2, thr, ?delta, "DRIFT ALERT");
+                                    tracing::warn!(pair = %pair, d2, thr, ?delta, ?observable, "DRIFT ALERT");
                                     if let Err(e) = alert_pub.send_copy(a) {
                                         tracing::error!("alert publish failed: {e:?}");
                                     }

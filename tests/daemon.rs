@@ -176,6 +176,20 @@ fn demo_converges_and_alerts_the_knock() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(text.contains("knock alerted: yes"), "{text}");
+    // The knock's alert reports the knock (the rear yawed 0.5° at 45 s),
+    // not a blend of the mounts before and after it: the refits of a
+    // suspicion use what followed its change point. (Fitted on windows
+    // straddling the knock, the alert said +0.17–0.21°.)
+    let knock_yaw = text
+        .lines()
+        .filter(|l| l.contains("ALERT"))
+        .filter_map(|l| {
+            let t: f64 = l.split("t =").nth(1)?.split(" s").next()?.trim().parse().ok()?;
+            let yaw: f64 = l.split("yaw ").nth(1)?.split('°').next()?.parse().ok()?;
+            (t > 45.0).then_some(yaw)
+        })
+        .next();
+    assert!(knock_yaw.is_some_and(|y| (y - 0.5).abs() < 0.05), "{knock_yaw:?}\n{text}");
     // Active mode wrote the correction and the knock as store versions.
     let store = Store::open(&tmp.path().join("demo/store")).unwrap();
     assert!(store.list().unwrap().len() >= 3, "{text}");
