@@ -14,7 +14,8 @@ cd "$(dirname "$0")/.."
 cargo build --release -q
 B=$PWD/target/release/selfcal
 W=$(mktemp -d /tmp/selfcal-shadow-XXXX)
-trap 'rm -rf "$W"; rm -f /dev/shm/selfcal_shadow_$$_*' EXIT
+# KEEP=1 keeps the working directory (the drive, the config, the daemon's log).
+trap '[ -n "${KEEP:-}" ] && echo "kept $W" || rm -rf "$W"; rm -f /dev/shm/selfcal_shadow_$$_*' EXIT
 $B simulate --out "$W/drive" "$@" >/dev/null
 python3 - "$W" $$ <<'PY'
 import sys, tomllib
