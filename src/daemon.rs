@@ -777,7 +777,8 @@ fn pair_thread(
     // taken for the old drift persisting: its first confirming refit (d²
     // 51.6 > 28.4) was within the persistence test's doubled variance of
     // the last alert, and the demo's knock was alerted 19.4 s after it,
-    // not 16.7 s. (Not saved: after a restart the old, cautious rule holds.)
+    // not 16.3–16.4 s (two runs, before the segment rule below). (Not
+    // saved: after a restart the old, cautious rule holds.)
     let mut alert_deployed = false;
     // The DoF the last alert determined (after a restart: all of them).
     let mut last_alert_determined = [true; 6];
