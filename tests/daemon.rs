@@ -386,6 +386,42 @@ fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
     assert!((r.yaw_deg - rear_after.yaw_deg).abs() < 0.02, "{r:?} vs {rear_after:?}");
 }
 
+/// Shadow mode, the truth deployed, the rear yawed 0.3° at 45 s: alerted
+/// once, with the knock's yaw. Before the refits of a suspicion used the
+/// data since its change point, the alert said +0.16° (a window blending
+/// both mounts) and a second came 25 s later; with them but the old
+/// persistence test, the second came 2 s later, on a pitch the first had
+/// not determined.
+#[test]
+fn a_yaw_knock_in_shadow_mode_is_alerted_once_with_its_yaw() {
+    let _turn = wall_clock();
+    let tmp = TempDir::new("yawknock");
+    let knock = selfcal::geometry::PoseDeg {
+        yaw_deg: 0.3,
+        ..Default::default()
+    };
+    let o = SimOptions {
+        duration_s: 120.0,
+        seed: 5,
+        change: Some((45.0, knock)),
+        ..SimOptions::default()
+    };
+    let s = sensors(&o, true);
+    let truth_after = selfcal::geometry::PoseDeg::from_iso(&(s[0].extrinsic.to_iso().inverse() * s[1].extrinsic.to_iso() * knock.to_iso()));
+    let rec = drive(&tmp, &o);
+    let cfg = config(tmp.path(), "yawknock", Mode::Shadow, s);
+    let _domain = Domain(cfg.clone());
+    let log = drive_daemon(tmp.path(), &cfg, &rec, "4");
+    let p = state(tmp.path()).pairs["front-rear"].clone();
+    let log = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(p.alerts, 1, "{p:?}\n{log}");
+    let a = p.last_alert_pose.unwrap();
+    let dyaw = selfcal::geometry::wrap_angle((a.yaw_deg - truth_after.yaw_deg).to_radians()).to_degrees();
+    assert!(dyaw.abs() < 0.05, "{a:?} vs {truth_after:?}\n{log}");
+    // Shadow mode never writes the store.
+    assert!(Store::open(&tmp.path().join("store")).unwrap().current().unwrap().is_none());
+}
+
 #[test]
 fn sigkill_during_store_writes_leaves_a_whole_version() {
     let _turn = wall_clock();
