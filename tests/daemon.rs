@@ -388,10 +388,11 @@ fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
 
 /// Shadow mode, the truth deployed, the rear yawed 0.3° at 45 s: alerted
 /// once, with the knock's yaw. Before the refits of a suspicion used the
-/// data since its change point, the alert said +0.16° (a window blending
-/// both mounts) and a second came 25 s later; with them but the old
-/// persistence test, the second came 2 s later, on a pitch the first had
-/// not determined.
+/// data since its change point, the alert carried a yaw blending both
+/// mounts (+0.16° in a 3× replay, where a second alert followed 25 s
+/// later; this test fails on that daemon); with them but the old
+/// persistence test, a second alert came 2 s after the first, on a pitch
+/// the first had not determined.
 #[test]
 fn a_yaw_knock_in_shadow_mode_is_alerted_once_with_its_yaw() {
     let _turn = wall_clock();
