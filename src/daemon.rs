@@ -780,8 +780,10 @@ fn pair_thread(
     // not 16.3–16.4 s (two runs, before the segment rule below). (Not
     // saved: after a restart the old, cautious rule holds.)
     let mut alert_deployed = false;
-    // The DoF the last alert determined (after a restart: all of them).
+    // The DoF the last alert determined (after a restart: all of them),
+    // and their σ (after a restart: taken as the refit's own).
     let mut last_alert_determined = [true; 6];
+    let mut last_alert_sd: Option<[f64; 6]> = None;
     let mut next_publish = Instant::now();
     let mut next_save = Instant::now() + Duration::from_secs_f64(cfg.daemon.state_period_s.max(1.0));
     let mut estimate: Option<Verdict> = None;
@@ -1057,17 +1059,21 @@ fn pair_thread(
                             let history_ns = (crate::monitor::HISTORY as f64 / 10.0 * 1e9) as u64;
                             let confirmed = drifted && (d.suspect || refits.held(now).is_some_and(|h| h >= history_ns));
                             if confirmed {
-                                // Compared on the DoF both determined: a refit on a
-                                // short segment alerts on yaw alone, and its x and
-                                // pitch are no value to compare against (the rear
-                                // yawed 0.3°, shadow mode: a second alert 2 s after the
-                                // first, on a pitch the first had not determined).
+                                // Compared on the DoF both determined, each at both
+                                // σ: a refit on a short segment alerts on yaw alone,
+                                // or with a roll at σ 0.19°, and those are no value
+                                // to compare a later refit's 0.02° against (the rear
+                                // yawed 0.3°, shadow mode: a second alert 2 s after
+                                // the first, on a pitch the first had not determined;
+                                // in CI, one 29 s after it, on a roll the first had
+                                // 0.14° off at σ 0.19°).
                                 let persists = !alert_deployed
                                     && st.last_alert_pose.is_some_and(|p| {
                                         let dd = pose_delta(&res.extrinsic, &p);
                                         let both: Vec<usize> = idx.iter().copied().filter(|&i| last_alert_determined[i]).collect();
+                                        let sd_alert = last_alert_sd.unwrap_or(sd);
                                         both.iter()
-                                            .map(|&i| dd[i].powi(2) / (2.0 * sd[i].powi(2) + cov_deployed[i].powi(2)))
+                                            .map(|&i| dd[i].powi(2) / (sd[i].powi(2) + sd_alert[i].powi(2) + cov_deployed[i].powi(2)))
                                             .sum::<f64>()
                                             <= chi2_quantile(both.len().max(1), cfg.monitor.drift.false_alarm_rate)
                                     });
@@ -1092,6 +1098,7 @@ fn pair_thread(
                                     last_alert_at = Some(Instant::now());
                                     alert_deployed = false;
                                     last_alert_determined = observable;
+                                    last_alert_sd = Some(sd);
                                     let a = msg::DriftAlert {
                                         version: msg::IPC_VERSION,
                                         severity: if idx.iter().any(|&i| delta[i].abs() >= if i < 3 { 0.1 } else { 1.0 }) {
