@@ -29,7 +29,10 @@ with open(f"{w}/c.toml", "w") as f:
 PY
 SELFCAL_LOG=info $B run --config "$W/c.toml" > "$W/ready" 2> "$W/daemon.log" &
 D=$!
-until grep -q ready "$W/ready"; do sleep 0.1; done
+until grep -q ready "$W/ready"; do
+  kill -0 $D 2>/dev/null || { echo "selfcal run exited before it was ready:" >&2; cat "$W/daemon.log" >&2; exit 1; }
+  sleep 0.1
+done
 $B replay "$W/drive" --config "$W/c.toml" --speed 3 >/dev/null 2>&1
 sleep 1
 kill -TERM $D; wait $D
