@@ -12,16 +12,7 @@ cargo build --release -q
 B=target/release/selfcal
 $B simulate --out "$W/drive" --duration $((MIN * 60)) --seed 7 >/dev/null
 # Deployed = truth (from ground_truth.toml), shadow mode, private iceoryx2 prefix.
-python3 - "$W" <<'PY'
-import sys, tomllib
-w = sys.argv[1]
-gt = tomllib.load(open(f"{w}/drive/ground_truth.toml", "rb"))["extrinsic"]
-with open(f"{w}/bench.toml", "w") as f:
-    f.write(f'[daemon]\nstore_dir = "{w}/store"\n[ipc]\niceoryx_prefix = "selfcal_bench_"\n')
-    for name in ("front", "rear"):
-        e = gt[name]
-        f.write(f'[[sensors]]\nname = "{name}"\nextrinsic = {{ ' + ", ".join(f"{k} = {e[k]}" for k in ("x","y","z","roll_deg","pitch_deg","yaw_deg")) + " }\n")
-PY
+python3 benches/truth-config.py "$W/drive" "$W/bench.toml" "$W/store" selfcal_bench_
 SELFCAL_LOG=info $B run --config "$W/bench.toml" > "$W/ready" 2> "$W/daemon.log" &
 D=$!
 until grep -q ready "$W/ready"; do sleep 0.1; done

@@ -17,16 +17,7 @@ W=$(mktemp -d /tmp/selfcal-shadow-XXXX)
 # KEEP=1 keeps the working directory (the drive, the config, the daemon's log).
 trap '[ -n "${KEEP:-}" ] && echo "kept $W" || rm -rf "$W"; rm -f /dev/shm/selfcal_shadow_$$_*' EXIT
 $B simulate --out "$W/drive" "$@" >/dev/null
-python3 - "$W" $$ <<'PY'
-import sys, tomllib
-w, pid = sys.argv[1:3]
-gt = tomllib.load(open(f"{w}/drive/ground_truth.toml", "rb"))["extrinsic"]
-with open(f"{w}/c.toml", "w") as f:
-    f.write(f'[daemon]\nstore_dir = "{w}/store"\n[ipc]\niceoryx_prefix = "selfcal_shadow_{pid}_"\n')
-    for name in ("front", "rear"):
-        e = gt[name]
-        f.write(f'[[sensors]]\nname = "{name}"\nextrinsic = {{ ' + ", ".join(f"{k} = {e[k]}" for k in ("x","y","z","roll_deg","pitch_deg","yaw_deg")) + " }\n")
-PY
+python3 benches/truth-config.py "$W/drive" "$W/c.toml" "$W/store" "selfcal_shadow_$$_"
 SELFCAL_LOG=info $B run --config "$W/c.toml" > "$W/ready" 2> "$W/daemon.log" &
 D=$!
 until grep -q ready "$W/ready"; do
