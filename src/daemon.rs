@@ -780,10 +780,9 @@ fn pair_thread(
     // not 16.3–16.4 s (two runs, before the segment rule below). (Not
     // saved: after a restart the old, cautious rule holds.)
     let mut alert_deployed = false;
-    // The DoF the last alert determined (after a restart: all of them),
-    // and their σ (after a restart: taken as the refit's own).
-    let mut last_alert_determined = [true; 6];
-    let mut last_alert_sd: Option<[f64; 6]> = None;
+    // The DoF the last alert determined and their σ (`st.last_alert_pose`
+    // is its value). After a restart: all of them, at the refit's own σ.
+    let mut last_alert: Option<([bool; 6], [f64; 6])> = None;
     let mut next_publish = Instant::now();
     let mut next_save = Instant::now() + Duration::from_secs_f64(cfg.daemon.state_period_s.max(1.0));
     let mut estimate: Option<Verdict> = None;
@@ -1070,8 +1069,8 @@ fn pair_thread(
                                 let persists = !alert_deployed
                                     && st.last_alert_pose.is_some_and(|p| {
                                         let dd = pose_delta(&res.extrinsic, &p);
-                                        let both: Vec<usize> = idx.iter().copied().filter(|&i| last_alert_determined[i]).collect();
-                                        let sd_alert = last_alert_sd.unwrap_or(sd);
+                                        let (determined, sd_alert) = last_alert.unwrap_or(([true; 6], sd));
+                                        let both: Vec<usize> = idx.iter().copied().filter(|&i| determined[i]).collect();
                                         both.iter()
                                             .map(|&i| dd[i].powi(2) / (sd[i].powi(2) + sd_alert[i].powi(2) + cov_deployed[i].powi(2)))
                                             .sum::<f64>()
@@ -1097,8 +1096,7 @@ fn pair_thread(
                                     st.last_alert_pose = Some(res.extrinsic);
                                     last_alert_at = Some(Instant::now());
                                     alert_deployed = false;
-                                    last_alert_determined = observable;
-                                    last_alert_sd = Some(sd);
+                                    last_alert = Some((observable, sd));
                                     let a = msg::DriftAlert {
                                         version: msg::IPC_VERSION,
                                         severity: if idx.iter().any(|&i| delta[i].abs() >= if i < 3 { 0.1 } else { 1.0 }) {
