@@ -61,41 +61,229 @@ impl Config {
             })
         };
         let t = &self.calibration.track;
-        let pos = [
+        let (p, g, m, o, k) = (&t.preprocess, &t.preprocess.ground, &t.map, &t.odometry, &t.kinematic);
+        let (c, r, dm) = (&self.calibration, &self.calibration.refine, &self.daemon);
+        let owned = |v: &[(&str, f64)]| v.iter().map(|(k, v)| (k.to_string(), *v)).collect::<Vec<_>>();
+        // Lengths, times, angles and scales. The ceiling is no physical
+        // limit: it keeps a mistyped exponent from overflowing a stamp in
+        // nanoseconds or sizing a grid past memory.
+        let mut pos = owned(&[
+            ("calibration.snapshot_interval_s", c.snapshot_interval_s),
             ("calibration.track.map_update_interval_s", t.map_update_interval_s),
-            ("calibration.track.map.cell_m", t.map.cell_m),
-            ("calibration.track.map.min_spacing_m", t.map.min_spacing_m),
-            ("calibration.track.map.kernel_radius_m", t.map.kernel_radius_m),
-            ("calibration.track.map.keep_radius_m", t.map.keep_radius_m),
-            ("calibration.track.preprocess.voxel_m", t.preprocess.voxel_m),
-            ("calibration.track.preprocess.max_range_m", t.preprocess.max_range_m as f64),
-            ("calibration.track.odometry.robust_m", t.odometry.robust_m),
-            ("calibration.track.odometry.regate_m", t.odometry.regate_m),
-            ("calibration.pairs.interval_s", self.calibration.pairs.interval_s),
-            ("calibration.pairs.step_s", self.calibration.pairs.step_s),
-            ("calibration.clock.max_offset_s", self.calibration.clock.max_offset_s),
-            ("calibration.clock.interval_s", self.calibration.clock.interval_s),
-            ("calibration.clock.significance", self.calibration.clock.significance),
-            ("calibration.clock.min_offset_s", self.calibration.clock.min_offset_s),
-            ("calibration.refine.gate_m", self.calibration.refine.gate_m),
-            ("calibration.refine.chi2_accept", self.calibration.refine.chi2_accept),
-            ("calibration.refine.scan_interval_s", self.calibration.refine.scan_interval_s),
-            ("calibration.refine.max_scan_sigma_m", self.calibration.refine.max_scan_sigma_m),
-            ("calibration.refine.batch_s", self.calibration.refine.batch_s),
-            ("calibration.refine.huber", self.calibration.refine.huber),
+            ("calibration.track.map.cell_m", m.cell_m),
+            ("calibration.track.map.min_spacing_m", m.min_spacing_m),
+            ("calibration.track.map.kernel_radius_m", m.kernel_radius_m),
+            ("calibration.track.map.keep_radius_m", m.keep_radius_m),
+            ("calibration.track.map.kernel_eps_rel", m.kernel_eps_rel),
+            ("calibration.track.map.normal_radius_m", m.normal_radius_m),
+            ("calibration.track.map.min_sigma_m", m.min_sigma_m),
+            ("calibration.track.map.max_sigma_m", m.max_sigma_m),
+            ("calibration.track.map.query_var_max", m.query_var_max),
+            ("calibration.track.preprocess.voxel_m", p.voxel_m),
+            ("calibration.track.preprocess.max_range_m", p.max_range_m as f64),
+            ("calibration.track.preprocess.bev_max_range_m", p.bev_max_range_m),
+            ("calibration.track.preprocess.local_ground_cell_m", p.local_ground_cell_m),
+            ("calibration.track.preprocess.ground.gate_m", g.gate_m),
+            ("calibration.track.preprocess.ground.acquire_gate_m", g.acquire_gate_m),
+            ("calibration.track.preprocess.ground.max_range_m", g.max_range_m),
+            ("calibration.track.preprocess.ground.max_tilt_deg", g.max_tilt_deg),
+            ("calibration.track.preprocess.ground.ransac_threshold_m", g.ransac_threshold_m),
+            ("calibration.track.odometry.converge_m", o.converge_m),
+            ("calibration.track.odometry.robust_m", o.robust_m),
+            ("calibration.track.odometry.robust_start_m", o.robust_start_m),
+            ("calibration.track.odometry.max_residual_m", o.max_residual_m),
+            ("calibration.track.odometry.var_half_weight", o.var_half_weight),
+            ("calibration.track.odometry.max_var", o.max_var),
+            ("calibration.track.odometry.regate_m", o.regate_m),
+            ("calibration.track.odometry.prior_sigma_m", o.prior_sigma_m),
+            ("calibration.track.odometry.prior_sigma_deg", o.prior_sigma_deg),
+            ("calibration.track.kinematic.sigma_floor_mps", k.sigma_floor_mps),
+            ("calibration.track.kinematic.memory_s", k.memory_s),
+            ("calibration.track.kinematic.gate_sigma", k.gate_sigma),
+            ("calibration.clock.max_offset_s", c.clock.max_offset_s),
+            ("calibration.clock.interval_s", c.clock.interval_s),
+            ("calibration.clock.significance", c.clock.significance),
+            ("calibration.clock.min_offset_s", c.clock.min_offset_s),
+            ("calibration.refine.gate_m", r.gate_m),
+            ("calibration.refine.radius_m", r.radius_m),
+            ("calibration.refine.chi2_accept", r.chi2_accept),
+            ("calibration.refine.scan_interval_s", r.scan_interval_s),
+            ("calibration.refine.max_scan_sigma_m", r.max_scan_sigma_m),
+            ("calibration.refine.batch_s", r.batch_s),
+            ("calibration.refine.huber", r.huber),
             ("monitor.window_s", self.monitor.window_s),
             ("monitor.decision_period_s", self.monitor.decision_period_s),
             ("monitor.drift.false_alarm_rate", self.monitor.drift.false_alarm_rate),
-            ("daemon.sensor_timeout_s", self.daemon.sensor_timeout_s),
-            ("daemon.estimate_period_s", self.daemon.estimate_period_s),
-            ("daemon.refit_period_s", self.daemon.refit_period_s),
-            ("daemon.state_period_s", self.daemon.state_period_s),
-            ("daemon.realert_period_s", self.daemon.realert_period_s),
-        ];
-        for (k, v) in pos {
-            if !(v > 0.0 && v.is_finite()) {
-                return bad(k, "must be a positive number");
+            ("monitor.drift.deployed_sigma_m", self.monitor.drift.deployed_sigma_m),
+            ("monitor.drift.deployed_sigma_deg", self.monitor.drift.deployed_sigma_deg),
+            ("daemon.sensor_timeout_s", dm.sensor_timeout_s),
+            ("daemon.estimate_period_s", dm.estimate_period_s),
+            ("daemon.refit_period_s", dm.refit_period_s),
+            ("daemon.state_period_s", dm.state_period_s),
+            ("daemon.realert_period_s", dm.realert_period_s),
+            ("daemon.min_apply_s", dm.min_apply_s),
+        ]);
+        let mut non_neg = owned(&[
+            ("calibration.track.map_update_min_interval_s", t.map_update_min_interval_s),
+            ("calibration.track.preprocess.min_range_m", p.min_range_m as f64),
+            ("calibration.track.preprocess.local_ground_m", p.local_ground_m),
+            ("calibration.track.preprocess.ground_bend_per_m", p.ground_bend_per_m),
+            ("calibration.track.preprocess.ground.gate_per_m", g.gate_per_m),
+            ("calibration.track.kinematic.min_steps", k.min_steps),
+            ("calibration.track.kinematic.min_speed_mps", k.min_speed_mps),
+            ("daemon.change_margin_s", dm.change_margin_s),
+        ]);
+        // Iteration counts and sizes: at least the least that works, and a
+        // ceiling that keeps a typo from running for hours or allocating
+        // the machine (max_cells = 2³² − 1 aborted on the pool's allocation).
+        let mut counts: Vec<(String, usize, usize, usize)> = [
+            ("calibration.track.preprocess.max_points", p.max_points, 1, usize::MAX),
+            (
+                "calibration.track.preprocess.ground.ransac_iterations",
+                g.ransac_iterations as usize,
+                1,
+                100_000,
+            ),
+            (
+                "calibration.track.preprocess.ground.min_inliers",
+                g.min_inliers as usize,
+                3,
+                usize::MAX,
+            ),
+            ("calibration.track.map.max_cells", m.max_cells, 16, 1 << 16),
+            ("calibration.track.map.max_gp_points", m.max_gp_points, 1, usize::MAX),
+            ("calibration.track.odometry.max_iterations", o.max_iterations as usize, 1, 1000),
+            ("calibration.track.odometry.min_points", o.min_points, 3, usize::MAX),
+            ("calibration.track.kinematic.max_rejected", k.max_rejected as usize, 1, usize::MAX),
+            ("calibration.refine.max_iterations", r.max_iterations as usize, 1, 1000),
+            ("calibration.refine.min_points", r.min_points, 1, usize::MAX),
+            ("monitor.drift.hysteresis", self.monitor.drift.hysteresis as usize, 1, 1000),
+            ("daemon.channel_capacity", dm.channel_capacity, 1, 1 << 16),
+            ("daemon.snapshots_kept", dm.snapshots_kept, 1, 1000),
+            ("ipc.scan_buffer", self.ipc.scan_buffer, 1, 1024),
+            ("ipc.initial_max_points", self.ipc.initial_max_points, 1, 1 << 24),
+        ]
+        .iter()
+        .map(|(k, v, lo, hi)| (k.to_string(), *v, *lo, *hi))
+        .collect();
+        // Orderings: a lower bound above its upper one panics in `clamp`
+        // between them; a step longer than its interval skips key times.
+        let mut order: Vec<(String, f64, f64, &str)> = [
+            (
+                "calibration.track.preprocess.min_range_m",
+                p.min_range_m as f64,
+                p.max_range_m as f64,
+                "must be below max_range_m",
+            ),
+            (
+                "calibration.track.preprocess.ground.gate_m",
+                g.gate_m,
+                g.acquire_gate_m,
+                "must not exceed acquire_gate_m",
+            ),
+            (
+                "calibration.track.map.min_sigma_m",
+                m.min_sigma_m,
+                m.max_sigma_m,
+                "must not exceed max_sigma_m",
+            ),
+            (
+                "calibration.track.odometry.robust_m",
+                o.robust_m,
+                o.robust_start_m,
+                "must not exceed robust_start_m",
+            ),
+            (
+                "calibration.track.odometry.min_points",
+                o.min_points as f64,
+                o.max_points as f64,
+                "must not exceed max_points",
+            ),
+            (
+                "calibration.track.preprocess.ground.min_inliers",
+                g.min_inliers as f64,
+                g.max_candidates as f64,
+                "must not exceed max_candidates",
+            ),
+        ]
+        .iter()
+        .map(|(k, lo, hi, msg)| (k.to_string(), *lo, *hi, *msg))
+        .collect();
+        // The motion pairs and the hand-eye, once for the offline pipeline, once for the monitor.
+        for (sec, pc, he) in [
+            ("calibration", &c.pairs, &c.handeye),
+            ("monitor", &self.monitor.pairs, &self.monitor.handeye),
+        ] {
+            let key = |f: &str| format!("{sec}.{f}");
+            pos.extend(
+                [
+                    ("pairs.interval_s", pc.interval_s),
+                    ("pairs.step_s", pc.step_s),
+                    ("pairs.rotation_gate_deg", pc.rotation_gate_deg),
+                    ("pairs.min_sigma_m", pc.min_sigma_m),
+                    ("pairs.max_lateral_accel", pc.max_lateral_accel),
+                    ("pairs.length_gate_sigma", pc.length_gate_sigma),
+                    ("handeye.huber", he.huber),
+                    ("handeye.prior_sigma_m", he.prior_sigma_m),
+                    ("handeye.prior_sigma_deg", he.prior_sigma_deg),
+                    ("handeye.observable_sigma_m", he.observable_sigma_m),
+                    ("handeye.observable_sigma_deg", he.observable_sigma_deg),
+                    ("handeye.lever_m", he.lever_m),
+                    ("handeye.variance_inflation", he.variance_inflation),
+                ]
+                .map(|(f, v)| (key(f), v)),
+            );
+            non_neg.extend(
+                [
+                    ("pairs.long_interval_s", pc.long_interval_s),
+                    ("pairs.min_translation_m", pc.min_translation_m),
+                    ("pairs.drift_per_m", pc.drift_per_m),
+                    ("pairs.lever_margin_m", pc.lever_margin_m),
+                ]
+                .map(|(f, v)| (key(f), v)),
+            );
+            counts.push((key("handeye.max_iterations"), he.max_iterations as usize, 1, 1000));
+            counts.push((key("handeye.min_pairs"), he.min_pairs, 1, usize::MAX));
+            if he.jackknife_blocks == 1 || he.jackknife_blocks == 2 {
+                return bad(&key("handeye.jackknife_blocks"), "must be 0 (off) or at least 3");
             }
+            order.push((key("pairs.step_s"), pc.step_s, pc.interval_s, "must not exceed interval_s"));
+        }
+        for (k, v) in pos {
+            if !(v > 0.0 && v <= 1e6) {
+                return bad(&k, "must be a positive number (at most 1e6)");
+            }
+        }
+        for (k, v) in non_neg {
+            if !(0.0..=1e6).contains(&v) {
+                return bad(&k, "must be zero or a positive number (at most 1e6)");
+            }
+        }
+        for (k, v, lo, hi) in counts {
+            if v < lo || v > hi {
+                let msg = if hi == usize::MAX {
+                    format!("must be at least {lo}")
+                } else {
+                    format!("must be in {lo}..={hi}")
+                };
+                return bad(&k, &msg);
+            }
+        }
+        // (Each bound is range-checked above, so none is NaN here.)
+        for (k, lo, hi, msg) in order {
+            if lo > hi {
+                return bad(&k, msg);
+            }
+        }
+        if g.max_tilt_deg >= 90.0 {
+            return bad("calibration.track.preprocess.ground.max_tilt_deg", "must be below 90");
+        }
+        // The local-ground grid is dense over the BEV's range.
+        if p.bev_max_range_m / p.local_ground_cell_m > 1000.0 {
+            return bad(
+                "calibration.track.preprocess.bev_max_range_m",
+                "must be at most 1000 × local_ground_cell_m (the local-ground grid is dense)",
+            );
         }
         if self.calibration.clock.max_offset_s > 1.0 {
             // The search is a 1 ms grid: a second each way is 2,000 costs.
@@ -121,17 +309,8 @@ impl Config {
         if self.monitor.window_s > crate::monitor::HISTORY as f64 / 10.0 {
             return bad("monitor.window_s", "must fit the 512-sample history (≤ 51.2 s at 10 Hz)");
         }
-        if self.daemon.channel_capacity == 0 {
-            return bad("daemon.channel_capacity", "must be at least 1");
-        }
-        if self.daemon.snapshots_kept == 0 {
-            return bad("daemon.snapshots_kept", "must be at least 1");
-        }
         if self.ipc.service_root.is_empty() || self.ipc.service_root.contains(char::is_whitespace) {
             return bad("ipc.service_root", "must be a non-empty name without spaces");
-        }
-        if self.ipc.scan_buffer == 0 || self.ipc.initial_max_points == 0 {
-            return bad("ipc.scan_buffer", "scan_buffer and initial_max_points must be at least 1");
         }
         if self.sensors.len() < 2 {
             return bad("sensors", "needs at least two sensors (the first is the reference)");

@@ -159,3 +159,69 @@ fn track_counts_bad_points_and_drops_bad_scans() {
     // The track still works afterwards.
     assert!(tr.process(100_000_000, &pts).is_ok());
 }
+
+/// Every numeric key of the shipped config, set to zero, −1, a huge value
+/// and (floats) NaN: the config is refused with an error naming the key, or
+/// a sensor's track runs on it without a panic. (Found by trying it: an
+/// `acquire_gate_m` of 0 or a `robust_start_m` below `robust_m` panicked in
+/// `clamp`, a `bev_max_range_m` of 1e12 in an allocation, `max_cells` =
+/// 2³² − 1 aborted, `pairs.step_s` = 1e12 never returned.)
+#[test]
+fn every_numeric_config_key_is_refused_by_name_or_harmless() {
+    use selfcal::config::Config;
+    use selfcal::sim::{render_scan, rng::Rng, SimOptions, World};
+    let shipped = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/selfcal.toml")).unwrap();
+    let lines: Vec<&str> = shipped.lines().collect();
+    let o = SimOptions::default();
+    let world = World::new(&o);
+    let mut rng = Rng::new(1);
+    let scans: Vec<Vec<Point>> = (0..4)
+        .map(|k| {
+            let mut v = Vec::new();
+            render_scan(&o, &world, 0, k as f64 * 0.1, &mut rng, &mut v);
+            v
+        })
+        .collect();
+    let (mut section, mut tried, mut refused) = (String::new(), 0, 0);
+    for (i, line) in lines.iter().enumerate() {
+        let l = line.trim();
+        if l.starts_with('[') {
+            section = l.trim_matches(|c| c == '[' || c == ']').to_string();
+            continue;
+        }
+        let Some((key, rest)) = l.split_once('=') else { continue };
+        let (key, value) = (key.trim(), rest.split('#').next().unwrap().trim());
+        if section == "sensors" || value.parse::<f64>().is_err() {
+            continue;
+        }
+        let bad: &[&str] = if value.contains('.') || value.contains('e') {
+            &["0.0", "-1.0", "1e12", "nan"]
+        } else {
+            &["0", "-1", "4294967295"]
+        };
+        for v in bad {
+            let mut edited = lines.clone();
+            let replaced = format!("{key} = {v}");
+            edited[i] = &replaced;
+            let full = format!("{section}.{key}");
+            tried += 1;
+            match Config::parse(&edited.join("\n"), std::path::Path::new("c.toml")) {
+                Err(e) => {
+                    refused += 1;
+                    let e = e.to_string();
+                    assert!(e.contains(key), "{full} = {v}: the error does not name the key: {e}");
+                }
+                Ok(cfg) => {
+                    let run = std::panic::catch_unwind(|| {
+                        let mut tr = SensorTrack::new("front", &o.sensors[0].nominal, cfg.calibration.track);
+                        for (k, s) in scans.iter().enumerate() {
+                            let _ = tr.process(1_000_000_000 + k as u64 * 100_000_000, s);
+                        }
+                    });
+                    assert!(run.is_ok(), "{full} = {v}: accepted, and the track panicked");
+                }
+            }
+        }
+    }
+    assert!(tried > 300 && refused > tried / 3, "{tried} tried, {refused} refused");
+}
