@@ -431,6 +431,13 @@ fn terminate(child: &std::process::Child) {
 /// extrinsic starts 0.32 m / 2° off (active mode corrects it); at 45 s the
 /// rear mount is knocked by 5 cm / 0.5°, which must be alerted.
 pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
+    // Checked before the drive is simulated, not after (the replay refuses it).
+    if !(a.speed > 0.0 && a.speed <= 100.0) {
+        bail!(selfcal::error::Error::Input(format!(
+            "--speed {}: expected a factor in (0, 100]",
+            a.speed
+        )));
+    }
     let mut work = DemoDir {
         path: a
             .dir

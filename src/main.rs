@@ -313,8 +313,12 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
     if let (Some(at), Some(d)) = (a.change_at, a.change) {
         o.change = Some((at, d));
     }
+    // The ceilings keep a mistyped exponent from sizing the path, and the
+    // scene along it, past memory (--speed 1e6 aborted in an allocation).
     if !(a.duration > 0.0
+        && a.duration <= 3600.0
         && a.speed >= 0.0
+        && a.speed <= 70.0
         && a.noise >= 0.0
         && (0.0..1.0).contains(&a.dropout)
         && a.beams > 0
@@ -329,7 +333,7 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         && a.rate <= 100.0)
     {
         bail!(selfcal::error::Error::Input(
-            "simulate: duration > 0, speed ≥ 0, noise ≥ 0, 0 ≤ dropout < 1, beams > 0, 0 < fov ≤ 360, \
+            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, beams > 0, 0 < fov ≤ 360, \
              −90 < lowest ≤ highest elevation < 90, 0.01 ≤ az step ≤ 10, 0 < rate ≤ 100"
                 .into()
         ));
