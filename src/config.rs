@@ -325,8 +325,11 @@ impl Config {
             if self.sensors[..i].iter().any(|o| o.name == s.name) {
                 return bad(&format!("sensors[{i}].name"), "duplicate sensor name");
             }
-            if !s.extrinsic.is_finite() {
-                return bad(&format!("sensors[{i}].extrinsic"), "must be finite");
+            if !s.extrinsic.is_plausible_mount() {
+                return bad(
+                    &format!("sensors[{i}].extrinsic"),
+                    "must be finite, within 1 km, angles within ±360°",
+                );
             }
         }
         let sag = t.preprocess.sag_radius_m;

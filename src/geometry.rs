@@ -170,6 +170,15 @@ impl PoseDeg {
             .iter()
             .all(|v| v.is_finite())
     }
+
+    /// True for a sensor mount: finite, within 1 km of the vehicle's
+    /// origin, angles within ±360°. (A yaw of 1e300° is finite, and its
+    /// sine is noise.)
+    pub fn is_plausible_mount(&self) -> bool {
+        self.is_finite()
+            && [self.x, self.y, self.z].iter().all(|v| v.abs() <= 1000.0)
+            && [self.roll_deg, self.pitch_deg, self.yaw_deg].iter().all(|v| v.abs() <= 360.0)
+    }
 }
 
 /// Builds an isometry from x, y, z and roll, pitch, yaw in radians.

@@ -124,8 +124,11 @@ impl RecordingMeta {
                     return Err(Error::format(path, format!("sensor {:?}: fields lack {:?}", s.name, need.name())));
                 }
             }
-            if !s.nominal.is_finite() {
-                return Err(Error::format(path, format!("sensor {:?}: nominal extrinsic is not finite", s.name)));
+            if !s.nominal.is_plausible_mount() {
+                return Err(Error::format(
+                    path,
+                    format!("sensor {:?}: nominal extrinsic is not finite, or beyond 1 km or ±360°", s.name),
+                ));
             }
             sensors.push(SensorMeta {
                 name: s.name,
@@ -470,6 +473,13 @@ future_key = "tolerated"
             Path::new("r.toml")
         )
         .is_err());
+        let meta = |nominal: &str| format!("format = 1\nreference='a'\n[[sensor]]\nname='a'\nfields=['x','y','z']\nnominal={{{nominal}}}");
+        let ok = "x=0,y=0,z=0,roll_deg=0,pitch_deg=0,yaw_deg=-180";
+        assert!(RecordingMeta::parse(&meta(ok), Path::new("r.toml")).is_ok());
+        for nominal in [ok.replace("-180", "1e300"), ok.replace("x=0", "x=nan"), ok.replace("z=0", "z=1e6")] {
+            let e = RecordingMeta::parse(&meta(&nominal), Path::new("r.toml")).unwrap_err().to_string();
+            assert!(e.contains("nominal extrinsic"), "{nominal}: {e}");
+        }
     }
 
     #[test]
