@@ -167,13 +167,14 @@ impl Config {
         .map(|(k, v, lo, hi)| (k.to_string(), *v, *lo, *hi))
         .collect();
         // Orderings: a lower bound above its upper one panics in `clamp`
-        // between them; a step longer than its interval skips key times.
+        // between them; key times further apart than the pairs' interval
+        // leave the motion between the pairs unused.
         let mut order: Vec<(String, f64, f64, &str)> = [
             (
                 "calibration.track.preprocess.min_range_m",
                 p.min_range_m as f64,
                 p.max_range_m as f64,
-                "must be below max_range_m",
+                "must not exceed max_range_m",
             ),
             (
                 "calibration.track.preprocess.ground.gate_m",
