@@ -333,17 +333,18 @@ pub fn render_scan(o: &SimOptions, world: &World, si: usize, t: f64, rng: &mut R
         .collect();
     let pose_at = |tt: f64| -> Isometry3<f64> { world.vehicle(tt) * truth_at(o, si, tt).to_iso() };
     let mut pose = pose_at(t);
+    let mut origin = world.scene.origin(&pose.translation.vector);
     let mut movers = world.scene.movers_at(&world.path, t);
     for c in 0..ncol {
         let frac = c as f64 / ncol as f64;
         if o.per_point_time && c % 8 == 0 {
             pose = pose_at(t + frac * period);
+            origin = world.scene.origin(&pose.translation.vector);
             movers = world.scene.movers_at(&world.path, t + frac * period);
         }
         // Clockwise sweep, from the left edge of the field of view.
         let az = (o.fov_deg / 2.0 - c as f64 * o.az_step_deg).to_radians();
         let (sa, ca) = az.sin_cos();
-        let origin = pose.translation.vector;
         for (b, d0) in dirs.iter().enumerate() {
             let ds = Vector3::new(d0.x * ca, d0.x * sa, d0.z);
             let dw = pose.rotation * ds;

@@ -12,11 +12,14 @@ use nalgebra::Vector3;
 /// A static or moving solid.
 #[derive(Debug, Clone, Copy)]
 pub enum Shape {
-    /// Oriented box: centre (x, y), heading, half-lengths (a along, b across), z range.
+    /// Oriented box: centre (x, y), heading (as its sine and cosine: ray
+    /// casting spent a third of its time recomputing them), half-lengths (a
+    /// along, b across), z range. Built by [`Shape::oriented_box`].
     Box {
         cx: f64,
         cy: f64,
-        heading: f64,
+        sin: f64,
+        cos: f64,
         a: f64,
         b: f64,
         z0: f64,
@@ -29,19 +32,34 @@ pub enum Shape {
 }
 
 impl Shape {
+    /// An oriented box of heading `heading` (rad); see [`Shape::Box`].
+    pub fn oriented_box(cx: f64, cy: f64, heading: f64, a: f64, b: f64, z0: f64, z1: f64) -> Shape {
+        let (sin, cos) = heading.sin_cos();
+        Shape::Box {
+            cx,
+            cy,
+            sin,
+            cos,
+            a,
+            b,
+            z0,
+            z1,
+        }
+    }
+
     /// Ray parameter of the first hit with `t ∈ (tmin, tmax)`.
     pub fn intersect(&self, o: &Vector3<f64>, d: &Vector3<f64>, tmin: f64, tmax: f64) -> Option<f64> {
         match *self {
             Shape::Box {
                 cx,
                 cy,
-                heading,
+                sin: s,
+                cos: c,
                 a,
                 b,
                 z0,
                 z1,
             } => {
-                let (s, c) = heading.sin_cos();
                 let (ox, oy) = (o.x - cx, o.y - cy);
                 let lo = [c * ox + s * oy, -s * ox + c * oy, o.z];
                 let ld = [c * d.x + s * d.y, -s * d.x + c * d.y, d.z];
@@ -103,8 +121,15 @@ impl Shape {
     /// Axis-aligned footprint (xmin, ymin, xmax, ymax).
     fn bounds(&self) -> (f64, f64, f64, f64) {
         match *self {
-            Shape::Box { cx, cy, heading, a, b, .. } => {
-                let (s, c) = heading.sin_cos();
+            Shape::Box {
+                cx,
+                cy,
+                sin: s,
+                cos: c,
+                a,
+                b,
+                ..
+            } => {
                 let ex = (a * c).abs() + (b * s).abs();
                 let ey = (a * s).abs() + (b * c).abs();
                 (cx - ex, cy - ey, cx + ex, cy + ey)
@@ -144,16 +169,17 @@ impl Ground {
     }
 
     /// First ray hit with the ground, for rays going down relative to it.
-    fn intersect(&self, o: &Vector3<f64>, d: &Vector3<f64>, tmax: f64) -> Option<f64> {
+    fn intersect(&self, from: &RayOrigin, d: &Vector3<f64>, tmax: f64) -> Option<f64> {
         // h(t) = o_z + t d_z − g(o + t d); march coarse steps then bisect.
+        let o = &from.p;
         let h = |t: f64| o.z + t * d.z - self.z(o.x + t * d.x, o.y + t * d.y);
-        let h0 = h(0.0);
+        let h0 = from.height;
         if h0 <= 0.0 {
             return None;
         }
         // Plane estimate seeds the search; slopes are small, so a few
         // secant steps from there converge.
-        let (gx, gy) = self.grad(o.x, o.y);
+        let (gx, gy) = from.grad;
         let denom = d.z - gx * d.x - gy * d.y;
         if denom >= -1e-4 {
             return None;
@@ -176,6 +202,18 @@ impl Ground {
         }
         (ht.abs() < 1e-3 && t > 0.0 && t < tmax).then_some(t)
     }
+}
+
+/// A ray's origin with the ground under it: the same for every ray of a
+/// sensor pose, so computed once per pose (the ground's sines and cosines
+/// were a fifth of ray casting).
+#[derive(Debug, Clone, Copy)]
+pub struct RayOrigin {
+    p: Vector3<f64>,
+    /// Height above the ground, h(0) of [`Ground::intersect`].
+    height: f64,
+    /// The ground's gradient under the origin.
+    grad: (f64, f64),
 }
 
 /// A car driving along the path at its own speed and lateral offset.
@@ -271,15 +309,7 @@ impl Scene {
                     let (cx, cy) = (q.x - side * off * sn, q.y + side * off * cs);
                     let tilt = rng.range(-0.15, 0.15);
                     push(
-                        Shape::Box {
-                            cx,
-                            cy,
-                            heading: q.theta + tilt,
-                            a: w / 2.0,
-                            b: depth / 2.0,
-                            z0: -5.0,
-                            z1: rng.range(6.0, 20.0),
-                        },
+                        Shape::oriented_box(cx, cy, q.theta + tilt, w / 2.0, depth / 2.0, -5.0, rng.range(6.0, 20.0)),
                         7.0,
                         &mut shapes,
                     );
@@ -298,15 +328,15 @@ impl Scene {
                         let (sn, cs) = q.theta.sin_cos();
                         let thick = if rng.uniform() < 0.5 { 0.08 } else { 0.6 }; // fence or hedge
                         push(
-                            Shape::Box {
-                                cx: q.x - side * off * sn,
-                                cy: q.y + side * off * cs,
-                                heading: q.theta + rng.range(-0.05, 0.05),
-                                a: w / 2.0,
-                                b: thick / 2.0,
-                                z0: -1.0,
-                                z1: rng.range(1.0, 1.8),
-                            },
+                            Shape::oriented_box(
+                                q.x - side * off * sn,
+                                q.y + side * off * cs,
+                                q.theta + rng.range(-0.05, 0.05),
+                                w / 2.0,
+                                thick / 2.0,
+                                -1.0,
+                                rng.range(1.0, 1.8),
+                            ),
                             5.0,
                             &mut shapes,
                         );
@@ -324,15 +354,7 @@ impl Scene {
                 if u < 0.45 * p.density {
                     let (cx, cy) = at(rng.range(3.6, 4.4));
                     push(
-                        Shape::Box {
-                            cx,
-                            cy,
-                            heading: q.theta + rng.range(-0.05, 0.05),
-                            a: 2.3,
-                            b: 0.9,
-                            z0: -1.0,
-                            z1: rng.range(1.4, 1.8),
-                        },
+                        Shape::oriented_box(cx, cy, q.theta + rng.range(-0.05, 0.05), 2.3, 0.9, -1.0, rng.range(1.4, 1.8)),
                         2.4,
                         &mut shapes,
                     );
@@ -376,15 +398,15 @@ impl Scene {
             let off = rng.range(25.0, 45.0);
             let (sn, cs) = q.theta.sin_cos();
             push(
-                Shape::Box {
-                    cx: q.x - side * off * sn,
-                    cy: q.y + side * off * cs,
-                    heading: q.theta + rng.range(-0.6, 0.6),
-                    a: rng.range(10.0, 30.0),
-                    b: 0.3,
-                    z0: -5.0,
-                    z1: rng.range(2.0, 4.0),
-                },
+                Shape::oriented_box(
+                    q.x - side * off * sn,
+                    q.y + side * off * cs,
+                    q.theta + rng.range(-0.6, 0.6),
+                    rng.range(10.0, 30.0),
+                    0.3,
+                    -5.0,
+                    rng.range(2.0, 4.0),
+                ),
                 8.0,
                 &mut shapes,
             );
@@ -449,9 +471,19 @@ impl Scene {
         }
     }
 
-    /// Casts a ray (unit `d`); `movers` are the moving shapes at this instant.
-    pub fn cast(&self, o: &Vector3<f64>, d: &Vector3<f64>, tmax: f64, movers: &[Shape]) -> Option<f64> {
-        let mut best = self.ground.intersect(o, d, tmax).unwrap_or(f64::INFINITY).min(tmax);
+    /// The origin `p` of rays to [`Scene::cast`].
+    pub fn origin(&self, p: &Vector3<f64>) -> RayOrigin {
+        RayOrigin {
+            p: *p,
+            height: p.z - self.ground.z(p.x, p.y),
+            grad: self.ground.grad(p.x, p.y),
+        }
+    }
+
+    /// Casts a ray (unit `d`) from `from`; `movers` are the moving shapes at this instant.
+    pub fn cast(&self, from: &RayOrigin, d: &Vector3<f64>, tmax: f64, movers: &[Shape]) -> Option<f64> {
+        let o = &from.p;
+        let mut best = self.ground.intersect(from, d, tmax).unwrap_or(f64::INFINITY).min(tmax);
         for m in movers {
             if let Some(t) = m.intersect(o, d, 1e-6, best) {
                 best = t;
@@ -516,15 +548,7 @@ impl Scene {
                 let (sn, cs) = q.theta.sin_cos();
                 let (cx, cy) = (q.x - m.offset * sn, q.y + m.offset * cs);
                 let gz = self.ground.z(cx, cy);
-                Shape::Box {
-                    cx,
-                    cy,
-                    heading: q.theta,
-                    a: 2.3,
-                    b: 0.9,
-                    z0: gz - 0.5,
-                    z1: gz + 1.6,
-                }
+                Shape::oriented_box(cx, cy, q.theta, 2.3, 0.9, gz - 0.5, gz + 1.6)
             })
             .collect()
     }
@@ -538,15 +562,7 @@ mod tests {
     fn shapes_intersect() {
         let o = Vector3::new(0.0, 0.0, 1.0);
         let d = Vector3::new(1.0, 0.0, 0.0);
-        let b = Shape::Box {
-            cx: 10.0,
-            cy: 0.0,
-            heading: 0.3,
-            a: 1.0,
-            b: 1.0,
-            z0: 0.0,
-            z1: 3.0,
-        };
+        let b = Shape::oriented_box(10.0, 0.0, 0.3, 1.0, 1.0, 0.0, 3.0);
         let t = b.intersect(&o, &d, 0.0, 100.0).unwrap();
         assert!(t > 8.5 && t < 9.5);
         let c = Shape::Cylinder {
@@ -576,10 +592,11 @@ mod tests {
         };
         let o = Vector3::new(3.0, 1.0, g.z(3.0, 1.0) + 1.9);
         let d = Vector3::new(1.0, 0.2, -0.06).normalize();
-        let t = g.intersect(&o, &d, 200.0).unwrap();
+        let scene = Scene::index(vec![], g, vec![]);
+        let from = scene.origin(&o);
+        let t = g.intersect(&from, &d, 200.0).unwrap();
         let p = o + d * t;
         assert!((p.z - g.z(p.x, p.y)).abs() < 1e-3);
-        let scene = Scene::index(vec![], g, vec![]);
-        assert!((scene.cast(&o, &d, 200.0, &[]).unwrap() - t).abs() < 1e-9);
+        assert!((scene.cast(&from, &d, 200.0, &[]).unwrap() - t).abs() < 1e-9);
     }
 }
