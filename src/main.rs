@@ -30,7 +30,8 @@ macro_rules! out {
 mod exit {
     /// A runtime failure (I/O, a thread died).
     pub const FAILURE: u8 = 1;
-    /// Bad input: a malformed recording, config or argument value.
+    /// Bad input: a malformed recording, config or argument value, or a
+    /// file named on the command line that is not there.
     pub const BAD_INPUT: u8 = 3;
     /// `calibrate` wrote a result, but its status is not `converged`.
     pub const NOT_CONVERGED: u8 = 4;
@@ -110,12 +111,15 @@ fn main() -> ExitCode {
         Ok(code) => code,
         Err(e) => {
             eprintln!("selfcal: error: {e:#}");
-            // Bad input is the user's to fix; anything else is ours.
-            let bad_input = e.chain().any(|c| {
-                matches!(
-                    c.downcast_ref::<selfcal::error::Error>(),
-                    Some(selfcal::error::Error::Format { .. } | selfcal::error::Error::Config { .. } | selfcal::error::Error::Input(_))
-                )
+            // Bad input is the user's to fix; anything else is ours. A file
+            // that is not there is a path the user gave (a recording, a
+            // result, a config, an output's folder): theirs too.
+            use selfcal::error::Error as E;
+            let not_found = |k: std::io::ErrorKind| k == std::io::ErrorKind::NotFound;
+            let bad_input = e.chain().any(|c| match c.downcast_ref::<E>() {
+                Some(E::Format { .. } | E::Config { .. } | E::Input(_)) => true,
+                Some(E::Io { err, .. }) => not_found(err.kind()),
+                _ => c.downcast_ref::<std::io::Error>().is_some_and(|io| not_found(io.kind())),
             });
             ExitCode::from(if bad_input { exit::BAD_INPUT } else { exit::FAILURE })
         }

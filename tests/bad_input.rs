@@ -69,6 +69,28 @@ fn truncated_scan_names_the_file_and_exits_3() {
     assert!(err.contains("1100000000.bin"), "{err}");
 }
 
+/// A path the user gave that is not there is bad input (3), named in the
+/// message: a recording, a config (before: runtime failure, 1).
+#[test]
+fn a_missing_file_names_it_and_exits_3() {
+    let d = common::TempDir::new("missing");
+    small_recording(d.path());
+    let rec = d.path().to_str().unwrap();
+    let gone = d.path().join("not-here");
+    let gone = gone.to_str().unwrap();
+    let out = d.path().join("r.json");
+    for args in [
+        vec!["calibrate", gone, "--out", out.to_str().unwrap()],
+        vec!["eval", gone, out.to_str().unwrap()],
+        vec!["odometry", rec, "--config", gone, "--out", out.to_str().unwrap()],
+        vec!["config", gone],
+    ] {
+        let (code, err) = selfcal(&args);
+        assert_eq!(code, 3, "{args:?}: {err}");
+        assert!(err.contains("not-here"), "{args:?}: {err}");
+    }
+}
+
 #[test]
 fn bad_toml_and_unknown_field_are_errors() {
     let d = common::TempDir::new("toml");
