@@ -160,6 +160,7 @@ impl Config {
             ("monitor.drift.hysteresis", self.monitor.drift.hysteresis as usize, 1, 1000),
             ("daemon.channel_capacity", dm.channel_capacity, 1, 1 << 16),
             ("daemon.snapshots_kept", dm.snapshots_kept, 1, 1000),
+            ("daemon.clock_step_scans", dm.clock_step_scans, 2, 1000),
             ("ipc.scan_buffer", self.ipc.scan_buffer, 1, 1024),
             ("ipc.initial_max_points", self.ipc.initial_max_points, 1, 1 << 24),
         ]

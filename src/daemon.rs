@@ -26,7 +26,7 @@ use crate::handeye::clock::ClockOffset;
 use crate::ipc::{self, messages as msg};
 use crate::refine::{ScanSample, SurfaceSnapshot};
 use crate::store::Store;
-use crate::track::{PoseSource, SensorTrack, TrackUpdate};
+use crate::track::{PoseSource, ScanDropped, SensorTrack, TrackUpdate};
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 use heapless::HistoryBuf;
 use iceoryx2::prelude::*;
@@ -92,6 +92,10 @@ pub struct DaemonConfig {
     pub change_margin_s: f64,
     /// Active mode applies an estimate made on at least this much data after the change (s).
     pub min_apply_s: f64,
+    /// This many scans in a row stamped before the last one accepted, in
+    /// order among themselves, are a clock stepped back: the sensor's
+    /// track and its pairs' windows restart on the new stamps.
+    pub clock_step_scans: usize,
 }
 
 impl Default for DaemonConfig {
@@ -108,6 +112,7 @@ impl Default for DaemonConfig {
             realert_period_s: 60.0,
             change_margin_s: 3.0,
             min_apply_s: 15.0,
+            clock_step_scans: 10,
         }
     }
 }
@@ -131,6 +136,38 @@ struct TrackMsg {
     snapshot: Option<SurfaceSnapshot>,
     /// A scan kept for the refinement (every `refine.scan_interval_s`).
     scan: Option<ScanSample>,
+    /// The first update of a track restarted after its clock stepped back:
+    /// what the pairs hold of the sensor is on stamps that no longer apply.
+    restarted: bool,
+}
+
+/// Tells a clock stepped back from stale scans. A scan stamped before the
+/// last one accepted is dropped; a run of them, in order among themselves,
+/// is a new time base (a PTP or NTP step at boot, a driver restarted with
+/// its own clock). Without this, the sensor stayed dropped until its
+/// stamps passed the old ones again: an hour, for a step of an hour.
+#[derive(Debug, Default)]
+struct StepBack {
+    run: usize,
+    last: Option<u64>,
+}
+
+impl StepBack {
+    /// A scan dropped as out of order; true when it completes a run of `n`.
+    fn out_of_order(&mut self, stamp_ns: u64, n: usize) -> bool {
+        self.run = if self.last.is_some_and(|l| stamp_ns > l) { self.run + 1 } else { 1 };
+        self.last = Some(stamp_ns);
+        let stepped = self.run >= n.max(2);
+        if stepped {
+            *self = StepBack::default();
+        }
+        stepped
+    }
+
+    /// A scan accepted: a stale scan or two are not a step.
+    fn accepted(&mut self) {
+        *self = StepBack::default();
+    }
 }
 
 /// A sensor's counters, written by its thread after every scan (dropped
@@ -420,6 +457,9 @@ fn sensor_thread(
 
     let expected: Option<[u8; msg::SENSOR_NAME_LEN]> = msg::encode_name(name);
     let mut track = SensorTrack::new(name, &nominal, cfg.calibration.track);
+    let mut step_back = StepBack::default();
+    // Invalid points and predicted poses of the tracks before a restart.
+    let mut before_restart = (0, 0);
     let mut counters = msg::SensorCounters::default();
     let mut last_seq: Option<u64> = None;
     let mut snaps = SnapshotCadence::new(&cfg.calibration);
@@ -476,12 +516,30 @@ fn sensor_thread(
                 live.set(&counters);
                 continue;
             }
-            let processed = track.process(h.stamp_ns, pts);
+            let mut processed = track.process(h.stamp_ns, pts);
+            let mut restarted = false;
+            match processed {
+                Err(ScanDropped::OutOfOrder { stamp_ns, last_ns }) if step_back.out_of_order(stamp_ns, cfg.daemon.clock_step_scans) => {
+                    tracing::warn!(
+                        sensor = name,
+                        back_s = (last_ns - stamp_ns) as f64 * 1e-9,
+                        "the clock stepped back: the track restarts on the new stamps"
+                    );
+                    let (invalid, predicted) = invalid_and_predicted(&track);
+                    before_restart = (before_restart.0 + invalid, before_restart.1 + predicted);
+                    track = SensorTrack::new(name, &nominal, cfg.calibration.track);
+                    snaps = SnapshotCadence::new(&cfg.calibration);
+                    cadence = ScanCadence::new(&cfg.calibration.refine);
+                    restarted = true;
+                    processed = track.process(h.stamp_ns, pts);
+                }
+                Ok(_) => step_back.accepted(),
+                Err(_) => {}
+            }
             drop(sample);
-            let tc = track.counters();
-            counters.invalid_points =
-                tc.invalid_points.non_finite + tc.invalid_points.origin + tc.invalid_points.too_close + tc.invalid_points.too_far;
-            counters.predicted = tc.predicted;
+            let (invalid, predicted) = invalid_and_predicted(&track);
+            counters.invalid_points = before_restart.0 + invalid;
+            counters.predicted = before_restart.1 + predicted;
             let u = match processed {
                 Ok(u) => u,
                 Err(e) => {
@@ -498,7 +556,12 @@ fn sensor_thread(
             }
             let snapshot = snaps.take(&track, &u, u.source == PoseSource::Registered);
             let scan = cadence.take(&track, &u, u.source == PoseSource::Registered);
-            let m = TrackMsg { update: u, snapshot, scan };
+            let m = TrackMsg {
+                update: u,
+                snapshot,
+                scan,
+                restarted,
+            };
             for o in &outs {
                 if o.send(m.clone()) {
                     counters.dropped_scans += 1;
@@ -524,6 +587,13 @@ fn sensor_thread(
     Ok(())
 }
 
+/// A track's invalid points (every reason) and predicted poses.
+fn invalid_and_predicted(track: &SensorTrack) -> (u64, u64) {
+    let c = track.counters();
+    let i = c.invalid_points;
+    (i.non_finite + i.origin + i.too_close + i.too_far, c.predicted)
+}
+
 fn unix_ns() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -533,4 +603,29 @@ fn unix_ns() -> u64 {
 /// Reads the daemon's saved state from a store directory (for `selfcal status`).
 pub fn read_state(dir: &std::path::Path) -> Result<Option<DaemonState>> {
     Store::open(dir)?.read_json(STATE_FILE)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::StepBack;
+
+    #[test]
+    fn a_run_of_scans_in_order_before_the_last_accepted_is_a_clock_step() {
+        let mut s = StepBack::default();
+        // Stale scans (a repeated stamp, one from the past) between
+        // accepted ones are drops, not a step.
+        for k in 0..20 {
+            assert!(!s.out_of_order(1_000 + k, 3));
+            s.accepted();
+        }
+        // Out of order among themselves: no new time base either.
+        assert!(!s.out_of_order(500, 3));
+        assert!(!s.out_of_order(400, 3));
+        assert!(!s.out_of_order(300, 3));
+        assert!(!s.out_of_order(200, 3));
+        // In order: the third completes the run, and the run starts over.
+        assert!(!s.out_of_order(210, 3));
+        assert!(s.out_of_order(220, 3));
+        assert!(!s.out_of_order(230, 3));
+    }
 }

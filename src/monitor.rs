@@ -132,6 +132,15 @@ impl PairMonitor {
         }
     }
 
+    /// Forgets both trajectories and the suspicion: their stamps no longer
+    /// apply (a clock stepped back, and a track restarted on it).
+    pub fn forget_history(&mut self) {
+        self.reference.clear();
+        self.target.clear();
+        self.next_decision_ns = None;
+        self.reset_suspicion();
+    }
+
     /// Adds a reference sample; out-of-order samples are ignored (false).
     pub fn push_reference(&mut self, s: TrajSample) -> bool {
         push(&mut self.reference, s)

@@ -607,6 +607,69 @@ fn bad_scans_over_ipc_are_counted_drops() {
     assert!(invalid >= 100, "the NaN points were not counted: {text}");
 }
 
+/// The vehicle's clock steps back (here: the same drive replayed again, so
+/// every stamp is 40 s earlier than the last one accepted). The first
+/// `daemon.clock_step_scans` − 1 scans of each sensor are dropped as
+/// stale; then its track and the pair's windows restart on the new stamps
+/// and the drift test decides again, with no false alarm. Before, every
+/// scan after the step was dropped until the stamps passed the old ones.
+#[test]
+fn clock_stepped_back_restarts_the_tracks_and_the_windows() {
+    let tmp = TempDir::new("stepback");
+    let o = SimOptions {
+        duration_s: 40.0,
+        ..SimOptions::default()
+    };
+    let rec = drive(&tmp, &o);
+    let _turn = wall_clock();
+    let cfg = config(tmp.path(), "stepback", Mode::Shadow, sensors(&o, true));
+    let _domain = Domain(cfg.clone());
+    let log = tmp.path().join("daemon.log");
+    let d = start_daemon(&cfg, &log);
+    let status = || {
+        std::thread::sleep(Duration::from_millis(1500));
+        let out = Command::new(EXE).args(["status", "--config"]).arg(&cfg).output().unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned();
+        let decisions = text
+            .lines()
+            .find(|l| l.contains("counters:"))
+            .and_then(|l| l.split("decisions ").nth(1))
+            .and_then(|r| r.split(',').next())
+            .and_then(|n| n.trim().parse::<u64>().ok())
+            .unwrap_or_else(|| panic!("no live decisions: {text}"));
+        (decisions, text)
+    };
+    assert!(replay(&cfg, &rec, "4", 0.0).wait().unwrap().success());
+    let (first, _) = status();
+    assert!(replay(&cfg, &rec, "4", 0.0).wait().unwrap().success());
+    let (second, text) = status();
+    stop_daemon(d);
+    let logtext = std::fs::read_to_string(&log).unwrap();
+    assert!(first >= 10, "{first} decisions on the first pass\n{logtext}");
+    assert!(second >= first + first * 2 / 3, "{first} then {second} decisions\n{logtext}");
+    assert_eq!(logtext.matches("the clock stepped back").count(), 2, "{logtext}");
+    // Dropped per sensor: the run that told the step, and no more (the
+    // daemon has the cores to itself: see `wall_clock`).
+    let drops: Vec<u64> = text
+        .split("dropped ")
+        .nth(1)
+        .map(|r| {
+            r.split_whitespace()
+                .next()
+                .unwrap_or("")
+                .split('/')
+                .filter_map(|n| n.parse().ok())
+                .collect()
+        })
+        .unwrap_or_default();
+    eprintln!("decisions: {first} on the first pass, {second} after the second; dropped {drops:?}");
+    assert!(
+        drops.len() == 2 && drops.iter().all(|&n| (9..=12).contains(&n)),
+        "{drops:?}: {text}"
+    );
+    assert_eq!(state(tmp.path()).pairs["front-rear"].alerts, 0, "{logtext}");
+}
+
 /// Ten minutes of driving with the right extrinsic deployed: not one alert
 /// (false-alarm rate 1e-4 per test, ~600 tests, hysteresis 3). Replayed at
 /// 6× so the test takes about two minutes. Named to sort first: libtest

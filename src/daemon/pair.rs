@@ -418,6 +418,9 @@ impl<'a> Pair<'a> {
         got.extend(rx_ref.try_iter().map(|m| (true, m)));
         got.extend(rx_tgt.try_iter().map(|m| (false, m)));
         for (is_ref, mut m) in got {
+            if m.restarted {
+                self.clock_stepped(if is_ref { self.reference } else { self.target });
+            }
             if let (false, Some(c)) = (is_ref, self.st.clock) {
                 m.update.stamp_ns = shifted(m.update.stamp_ns, c.offset_s);
                 if let Some(sn) = &mut m.snapshot {
@@ -448,6 +451,25 @@ impl<'a> Pair<'a> {
                 track.push_back(s);
             }
         }
+    }
+
+    /// A sensor's clock stepped back, and its thread restarted the track
+    /// on the new stamps: everything held on the old ones is dropped (the
+    /// windows, both histories, the clock's tracks, the epoch and any
+    /// suspicion), as it can no longer be paired by stamp. What belongs to
+    /// the setup stays: the deployed value, the counters, the target's
+    /// clock offset. When both sensors share the clock that stepped, this
+    /// runs once for each, a scan or so apart.
+    fn clock_stepped(&mut self, sensor: &SensorConfig) {
+        tracing::warn!(pair = %self.name, sensor = %sensor.name, "a clock stepped back: the pair's windows start over");
+        self.monitor.forget_history();
+        self.reference_window = Window::default();
+        self.target_window = Window::default();
+        self.clock_tracks.0.clear();
+        self.clock_tracks.1.clear();
+        self.next_clock_ns = 0;
+        self.next_refit_ns = 0;
+        self.change = Change::default();
     }
 
     /// The clock, every refit period, excited or not. A newly resolved
