@@ -29,26 +29,10 @@ fn config(dir: &Path, tag: &str, mode: Mode, sensors: Vec<SensorConfig>) -> Path
     p
 }
 
-/// Simulates `o` into the test's directory; returns the recording. Call it
-/// before taking the test's turn at the wall clock (`wall_clock`): the
-/// simulation runs at the lowest CPU priority, so it overlaps the replay
-/// of the test before, without taking a core from that test's daemon
-/// (simulating under the lock was a third of these tests' time).
+/// Simulates `o` into the test's directory; returns the recording.
 fn drive(tmp: &TempDir, o: &SimOptions) -> PathBuf {
     let rec = tmp.path().join("drive");
-    std::thread::scope(|s| {
-        s.spawn(|| {
-            // On Linux the nice value is the thread's, and the simulation's
-            // worker threads inherit it.
-            unsafe {
-                libc::setpriority(libc::PRIO_PROCESS, 0, 19);
-            }
-            selfcal::sim::simulate(o, &rec)
-        })
-        .join()
-        .expect("simulation panicked")
-    })
-    .unwrap();
+    selfcal::sim::simulate(o, &rec).unwrap();
     rec
 }
 
@@ -162,14 +146,16 @@ fn state(dir: &Path) -> DaemonState {
     selfcal::daemon::read_state(&dir.join("store")).unwrap().expect("no state saved")
 }
 
-/// Every test that runs a daemon takes this in turn (after simulating its
-/// drive, see `drive`): a daemon keeps up
+/// Every test that runs a daemon takes this in turn, and simulates its
+/// drive after taking it: a daemon keeps up
 /// with a replay against the wall clock only with the cores to itself. On
 /// 2 cores, the demo beside the ten-minute replay let the pair thread fall
 /// behind, and the knock's alert came 23 s of drive after it instead of
 /// 16 s (the demo's own criterion is 20 s); with only the long replays
 /// taking turns, the demo beside a shorter one dropped 27 scans and
-/// alerted after 24.8 s (CI, once).
+/// alerted after 24.8 s (CI, once). A simulation at nice 19 beside a
+/// replay (to overlap the two) was not enough either: in CI the demo then
+/// dropped 27 scans per sensor and alerted 28.4 s after the knock.
 static WALL_CLOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn wall_clock() -> std::sync::MutexGuard<'static, ()> {
@@ -214,13 +200,13 @@ fn demo_converges_and_alerts_the_knock() {
 
 #[test]
 fn no_drift_gives_no_alert_and_a_killed_publisher_is_survived() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("nodrift");
     let o = SimOptions {
         duration_s: 60.0,
         ..SimOptions::default()
     };
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     let cfg = config(tmp.path(), "nodrift", Mode::Shadow, sensors(&o, true));
     let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
@@ -254,13 +240,13 @@ fn no_drift_gives_no_alert_and_a_killed_publisher_is_survived() {
 
 #[test]
 fn a_version_deployed_while_running_is_the_one_tested() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("redeploy");
     let o = SimOptions {
         duration_s: 60.0,
         ..SimOptions::default()
     };
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     // The daemon starts with the truth deployed (shadow mode: no version
     // written), then an operator deploys the old, wrong calibration.
     let cfg = config(tmp.path(), "redeploy", Mode::Shadow, sensors(&o, true));
@@ -288,6 +274,7 @@ fn a_version_deployed_while_running_is_the_one_tested() {
 
 #[test]
 fn straight_drive_gives_no_xy_alert() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("straight");
     let o = SimOptions {
         duration_s: 30.0,
@@ -299,7 +286,6 @@ fn straight_drive_gives_no_xy_alert() {
     s[1].extrinsic.x += 0.3;
     s[1].extrinsic.y -= 0.2;
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     let cfg = config(tmp.path(), "straight", Mode::Shadow, s);
     let _domain = Domain(cfg.clone());
     let log = drive_daemon(tmp.path(), &cfg, &rec, "4");
@@ -316,6 +302,7 @@ fn straight_drive_gives_no_xy_alert() {
 /// saves the offset; the windows after it agree with the truth.
 #[test]
 fn a_late_clock_is_timed_corrected_and_saved() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("clock");
     let mut o = SimOptions {
         duration_s: 180.0,
@@ -325,7 +312,6 @@ fn a_late_clock_is_timed_corrected_and_saved() {
     o.sensors[1].clock_error_s = 0.05;
     let s = sensors(&o, true);
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     let cfg = config(tmp.path(), "clock", Mode::Shadow, s);
     let _domain = Domain(cfg.clone());
     let log = drive_daemon(tmp.path(), &cfg, &rec, "3");
@@ -361,6 +347,7 @@ fn a_late_clock_is_timed_corrected_and_saved() {
 /// the other DoF stay near their (true) deployed values.
 #[test]
 fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("pitch");
     let knock = selfcal::geometry::PoseDeg {
         pitch_deg: 0.5,
@@ -375,7 +362,6 @@ fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
     let s = sensors(&o, true);
     let truth_after = selfcal::geometry::PoseDeg::from_iso(&(s[0].extrinsic.to_iso().inverse() * s[1].extrinsic.to_iso() * knock.to_iso()));
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     let rear_after = selfcal::geometry::PoseDeg::from_iso(&(s[1].extrinsic.to_iso() * knock.to_iso()));
     let cfg = config(tmp.path(), "pitch", Mode::Active, s);
     let _domain = Domain(cfg.clone());
@@ -412,6 +398,7 @@ fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
 /// the first had not determined.
 #[test]
 fn a_yaw_knock_in_shadow_mode_is_alerted_once_with_its_yaw() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("yawknock");
     let knock = selfcal::geometry::PoseDeg {
         yaw_deg: 0.3,
@@ -426,7 +413,6 @@ fn a_yaw_knock_in_shadow_mode_is_alerted_once_with_its_yaw() {
     let s = sensors(&o, true);
     let truth_after = selfcal::geometry::PoseDeg::from_iso(&(s[0].extrinsic.to_iso().inverse() * s[1].extrinsic.to_iso() * knock.to_iso()));
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     let cfg = config(tmp.path(), "yawknock", Mode::Shadow, s);
     let _domain = Domain(cfg.clone());
     let log = drive_daemon(tmp.path(), &cfg, &rec, "4");
@@ -490,6 +476,7 @@ fn replay_without_a_daemon_is_a_clear_error() {
 /// there a missing package fails; elsewhere the test says it skipped.
 #[test]
 fn python_publisher_feeds_the_daemon() {
+    let _turn = wall_clock();
     let has = Command::new("python3")
         .args(["-c", "import iceoryx2"])
         .status()
@@ -508,7 +495,6 @@ fn python_publisher_feeds_the_daemon() {
         ..SimOptions::default()
     };
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     let cfg = config(tmp.path(), "python", Mode::Shadow, sensors(&o, true));
     let _domain = Domain(cfg.clone());
     let c = Config::load(&cfg).unwrap();
@@ -615,13 +601,13 @@ fn bad_scans_over_ipc_are_counted_drops() {
 /// scan after the step was dropped until the stamps passed the old ones.
 #[test]
 fn clock_stepped_back_restarts_the_tracks_and_the_windows() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("stepback");
     let o = SimOptions {
         duration_s: 40.0,
         ..SimOptions::default()
     };
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     let cfg = config(tmp.path(), "stepback", Mode::Shadow, sensors(&o, true));
     let _domain = Domain(cfg.clone());
     let log = tmp.path().join("daemon.log");
@@ -672,11 +658,10 @@ fn clock_stepped_back_restarts_the_tracks_and_the_windows() {
 
 /// Ten minutes of driving with the right extrinsic deployed: not one alert
 /// (false-alarm rate 1e-4 per test, ~600 tests, hysteresis 3). Replayed at
-/// 6× so the test takes about two minutes. Named to sort first: libtest
-/// starts tests in name order, and the longest simulation is then done
-/// beside the other tests' replays, not alone at the end.
+/// 6× so the test takes about two minutes.
 #[test]
-fn a_drive_of_ten_minutes_without_drift_gives_no_alert() {
+fn ten_minutes_without_drift_give_no_alert() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("tenmin");
     let o = SimOptions {
         duration_s: 600.0,
@@ -684,7 +669,6 @@ fn a_drive_of_ten_minutes_without_drift_gives_no_alert() {
         ..SimOptions::default()
     };
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     let cfg = config(tmp.path(), "tenmin", Mode::Shadow, sensors(&o, true));
     let _domain = Domain(cfg.clone());
     let log = drive_daemon(tmp.path(), &cfg, &rec, "6");
@@ -698,6 +682,7 @@ fn a_drive_of_ten_minutes_without_drift_gives_no_alert() {
 /// store's lock).
 #[test]
 fn two_pairs_applying_keep_each_others_versions() {
+    let _turn = wall_clock();
     let tmp = TempDir::new("threepairs");
     let o = SimOptions {
         duration_s: 40.0,
@@ -705,7 +690,6 @@ fn two_pairs_applying_keep_each_others_versions() {
     }
     .with_rig(selfcal::sim::Rig::Three, &selfcal::sim::DEFAULT_NOMINAL_ERROR);
     let rec = drive(&tmp, &o);
-    let _turn = wall_clock();
     let cfg = config(tmp.path(), "threepairs", Mode::Active, sensors(&o, false));
     let _domain = Domain(cfg.clone());
     // Twice real time, not faster: three tracks share two cores with the
