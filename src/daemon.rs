@@ -460,6 +460,9 @@ fn sensor_thread(
     let mut step_back = StepBack::default();
     // Invalid points and predicted poses of the tracks before a restart.
     let mut before_restart = (0, 0);
+    // Told to the pairs with the restarted track's first update, which
+    // need not be the scan that told the step (it may be rejected).
+    let mut restarted = false;
     let mut counters = msg::SensorCounters::default();
     let mut last_seq: Option<u64> = None;
     let mut snaps = SnapshotCadence::new(&cfg.calibration);
@@ -517,7 +520,6 @@ fn sensor_thread(
                 continue;
             }
             let mut processed = track.process(h.stamp_ns, pts);
-            let mut restarted = false;
             match processed {
                 Err(ScanDropped::OutOfOrder { stamp_ns, last_ns }) if step_back.out_of_order(stamp_ns, cfg.daemon.clock_step_scans) => {
                     tracing::warn!(
@@ -560,7 +562,7 @@ fn sensor_thread(
                 update: u,
                 snapshot,
                 scan,
-                restarted,
+                restarted: std::mem::take(&mut restarted),
             };
             for o in &outs {
                 if o.send(m.clone()) {
