@@ -511,9 +511,19 @@ impl Scene {
                 f64::INFINITY
             };
             let mut t_enter = 0.0;
+            // A shape spans several cells, and a ray need not test it twice:
+            // its interval only shrinks as `best` does, so a second test
+            // returns the hit already taken or none (the result is exact).
+            let mut tested = [u32::MAX; 16];
+            let mut next = 0;
             while t_enter < best {
                 if i >= 0 && j >= 0 && (i as usize) < self.gw && (j as usize) < self.gh {
                     for &k in &self.grid[j as usize * self.gw + i as usize] {
+                        if tested.contains(&k) {
+                            continue;
+                        }
+                        tested[next] = k;
+                        next = (next + 1) % tested.len();
                         if let Some(t) = self.shapes[k as usize].intersect(o, d, 1e-6, best) {
                             best = t;
                         }
