@@ -634,25 +634,27 @@ fn clock_stepped_back_restarts_the_tracks_and_the_windows() {
     assert!(first >= 10, "{first} decisions on the first pass\n{logtext}");
     assert!(second >= first + first * 2 / 3, "{first} then {second} decisions\n{logtext}");
     assert_eq!(logtext.matches("the clock stepped back").count(), 2, "{logtext}");
-    // Dropped per sensor: the run that told the step, and no more (the
-    // daemon has the cores to itself: see `wall_clock`).
-    let drops: Vec<u64> = text
-        .split("dropped ")
-        .nth(1)
-        .map(|r| {
-            r.split_whitespace()
-                .next()
-                .unwrap_or("")
-                .split('/')
-                .filter_map(|n| n.parse().ok())
-                .collect()
-        })
-        .unwrap_or_default();
-    eprintln!("decisions: {first} on the first pass, {second} after the second; dropped {drops:?}");
-    assert!(
-        drops.len() == 2 && drops.iter().all(|&n| (9..=12).contains(&n)),
-        "{drops:?}: {text}"
-    );
+    // Dropped per sensor: the run that told the step, besides the scans a
+    // loaded machine never delivered (CI once received 798 and 796 of the
+    // 800 sent, and counted their gaps).
+    let pair_of = |key: &str| -> Vec<u64> {
+        text.split(key)
+            .nth(1)
+            .and_then(|r| r.split_whitespace().next())
+            .map(|v| v.split('/').filter_map(|n| n.parse().ok()).collect())
+            .unwrap_or_default()
+    };
+    let (received, dropped) = (pair_of("scans "), pair_of("dropped "));
+    let sent = 2 * (o.duration_s * o.rate_hz) as u64;
+    eprintln!("decisions: {first} on the first pass, {second} after the second; received {received:?} of {sent}, dropped {dropped:?}");
+    assert!(received.len() == 2 && dropped.len() == 2, "{text}");
+    for (r, d) in received.iter().zip(&dropped) {
+        let by_the_step = d.saturating_sub(sent.saturating_sub(*r));
+        assert!(
+            (9..=12).contains(&by_the_step),
+            "{received:?} received, {dropped:?} dropped: {text}"
+        );
+    }
     assert_eq!(state(tmp.path()).pairs["front-rear"].alerts, 0, "{logtext}");
 }
 
