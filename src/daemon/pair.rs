@@ -349,17 +349,18 @@ impl<'a> Pair<'a> {
         };
         let d = cfg.monitor.drift;
         let (m, deg) = (d.deployed_sigma_m, d.deployed_sigma_deg);
-        let mut pair = Pair {
+        let (reference, target) = (&cfg.sensors[0], &cfg.sensors[ti]);
+        Pair {
             cfg,
-            reference: &cfg.sensors[0],
-            target: &cfg.sensors[ti],
+            reference,
+            target,
             name_bytes: msg::encode_name(&name).unwrap_or([0; msg::PAIR_NAME_LEN]),
             name,
             store,
             window_cal,
             cov_deployed: [m, m, m, deg, deg, deg],
             st,
-            deployed: PoseDeg::default(),
+            deployed: t_ref_target(reference, target, &deployed_sensors),
             deployed_sensors,
             deployed_version,
             next_store_check: Instant::now(),
@@ -374,9 +375,7 @@ impl<'a> Pair<'a> {
             last_alert: None,
             last_test: None,
             estimate: None,
-        };
-        pair.deployed = pair.t_ref_target(&pair.deployed_sensors);
-        pair
+        }
     }
 
     /// A sensor as the pair stage takes it, at its deployed extrinsic.
@@ -389,8 +388,7 @@ impl<'a> Pair<'a> {
 
     /// T_ref_target of vehicle-frame extrinsics.
     fn t_ref_target(&self, sensors: &BTreeMap<String, PoseDeg>) -> PoseDeg {
-        let pose = |s: &SensorConfig| sensors.get(&s.name).copied().unwrap_or(s.extrinsic).to_iso();
-        PoseDeg::from_iso(&(pose(self.reference).inverse() * pose(self.target)))
+        t_ref_target(self.reference, self.target, sensors)
     }
 
     /// One turn of the loop: waits up to `POLL` for track updates.
@@ -938,6 +936,13 @@ impl<'a> Pair<'a> {
             }
         }
     }
+}
+
+/// T_ref_target of vehicle-frame extrinsics (`sensors`, falling back on
+/// the config's for a sensor they do not name).
+fn t_ref_target(reference: &SensorConfig, target: &SensorConfig, sensors: &BTreeMap<String, PoseDeg>) -> PoseDeg {
+    let pose = |s: &SensorConfig| sensors.get(&s.name).copied().unwrap_or(s.extrinsic).to_iso();
+    PoseDeg::from_iso(&(pose(reference).inverse() * pose(target)))
 }
 
 fn pose_delta(a: &PoseDeg, b: &PoseDeg) -> [f64; 6] {
