@@ -859,9 +859,13 @@ fn refine_on_maps(
         return (h.x, h.cov, "rejected", 0, None);
     };
     let (xr, cr) = (rf.x, rf.cov);
-    let own = Some(PlanarEstimate::new(&xr, &cr));
+    // Its error, as its consistency test and the reported σ take it: never
+    // below the floor in x and y. Its weight in the fusion stays its batch
+    // means, the estimator measured best (see `refine_on_maps`'s fusion).
+    let cr_err = planar_floored(&cr, cfg.refine.sigma_floor_m);
+    let own = Some(PlanarEstimate::new(&xr, &cr_err));
     let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
-    let d2 = (h.cov + cr).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
+    let d2 = (h.cov + cr_err).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
     // Accept only what stays consistent with the motion: an alignment
     // that jumps to another minimum is refused. Refused, it still says
     // something: two estimates from the same tracks that disagree beyond
@@ -885,10 +889,20 @@ fn refine_on_maps(
     // propagated from the conservative hand-eye covariance and the
     // refinement's.
     let weight = crate::handeye::inflated_to(&h.cov_fit, h.cov_cluster.as_ref());
-    match crate::refine::fuse_weighted(&h.x, &weight, &h.cov, &xr, &cr, &cr) {
+    match crate::refine::fuse_weighted(&h.x, &weight, &h.cov, &xr, &cr, &cr_err) {
         Some((xf, cf)) => (xf, cf, "accepted", rf.scans, own),
         None => (h.x, h.cov, "rejected", rf.scans, own),
     }
+}
+
+/// `cov` with the variance of x and y raised to at least `floor_m`²
+/// (correlations of the raised DoF shrink with it; yaw untouched).
+fn planar_floored(cov: &Matrix3<f64>, floor_m: f64) -> Matrix3<f64> {
+    let mut c = *cov;
+    for i in 0..2 {
+        c[(i, i)] = c[(i, i)].max(floor_m.powi(2));
+    }
+    c
 }
 
 /// `cov` of the estimate `x` with the σ of x and y, where the data did not
@@ -1046,6 +1060,23 @@ mod tests {
         assert!((sx(Some(c(0.02, 0.001, true))) - 0.008).abs() < 1e-6);
         assert!((sx(Some(c(0.0195, 0.135, false))) - 0.156).abs() < 1e-6);
         assert_eq!(sx(None), 0.0);
+    }
+
+    #[test]
+    fn a_refinement_below_its_floor_keeps_its_weight_and_reports_the_floor() {
+        // A refinement at σ 0.6 mm / 3 mm in x / y (batch means), a hand-eye
+        // at 12 mm; a floor of 3 mm raises x only.
+        let cr = Matrix3::from_diagonal(&Vector3::new(0.0006f64.powi(2), 0.003f64.powi(2), 1e-10));
+        let floored = planar_floored(&cr, 0.003);
+        assert!((floored[(0, 0)].sqrt() - 0.003).abs() < 1e-12 && floored[(1, 1)] == cr[(1, 1)] && floored[(2, 2)] == cr[(2, 2)]);
+        let h = Matrix3::from_diagonal(&Vector3::new(0.012f64.powi(2), 0.012f64.powi(2), 1e-8));
+        let (xh, xr) = (Se2::new(-1.742, 0.054, 3.13), Se2::new(-1.7475, 0.0505, 3.1301));
+        let (m0, c0) = crate::refine::fuse_weighted(&xh, &h, &h, &xr, &cr, &cr).unwrap();
+        let (m1, c1) = crate::refine::fuse_weighted(&xh, &h, &h, &xr, &cr, &floored).unwrap();
+        // The same estimate, and a σ(x) of about the floor, not 0.6 mm.
+        assert_eq!((m0.x, m0.y, m0.theta), (m1.x, m1.y, m1.theta));
+        assert!(c0[(0, 0)].sqrt() < 0.001 && (c1[(0, 0)].sqrt() - 0.003).abs() < 2e-4, "{c0} {c1}");
+        assert!((c1[(1, 1)] - c0[(1, 1)]).abs() < 1e-15);
     }
 
     #[test]

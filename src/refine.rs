@@ -72,6 +72,10 @@ pub struct RefineConfig {
     pub batch_s: f64,
     /// Huber threshold of the combination, in robust σ of the per-scan X.
     pub huber: f64,
+    /// The refinement's x and y are never taken as more certain than this
+    /// (m) in its consistency test and the reported σ (not in the fusion's
+    /// weights): an error all its scans share, which batch means cannot see.
+    pub sigma_floor_m: f64,
 }
 
 impl Default for RefineConfig {
@@ -88,6 +92,7 @@ impl Default for RefineConfig {
             max_scan_sigma_m: 0.02,
             batch_s: 5.0,
             huber: 2.0,
+            sigma_floor_m: 0.005,
         }
     }
 }
@@ -255,6 +260,15 @@ pub fn refine(reference: &RefineSide, target: &RefineSide, x0: &Se2, map_cfg: &M
         .map(|(t, p_r, q)| (*t, p_r.inverse().compose(q)))
         .chain(rev.iter().map(|(t, p_t, q)| (*t, q.inverse().compose(p_t))))
         .collect();
+    if std::env::var_os("SELFCAL_DIAG").is_some() {
+        let f: Vec<(u64, Se2)> = fwd.iter().map(|(t, p_r, q)| (*t, p_r.inverse().compose(q))).collect();
+        let r: Vec<(u64, Se2)> = rev.iter().map(|(t, p_t, q)| (*t, q.inverse().compose(p_t))).collect();
+        for (n, v) in [("fwd", combine(&f, cfg)), ("rev", combine(&r, cfg)), ("all", combine(&samples, cfg))] {
+            if let Some(v) = v {
+                eprintln!("DIAG {n} x {:.4} y {:.4} yaw {:.4} sx {:.4} sy {:.4} n {}", v.x.x, v.x.y, v.x.theta.to_degrees(), v.cov[(0,0)].sqrt(), v.cov[(1,1)].sqrt(), v.scans);
+            }
+        }
+    }
     combine(&samples, cfg)
 }
 
