@@ -260,15 +260,6 @@ pub fn refine(reference: &RefineSide, target: &RefineSide, x0: &Se2, map_cfg: &M
         .map(|(t, p_r, q)| (*t, p_r.inverse().compose(q)))
         .chain(rev.iter().map(|(t, p_t, q)| (*t, q.inverse().compose(p_t))))
         .collect();
-    if std::env::var_os("SELFCAL_DIAG").is_some() {
-        let f: Vec<(u64, Se2)> = fwd.iter().map(|(t, p_r, q)| (*t, p_r.inverse().compose(q))).collect();
-        let r: Vec<(u64, Se2)> = rev.iter().map(|(t, p_t, q)| (*t, q.inverse().compose(p_t))).collect();
-        for (n, v) in [("fwd", combine(&f, cfg)), ("rev", combine(&r, cfg)), ("all", combine(&samples, cfg))] {
-            if let Some(v) = v {
-                eprintln!("DIAG {n} x {:.4} y {:.4} yaw {:.4} sx {:.4} sy {:.4} n {}", v.x.x, v.x.y, v.x.theta.to_degrees(), v.cov[(0,0)].sqrt(), v.cov[(1,1)].sqrt(), v.scans);
-            }
-        }
-    }
     combine(&samples, cfg)
 }
 
