@@ -860,12 +860,15 @@ fn refine_on_maps(
     };
     let (xr, cr) = (rf.x, rf.cov);
     // Its error, as its consistency test and the reported σ take it: never
-    // below the floor in x and y. Its weight in the fusion stays its batch
-    // means, the estimator measured best (see `refine_on_maps`'s fusion).
+    // below the floor in x and y (an error all its scans share does not
+    // average out, and batch means cannot see it). Its weight in the fusion
+    // below stays its batch means: the estimate does not move.
     let cr_err = planar_floored(&cr, cfg.refine.sigma_floor_m);
     let own = Some(PlanarEstimate::new(&xr, &cr_err));
     let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
-    let d2 = (h.cov + cr_err).try_inverse().map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
+    let d2 = (h.cov + cr_err)
+        .try_inverse()
+        .map_or(f64::INFINITY, |si| (d.transpose() * si * d)[0]);
     // Accept only what stays consistent with the motion: an alignment
     // that jumps to another minimum is refused. Refused, it still says
     // something: two estimates from the same tracks that disagree beyond
