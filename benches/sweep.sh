@@ -8,6 +8,8 @@
 # worst |error|/σ over the determined DoF; "CONFIDENT WRONG" marks a
 # determined DoF beyond 3σ. Each drive is deleted after use (up to 1.8 GB).
 #   cargo build --release && bash benches/sweep.sh [WORKDIR]
+# SEED_OFFSET=1000 draws the same combinations on other seeds (other scenes,
+# noise and dropouts); use a fresh WORKDIR, results are cached by index.
 set -euo pipefail
 B="$(cd "$(dirname "$0")/.." && pwd)/target/release/selfcal"
 W="${1:-/tmp/selfcal-sweep}"
@@ -43,7 +45,7 @@ PY
 }
 while read -r i args; do
   # shellcheck disable=SC2086
-  one "$i" --seed "$i" $args
+  one "$i" --seed "$((i + ${SEED_OFFSET:-0}))" $args
 done <<'LIST'
 101 --path figure-eight --speed 6 --density 0.7 --noise 0.05 --dropout 0 --movers 4 --beams 16 --elevation 15,-15 --fov 180 --rate 10 --rig left-right
 102 --path loop --speed 14 --density 0.7 --noise 0 --dropout 0 --movers 12 --beams 64 --elevation 22.5,-22.5 --az-step 0.35 --fov 360 --rate 10 --rig left-right
