@@ -863,7 +863,8 @@ fn refine_on_maps(
     // below the floor in x and y (an error all its scans share does not
     // average out, and batch means cannot see it). Its weight in the fusion
     // below stays its batch means: the estimate does not move.
-    let cr_err = planar_floored(&cr, cfg.refine.sigma_floor_m);
+    let floor = cfg.refine.sigma_floor_m;
+    let cr_err = widened_to(&cr, &Vector3::new(floor, floor, 0.0));
     let own = Some(PlanarEstimate::new(&xr, &cr_err));
     let d = Vector3::new(xr.x - h.x.x, xr.y - h.x.y, crate::geometry::wrap_angle(xr.theta - h.x.theta));
     let d2 = (h.cov + cr_err)
@@ -896,16 +897,6 @@ fn refine_on_maps(
         Some((xf, cf)) => (xf, cf, "accepted", rf.scans, own),
         None => (h.x, h.cov, "rejected", rf.scans, own),
     }
-}
-
-/// `cov` with the variance of x and y raised to at least `floor_m`²
-/// (correlations of the raised DoF shrink with it; yaw untouched).
-fn planar_floored(cov: &Matrix3<f64>, floor_m: f64) -> Matrix3<f64> {
-    let mut c = *cov;
-    for i in 0..2 {
-        c[(i, i)] = c[(i, i)].max(floor_m.powi(2));
-    }
-    c
 }
 
 /// `cov` of the estimate `x` with the σ of x and y, where the data did not
@@ -1070,7 +1061,7 @@ mod tests {
         // A refinement at σ 0.6 mm / 3 mm in x / y (batch means), a hand-eye
         // at 12 mm; a floor of 3 mm raises x only.
         let cr = Matrix3::from_diagonal(&Vector3::new(0.0006f64.powi(2), 0.003f64.powi(2), 1e-10));
-        let floored = planar_floored(&cr, 0.003);
+        let floored = widened_to(&cr, &Vector3::new(0.003, 0.003, 0.0));
         assert!((floored[(0, 0)].sqrt() - 0.003).abs() < 1e-12 && floored[(1, 1)] == cr[(1, 1)] && floored[(2, 2)] == cr[(2, 2)]);
         let h = Matrix3::from_diagonal(&Vector3::new(0.012f64.powi(2), 0.012f64.powi(2), 1e-8));
         let (xh, xr) = (Se2::new(-1.742, 0.054, 3.13), Se2::new(-1.7475, 0.0505, 3.1301));
