@@ -169,6 +169,34 @@ fn parse_clock_error(s: &str) -> std::result::Result<(String, f64), String> {
     Ok((name.trim().to_string(), e))
 }
 
+/// "NAME=beams,highest,lowest,fov,rate[,az_step]" (deg, Hz).
+fn parse_model(s: &str) -> std::result::Result<(String, sim::SensorModel), String> {
+    let usage = || format!("expected \"NAME=beams,highest,lowest,fov,rate[,az_step]\", got {s:?}");
+    let (name, spec) = s.split_once('=').ok_or_else(usage)?;
+    let v: Vec<f64> = spec
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<std::result::Result<_, _>>()
+        .map_err(|e| format!("{e} in {s:?}"))?;
+    if !(5..=6).contains(&v.len()) || v.iter().any(|x| !x.is_finite()) || v[0].fract() != 0.0 || v[0] < 1.0 || v[0] > 1024.0 {
+        return Err(usage());
+    }
+    let m = sim::SensorModel {
+        beams: v[0] as usize,
+        elev_max_deg: v[1],
+        elev_min_deg: v[2],
+        fov_deg: v[3],
+        rate_hz: v[4],
+        az_step_deg: v.get(5).copied().unwrap_or(SimOptions::default().az_step_deg),
+    };
+    if !m.is_valid() {
+        return Err(format!(
+            "{s:?}: beams > 0, −90 < lowest ≤ highest elevation < 90, 0 < fov ≤ 360, 0 < rate ≤ 100, 0.01 ≤ az step ≤ 10"
+        ));
+    }
+    Ok((name.trim().to_string(), m))
+}
+
 /// "highest,lowest" beam elevations in degrees.
 fn parse_elevation(s: &str) -> std::result::Result<(f64, f64), String> {
     let v: Vec<f64> = s
@@ -247,6 +275,12 @@ struct SimulateArgs {
     /// for a pitched-down LiDAR at the back of a van.
     #[arg(long = "mount", value_parser = parse_mount)]
     mounts: Vec<(String, PoseDeg)>,
+    /// A sensor of the rig of another model than the drive's flags,
+    /// "NAME=beams,highest,lowest,fov,rate[,az_step]" (deg, Hz);
+    /// repeatable. E.g. "rear=64,22.5,-22.5,360,20" for an OS1-like rear
+    /// unit at 20 Hz behind a 10 Hz front.
+    #[arg(long = "model", value_parser = parse_model, allow_hyphen_values = true)]
+    models: Vec<(String, sim::SensorModel)>,
     /// A sensor's clock error, "NAME=SECONDS": its scans are stamped that
     /// much late (negative: early); repeatable.
     #[arg(long = "clock-error", value_parser = parse_clock_error, allow_hyphen_values = true)]
@@ -300,6 +334,14 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         s.truth = *pose;
         s.nominal = *pose;
     }
+    for (name, m) in &a.models {
+        let Some(s) = sensors.iter_mut().find(|s| &s.name == name) else {
+            bail!(selfcal::error::Error::Input(format!(
+                "simulate: --model {name}: no such sensor in the rig"
+            )));
+        };
+        s.model = Some(*m);
+    }
     for (name, e) in &a.clock_errors {
         let Some(s) = sensors.iter_mut().find(|s| &s.name == name) else {
             bail!(selfcal::error::Error::Input(format!(
@@ -347,10 +389,15 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
     }
     let t0 = std::time::Instant::now();
     let rep = sim::simulate(&o, &a.out)?;
+    let scans: Vec<String> = if rep.scans.windows(2).all(|w| w[0] == w[1]) {
+        rep.scans.iter().take(1).map(|n| n.to_string()).collect()
+    } else {
+        rep.scans.iter().map(|n| n.to_string()).collect()
+    };
     out!(
         "wrote {} ({} scans per sensor, {} points, {:.0} m path) in {:.1} s",
         a.out.display(),
-        rep.scans,
+        scans.join("/"),
         rep.points,
         rep.path_length,
         t0.elapsed().as_secs_f64()

@@ -347,6 +347,39 @@ fn three_sensors_each_against_the_reference_and_a_side_mount_flags_its_vertical(
     assert!(!o.z && !o.roll && !o.pitch, "{o:?}");
 }
 
+/// Real rigs mix models: a 32-beam 120° front at 10 Hz and a 16-beam 360°
+/// rear at 20 Hz (twice the scans, other stamps, another field of view).
+/// Nothing in the pairs, the clock, the vertical or the refinement may
+/// assume the sensors scan alike.
+#[test]
+fn unlike_sensors_at_unlike_rates_calibrate_as_alike_ones() {
+    let mut o = SimOptions::default();
+    o.sensors[1].model = Some(selfcal::sim::SensorModel {
+        beams: 16,
+        elev_max_deg: 15.0,
+        elev_min_deg: -15.0,
+        fov_deg: 360.0,
+        rate_hz: 20.0,
+        az_step_deg: 0.2,
+    });
+    let d = drive("calunlike", &o);
+    let rec = Recording::open(d.path()).unwrap();
+    assert_eq!((rec.scans[0].len(), rec.scans[1].len()), (600, 1200));
+    let r = run(d.path(), Method::Full);
+    let (planar, yaw, delta) = errors(d.path(), &r);
+    eprintln!("{:?} planar {planar:.4} m, {delta:?}, σ {:?}", r.status, r.std);
+    assert_eq!(r.status, Status::Converged, "{:?}", r.details);
+    assert!(planar <= 0.01 && yaw <= 0.02, "{delta:?}");
+    assert!(
+        delta.z.abs() <= 0.02 && delta.roll_deg.abs() <= 0.1 && delta.pitch_deg.abs() <= 0.1,
+        "{delta:?}"
+    );
+    assert_determined_within_3_sigma(&r, &delta, true);
+    // The clock is timed from both sensors' yaw increments at their own rates.
+    let clock = r.details.clock_offset.expect("the clock is timed");
+    assert!(clock.offset_s.abs() <= 0.005 && clock.samples > 500, "{clock:?}");
+}
+
 /// Left/right mounts on the loop: the right sensor faces the outside of the
 /// block, where the simulated scene has little more than one long wall, and
 /// its odometry slips along it. The pair must not converge, and what it

@@ -31,6 +31,45 @@ pub struct SimSensor {
     /// Error of this sensor's clock (s): a scan taken at t is stamped
     /// t + error (an unsynchronised clock, a driver's latency).
     pub clock_error_s: f64,
+    /// This sensor's own beams, field of view and rate; None: the drive's
+    /// (`SimOptions`). Real rigs mix models (a 360° roof unit and 90°
+    /// solid-state corners, 10 and 20 Hz), and nothing downstream may
+    /// assume the sensors scan alike.
+    pub model: Option<SensorModel>,
+}
+
+/// How a simulated LiDAR scans.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorModel {
+    /// Beams (rings).
+    pub beams: usize,
+    /// Highest beam elevation (deg).
+    pub elev_max_deg: f64,
+    /// Lowest beam elevation (deg).
+    pub elev_min_deg: f64,
+    /// Horizontal field of view (deg).
+    pub fov_deg: f64,
+    /// Scan rate (Hz).
+    pub rate_hz: f64,
+    /// Azimuth step (deg).
+    pub az_step_deg: f64,
+}
+
+impl SensorModel {
+    /// Whether the model is one a scan can be rendered from (the same
+    /// bounds as `selfcal simulate`'s flags).
+    pub fn is_valid(&self) -> bool {
+        self.beams > 0
+            && self.fov_deg > 0.0
+            && self.fov_deg <= 360.0
+            && self.elev_max_deg >= self.elev_min_deg
+            && self.elev_max_deg < 90.0
+            && self.elev_min_deg > -90.0
+            && self.az_step_deg >= 0.01
+            && self.az_step_deg <= 10.0
+            && self.rate_hz > 0.0
+            && self.rate_hz <= 100.0
+    }
 }
 
 /// Everything that defines a simulated drive.
@@ -139,6 +178,7 @@ impl Rig {
             nominal: truth,
             stamp_offset_s,
             clock_error_s: 0.0,
+            model: None,
         };
         let p = |x, y, z, roll_deg, pitch_deg, yaw_deg| PoseDeg {
             x,
@@ -162,6 +202,23 @@ impl Rig {
 }
 
 impl SimOptions {
+    /// How sensor `si` scans: its own model, else the drive's.
+    pub fn model(&self, si: usize) -> SensorModel {
+        self.sensors[si].model.unwrap_or(SensorModel {
+            beams: self.beams,
+            elev_max_deg: self.elev_max_deg,
+            elev_min_deg: self.elev_min_deg,
+            fov_deg: self.fov_deg,
+            rate_hz: self.rate_hz,
+            az_step_deg: self.az_step_deg,
+        })
+    }
+
+    /// Scans sensor `si` takes over the drive.
+    pub fn scan_count(&self, si: usize) -> usize {
+        (self.duration_s * self.model(si).rate_hz).floor() as usize
+    }
+
     /// These options with `rig`'s sensors, every target's deployed value
     /// off by `err` (truth · err).
     pub fn with_rig(self, rig: Rig, err: &PoseDeg) -> SimOptions {
@@ -185,10 +242,10 @@ pub fn compose_deg(a: &PoseDeg, b: &PoseDeg) -> PoseDeg {
 }
 
 /// What `simulate` produced.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Default)]
 pub struct SimReport {
-    /// Scans per sensor.
-    pub scans: usize,
+    /// Scans of each sensor, in the rig's order.
+    pub scans: Vec<usize>,
     /// Points written over all sensors.
     pub points: u64,
     /// Path length (m).
@@ -318,14 +375,15 @@ pub const START_NS: u64 = 1_700_000_000_000_000_000;
 /// Ray-casts one scan of sensor `si` at time `t` into `out`.
 pub fn render_scan(o: &SimOptions, world: &World, si: usize, t: f64, rng: &mut Rng, out: &mut Vec<Point>) {
     out.clear();
-    let ncol = (o.fov_deg / o.az_step_deg).round() as usize + 1;
-    let period = 1.0 / o.rate_hz;
-    let dirs: Vec<Vector3<f64>> = (0..o.beams)
+    let m = o.model(si);
+    let ncol = (m.fov_deg / m.az_step_deg).round() as usize + 1;
+    let period = 1.0 / m.rate_hz;
+    let dirs: Vec<Vector3<f64>> = (0..m.beams)
         .map(|b| {
-            let e = if o.beams == 1 {
-                o.elev_max_deg
+            let e = if m.beams == 1 {
+                m.elev_max_deg
             } else {
-                o.elev_max_deg + (o.elev_min_deg - o.elev_max_deg) * b as f64 / (o.beams - 1) as f64
+                m.elev_max_deg + (m.elev_min_deg - m.elev_max_deg) * b as f64 / (m.beams - 1) as f64
             }
             .to_radians();
             Vector3::new(e.cos(), 0.0, e.sin())
@@ -343,7 +401,7 @@ pub fn render_scan(o: &SimOptions, world: &World, si: usize, t: f64, rng: &mut R
             movers = world.scene.movers_at(&world.path, t + frac * period);
         }
         // Clockwise sweep, from the left edge of the field of view.
-        let az = (o.fov_deg / 2.0 - c as f64 * o.az_step_deg).to_radians();
+        let az = (m.fov_deg / 2.0 - c as f64 * m.az_step_deg).to_radians();
         let (sa, ca) = az.sin_cos();
         for (b, d0) in dirs.iter().enumerate() {
             let ds = Vector3::new(d0.x * ca, d0.x * sa, d0.z);
@@ -412,8 +470,15 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
     }
     writer.write_ground_truth(&gt)?;
 
-    let nscan = (o.duration_s * o.rate_hz).floor() as usize;
-    let jobs: Vec<(usize, usize)> = (0..nscan).flat_map(|i| (0..o.sensors.len()).map(move |s| (i, s))).collect();
+    let nscan: Vec<usize> = (0..o.sensors.len()).map(|si| o.scan_count(si)).collect();
+    let most = nscan.iter().copied().max().unwrap_or(0);
+    // Interleaved by scan index, so that a drive whose sensors all scan
+    // alike draws the same noise streams (`Rng::fork` by job) as before
+    // sensors had models of their own.
+    let jobs: Vec<(usize, usize)> = (0..most)
+        .flat_map(|i| (0..o.sensors.len()).map(move |s| (i, s)))
+        .filter(|&(i, s)| i < nscan[s])
+        .collect();
     let workers = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(8);
     let results: Vec<Result<u64>> = std::thread::scope(|sc| {
         let handles: Vec<_> = (0..workers)
@@ -423,7 +488,7 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
                 sc.spawn(move || -> Result<u64> {
                     let (mut pts, mut buf, mut n) = (Vec::new(), Vec::new(), 0u64);
                     for (k, &(i, si)) in jobs.iter().enumerate().skip(w).step_by(workers) {
-                        let t = i as f64 / o.rate_hz + o.sensors[si].stamp_offset_s;
+                        let t = i as f64 / o.model(si).rate_hz + o.sensors[si].stamp_offset_s;
                         let mut rng = Rng::fork(o.seed, k as u64);
                         render_scan(o, world, si, t, &mut rng, &mut pts);
                         encode_points(&pts, fields, &mut buf);
@@ -443,9 +508,9 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
         points += r?;
     }
     for (si, s) in o.sensors.iter().enumerate() {
-        let poses: Vec<tum::TimedPose> = (0..nscan)
+        let poses: Vec<tum::TimedPose> = (0..nscan[si])
             .map(|i| {
-                let t = i as f64 / o.rate_hz + s.stamp_offset_s;
+                let t = i as f64 / o.model(si).rate_hz + s.stamp_offset_s;
                 (
                     stamp_ns(t + s.clock_error_s) as f64 * 1e-9,
                     world.vehicle(t) * truth_at(o, si, t).to_iso(),
