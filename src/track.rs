@@ -171,7 +171,21 @@ pub struct SensorTrack {
     ground_window: heapless::HistoryBuf<GroundEstimate, GROUND_WINDOW>,
     /// How this sensor moves with the vehicle (its sideways axis, its lever).
     kinematic: KinematicModel,
+    /// Start (pose, seconds since) of the run of well-registered steps the
+    /// kinematic fit learns its next velocity over (`LEARN_SPAN_S`).
+    learn_from: Option<(Se2, f64)>,
 }
+
+/// Least time a velocity the kinematic fit learns from spans (s). A
+/// step's velocity is its pose change over its length, so its noise
+/// grows with the scan rate: at 20 Hz a registration's yaw error of 0.5°
+/// reads as a 10°/s "turn", and the yaw error's sideways partner (the
+/// pose pivots about structure tens of metres out) taught a 70° rear
+/// track, still blind at the start of the drive, a lever of −18 m; in the
+/// first real turn the prior then held it 12 m/s sideways (46 % drift; 1.3 %
+/// at 10 Hz). Over a span of at least this the noise is a 10 Hz step's at
+/// any rate; at 10 Hz and slower every step spans it.
+const LEARN_SPAN_S: f64 = 0.075;
 
 /// Consecutive unregistered scans after which the map restarts.
 const LOST_RESET_SCANS: u32 = 5;
@@ -229,6 +243,7 @@ impl SensorTrack {
             no_ground: 0,
             ground_rejections: 0,
             kinematic: KinematicModel::new(cfg.kinematic),
+            learn_from: None,
             cfg,
         }
     }
@@ -426,10 +441,19 @@ impl SensorTrack {
             // and taught the lever that).
             let explained = reg_info.0 as usize >= (pre.bev.len() / 2).max(3 * self.cfg.odometry.min_points);
             if source == PoseSource::Registered && !restart && self.counters.recoveries == recoveries && explained && self.last_registered {
-                self.kinematic.learn(&self.vel, step);
+                let (from, span) = self.learn_from.map_or((self.scan_pose, step), |(p, s)| (p, s + step));
+                if span >= LEARN_SPAN_S {
+                    self.kinematic.learn(&velocity(&from, &pose, span), span);
+                    self.learn_from = None;
+                } else {
+                    self.learn_from = Some((from, span));
+                }
+            } else {
+                self.learn_from = None;
             }
         } else {
             self.vel = Vector3::zeros();
+            self.learn_from = None;
         }
         self.last_registered = source == PoseSource::Registered && !restart && reg_info.0 > 0;
         let scan_pose = pose;

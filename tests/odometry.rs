@@ -80,6 +80,31 @@ fn a_slow_sparse_drive_does_not_slide_along_what_it_sees() {
 }
 
 #[test]
+fn a_fast_narrow_sensor_learns_its_lever_from_turns_not_from_noise() {
+    // A 70° rear at 20 Hz sees almost nothing for the drive's first
+    // seconds. Learning the vehicle's kinematics from single 50 ms steps,
+    // the registration's yaw noise read as turns, and the fit took a lever
+    // of −18 m (the true one: 1.2 m) before the first corner, where the
+    // prior then held the track sideways: 46 % drift. Learned over spans
+    // of a 10 Hz step (`LEARN_SPAN_S`): 1.0 %, as at 10 Hz (1.3 %).
+    let mut o = SimOptions {
+        seed: 304,
+        ..SimOptions::default()
+    };
+    o.scene.density = 0.5;
+    o.sensors[1].model = Some(selfcal::sim::SensorModel {
+        fov_deg: 70.0,
+        rate_hz: 20.0,
+        ..o.model(1)
+    });
+    let e = drive_errors("odofast", &o, &["rear"])[0];
+    eprintln!("20 Hz 70° rear: {e:?}");
+    assert!(e.segments > 800, "{e:?}");
+    assert!(e.trans_pct <= 3.0, "relative translation {:.3} %", e.trans_pct);
+    assert!(e.yaw_rms_1s_deg <= 3.0, "1 s yaw RMS {:.3}°", e.yaw_rms_1s_deg);
+}
+
+#[test]
 fn a_pitched_sensor_is_reported_in_its_levelled_frame() {
     // The rear pitched 8° (a LiDAR tilted toward the road), 30 s with the
     // loop's first turn. The track is planar in the ground-levelled frame;
