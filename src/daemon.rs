@@ -136,9 +136,11 @@ struct TrackMsg {
     snapshot: Option<SurfaceSnapshot>,
     /// A scan kept for the refinement (every `refine.scan_interval_s`).
     scan: Option<ScanSample>,
-    /// The first update of a track restarted after its clock stepped back:
-    /// what the pairs hold of the sensor is on stamps that no longer apply.
-    restarted: bool,
+    /// The first update of a track restarted after its clock stepped back,
+    /// with the step (ns, new time base − old; negative): what the pairs
+    /// hold of the sensor is on stamps that no longer apply, and its later
+    /// stamps are that much off the other sensors' until theirs step too.
+    restarted: Option<i64>,
 }
 
 /// Tells a clock stepped back from stale scans. A scan stamped before the
@@ -149,19 +151,32 @@ struct TrackMsg {
 #[derive(Debug, Default)]
 struct StepBack {
     run: usize,
+    first: u64,
     last: Option<u64>,
 }
 
 impl StepBack {
-    /// A scan dropped as out of order; true when it completes a run of `n`.
-    fn out_of_order(&mut self, stamp_ns: u64, n: usize) -> bool {
-        self.run = if self.last.is_some_and(|l| stamp_ns > l) { self.run + 1 } else { 1 };
-        self.last = Some(stamp_ns);
-        let stepped = self.run >= n.max(2);
-        if stepped {
-            *self = StepBack::default();
+    /// A scan dropped as out of order, `accepted_ns` the last scan accepted;
+    /// when it completes a run of `n`, the step (ns, new time base − old).
+    ///
+    /// The run's first scan is taken to be the one after the last accepted
+    /// (the step fell between them), a scan period later, the period being
+    /// the run's own mean interval: a scan lost right at the step puts the
+    /// step a period off, which the pairs' clock timing measures (±0.25 s).
+    fn out_of_order(&mut self, stamp_ns: u64, accepted_ns: u64, n: usize) -> Option<i64> {
+        if self.last.is_some_and(|l| stamp_ns > l) {
+            self.run += 1;
+        } else {
+            (self.run, self.first) = (1, stamp_ns);
         }
-        stepped
+        self.last = Some(stamp_ns);
+        if self.run < n.max(2) {
+            return None;
+        }
+        let period = (stamp_ns - self.first) as f64 / (self.run - 1) as f64;
+        let step = self.first as f64 - (accepted_ns as f64 + period);
+        *self = StepBack::default();
+        Some(step.round() as i64)
     }
 
     /// A scan accepted: a stale scan or two are not a step.
@@ -462,7 +477,7 @@ fn sensor_thread(
     let mut before_restart = (0, 0);
     // Told to the pairs with the restarted track's first update, which
     // need not be the scan that told the step (it may be rejected).
-    let mut restarted = false;
+    let mut restarted = None;
     let mut counters = msg::SensorCounters::default();
     let mut last_seq: Option<u64> = None;
     let mut snaps = SnapshotCadence::new(&cfg.calibration);
@@ -520,23 +535,29 @@ fn sensor_thread(
                 continue;
             }
             let mut processed = track.process(h.stamp_ns, pts);
-            match processed {
-                Err(ScanDropped::OutOfOrder { stamp_ns, last_ns }) if step_back.out_of_order(stamp_ns, cfg.daemon.clock_step_scans) => {
-                    tracing::warn!(
-                        sensor = name,
-                        back_s = (last_ns - stamp_ns) as f64 * 1e-9,
-                        "the clock stepped back: the track restarts on the new stamps"
-                    );
-                    let (invalid, predicted) = invalid_and_predicted(&track);
-                    before_restart = (before_restart.0 + invalid, before_restart.1 + predicted);
-                    track = SensorTrack::new(name, &nominal, cfg.calibration.track);
-                    snaps = SnapshotCadence::new(&cfg.calibration);
-                    cadence = ScanCadence::new(&cfg.calibration.refine);
-                    restarted = true;
-                    processed = track.process(h.stamp_ns, pts);
+            let step = match processed {
+                Err(ScanDropped::OutOfOrder { stamp_ns, last_ns }) => {
+                    step_back.out_of_order(stamp_ns, last_ns, cfg.daemon.clock_step_scans)
                 }
-                Ok(_) => step_back.accepted(),
-                Err(_) => {}
+                Ok(_) => {
+                    step_back.accepted();
+                    None
+                }
+                Err(_) => None,
+            };
+            if let Some(step_ns) = step {
+                tracing::warn!(
+                    sensor = name,
+                    step_s = step_ns as f64 * 1e-9,
+                    "the clock stepped back: the track restarts on the new stamps"
+                );
+                let (invalid, predicted) = invalid_and_predicted(&track);
+                before_restart = (before_restart.0 + invalid, before_restart.1 + predicted);
+                track = SensorTrack::new(name, &nominal, cfg.calibration.track);
+                snaps = SnapshotCadence::new(&cfg.calibration);
+                cadence = ScanCadence::new(&cfg.calibration.refine);
+                restarted = step;
+                processed = track.process(h.stamp_ns, pts);
             }
             drop(sample);
             let (invalid, predicted) = invalid_and_predicted(&track);
@@ -614,20 +635,22 @@ mod tests {
     #[test]
     fn a_run_of_scans_in_order_before_the_last_accepted_is_a_clock_step() {
         let mut s = StepBack::default();
+        let accepted = 2_000;
         // Stale scans (a repeated stamp, one from the past) between
         // accepted ones are drops, not a step.
         for k in 0..20 {
-            assert!(!s.out_of_order(1_000 + k, 3));
+            assert_eq!(s.out_of_order(1_000 + k, accepted, 3), None);
             s.accepted();
         }
         // Out of order among themselves: no new time base either.
-        assert!(!s.out_of_order(500, 3));
-        assert!(!s.out_of_order(400, 3));
-        assert!(!s.out_of_order(300, 3));
-        assert!(!s.out_of_order(200, 3));
-        // In order: the third completes the run, and the run starts over.
-        assert!(!s.out_of_order(210, 3));
-        assert!(s.out_of_order(220, 3));
-        assert!(!s.out_of_order(230, 3));
+        for t in [500, 400, 300, 200] {
+            assert_eq!(s.out_of_order(t, accepted, 3), None);
+        }
+        // In order, 10 apart: the third completes the run, which started
+        // a period after the last accepted scan (200 = 2000 + 10 + step),
+        // and the run starts over.
+        assert_eq!(s.out_of_order(210, accepted, 3), None);
+        assert_eq!(s.out_of_order(220, accepted, 3), Some(200 - 2_010));
+        assert_eq!(s.out_of_order(230, accepted, 3), None);
     }
 }

@@ -23,6 +23,20 @@ pub struct ReplayOptions {
     pub wait_for_subscriber_s: f64,
     /// Start at this offset into the recording (s).
     pub start_s: f64,
+    /// One sensor's clock steps during the replay (a PTP or NTP step of
+    /// one driver's clock, to see what the daemon makes of it).
+    pub clock_step: Option<ClockStep>,
+}
+
+/// A step of one sensor's published stamps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClockStep {
+    /// The sensor (index in the recording).
+    pub sensor: usize,
+    /// From this far into the recording (s)...
+    pub at_s: f64,
+    /// ...its stamps are this much off (s; negative: back).
+    pub step_s: f64,
 }
 
 impl Default for ReplayOptions {
@@ -32,6 +46,7 @@ impl Default for ReplayOptions {
             restamp: false,
             wait_for_subscriber_s: 30.0,
             start_s: 0.0,
+            clock_step: None,
         }
     }
 }
@@ -127,7 +142,13 @@ pub fn replay(
             stats.skipped += 1;
             continue;
         }
-        let out_stamp = if opts.restamp { unix0 + (stamp - start_ns) } else { stamp };
+        let mut out_stamp = if opts.restamp { unix0 + (stamp - start_ns) } else { stamp };
+        if let Some(c) = opts
+            .clock_step
+            .filter(|c| c.sensor == si && (stamp - first) as f64 * 1e-9 >= c.at_s)
+        {
+            out_stamp = (out_stamp as i128 + (c.step_s * 1e9).round() as i128).max(0) as u64;
+        }
         let (_, publisher, notifier, name) = &ports[si];
         match ipc::publish_scan(publisher, notifier, name, seq[si], out_stamp, &pts) {
             Ok(()) => stats.published += 1,

@@ -658,6 +658,55 @@ fn clock_stepped_back_restarts_the_tracks_and_the_windows() {
     assert_eq!(state(tmp.path()).pairs["front-rear"].alerts, 0, "{logtext}");
 }
 
+/// One sensor's clock steps back 30 s mid-drive (its driver's PTP or NTP
+/// step), the other's not: the sensor's track restarts on the new stamps,
+/// and the pair takes the step off its stamps, so the two still pair:
+/// 19 decisions over the drive (three runs; the same drive without a
+/// step: 23–29).
+/// Before, the pair made none after the step (5 in all: the clock is timed
+/// only within ±0.25 s).
+#[test]
+fn a_clock_step_of_one_sensor_is_taken_off_its_stamps() {
+    let _turn = wall_clock();
+    let tmp = TempDir::new("onestep");
+    let o = SimOptions {
+        duration_s: 40.0,
+        ..SimOptions::default()
+    };
+    let rec = drive(&tmp, &o);
+    let cfg = config(tmp.path(), "onestep", Mode::Shadow, sensors(&o, true));
+    let _domain = Domain(cfg.clone());
+    let log = tmp.path().join("daemon.log");
+    let d = start_daemon(&cfg, &log);
+    let replayed = Command::new(EXE)
+        .args(["replay", "--speed", "4", "--clock-step", "rear=15,-30", "--config"])
+        .arg(&cfg)
+        .arg(&rec)
+        .stderr(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(replayed.success());
+    std::thread::sleep(Duration::from_millis(1500));
+    stop_daemon(d);
+    let logtext = std::fs::read_to_string(&log).unwrap();
+    assert_eq!(logtext.matches("the clock stepped back: the track").count(), 1, "{logtext}");
+    // The step as measured: 30 s back, to a scan period.
+    let step_s: f64 = logtext
+        .split("step_s=")
+        .nth(1)
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no measured step\n{logtext}"));
+    assert!((step_s + 30.0).abs() < 0.15, "step {step_s} s\n{logtext}");
+    // Decisions on the stamps after the step: the pair's decisions are
+    // stamped by the reference, whose clock did not step.
+    let st = state(tmp.path());
+    let pair = &st.pairs["front-rear"];
+    eprintln!("decisions {}, alerts {}", pair.decisions, pair.alerts);
+    assert!(pair.decisions >= 12, "{} decisions\n{logtext}", pair.decisions);
+    assert_eq!(pair.alerts, 0, "{logtext}");
+}
+
 /// Ten minutes of driving with the right extrinsic deployed: not one alert
 /// (false-alarm rate 1e-4 per test, ~600 tests, hysteresis 3). Replayed at
 /// 6× so the test takes about two minutes.

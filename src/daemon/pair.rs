@@ -292,6 +292,11 @@ struct Pair<'a> {
     /// The last minutes of both tracks, on corrected stamps, for the clock.
     clock_tracks: (VecDeque<TrajSample>, VecDeque<TrajSample>),
     next_clock_ns: u64,
+    /// How far the target's time base is ahead of the reference's from
+    /// clock steps (ns, as the sensor threads measured them), taken off
+    /// its stamps at the door, before the clock offset. Not saved: a step
+    /// is in the drive, the offset is in the setup.
+    stepped_ns: i64,
 
     change: Change,
     next_refit_ns: u64,
@@ -370,6 +375,7 @@ impl<'a> Pair<'a> {
             target_window: Window::default(),
             clock_tracks: (VecDeque::with_capacity(CLOCK_TRACK), VecDeque::with_capacity(CLOCK_TRACK)),
             next_clock_ns: 0,
+            stepped_ns: 0,
             change: Change::default(),
             next_refit_ns: 0,
             last_alert: None,
@@ -416,8 +422,21 @@ impl<'a> Pair<'a> {
         got.extend(rx_ref.try_iter().map(|m| (true, m)));
         got.extend(rx_tgt.try_iter().map(|m| (false, m)));
         for (is_ref, mut m) in got {
-            if m.restarted {
-                self.clock_stepped(if is_ref { self.reference } else { self.target });
+            if let Some(step) = m.restarted {
+                // A step of one sensor's clock leaves the two in different
+                // time bases; a step of both (one host clock) cancels here.
+                self.stepped_ns += if is_ref { -step } else { step };
+                self.clock_stepped(if is_ref { self.reference } else { self.target }, step);
+            }
+            if !is_ref && self.stepped_ns != 0 {
+                let back = |t: u64| (t as i128 - self.stepped_ns as i128).max(0) as u64;
+                m.update.stamp_ns = back(m.update.stamp_ns);
+                if let Some(sn) = &mut m.snapshot {
+                    sn.0 = back(sn.0);
+                }
+                if let Some(sc) = &mut m.scan {
+                    sc.stamp_ns = back(sc.stamp_ns);
+                }
             }
             if let (false, Some(c)) = (is_ref, self.st.clock) {
                 m.update.stamp_ns = shifted(m.update.stamp_ns, c.offset_s);
@@ -457,9 +476,18 @@ impl<'a> Pair<'a> {
     /// suspicion), as it can no longer be paired by stamp. What belongs to
     /// the setup stays: the deployed value, the counters, the target's
     /// clock offset. When both sensors share the clock that stepped, this
-    /// runs once for each, a scan or so apart.
-    fn clock_stepped(&mut self, sensor: &SensorConfig) {
-        tracing::warn!(pair = %self.name, sensor = %sensor.name, "a clock stepped back: the pair's windows start over");
+    /// runs once for each, a scan or so apart. The step itself is taken off
+    /// the target's later stamps (`stepped_ns`), so a step of one sensor's
+    /// clock alone still pairs; what the step's measure missed (a scan lost
+    /// at the step: a period) the clock timing then resolves.
+    fn clock_stepped(&mut self, sensor: &SensorConfig, step_ns: i64) {
+        tracing::warn!(
+            pair = %self.name,
+            sensor = %sensor.name,
+            step_s = step_ns as f64 * 1e-9,
+            target_ahead_s = self.stepped_ns as f64 * 1e-9,
+            "a clock stepped back: the pair's windows start over"
+        );
         self.monitor.forget_history();
         self.reference_window = Window::default();
         self.target_window = Window::default();
