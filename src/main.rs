@@ -190,9 +190,7 @@ fn parse_model(s: &str) -> std::result::Result<(String, sim::SensorModel), Strin
         az_step_deg: v.get(5).copied().unwrap_or(SimOptions::default().az_step_deg),
     };
     if !m.is_valid() {
-        return Err(format!(
-            "{s:?}: beams > 0, −90 < lowest ≤ highest elevation < 90, 0 < fov ≤ 360, 0 < rate ≤ 100, 0.01 ≤ az step ≤ 10"
-        ));
+        return Err(format!("{s:?}: {}", sim::SensorModel::BOUNDS));
     }
     Ok((name.trim().to_string(), m))
 }
@@ -367,22 +365,12 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         && a.speed <= 70.0
         && a.noise >= 0.0
         && (0.0..1.0).contains(&a.dropout)
-        && a.beams > 0
-        && a.fov > 0.0
-        && a.fov <= 360.0
-        && a.elevation.0 >= a.elevation.1
-        && a.elevation.0 < 90.0
-        && a.elevation.1 > -90.0
-        && a.az_step >= 0.01
-        && a.az_step <= 10.0
-        && a.rate > 0.0
-        && a.rate <= 100.0)
+        && o.drive_model().is_valid())
     {
-        bail!(selfcal::error::Error::Input(
-            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, beams > 0, 0 < fov ≤ 360, \
-             −90 < lowest ≤ highest elevation < 90, 0.01 ≤ az step ≤ 10, 0 < rate ≤ 100"
-                .into()
-        ));
+        bail!(selfcal::error::Error::Input(format!(
+            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, {}",
+            sim::SensorModel::BOUNDS
+        )));
     }
     if a.force {
         selfcal::recording::format::remove_recording(&a.out)?;

@@ -56,8 +56,10 @@ pub struct SensorModel {
 }
 
 impl SensorModel {
-    /// Whether the model is one a scan can be rendered from (the same
-    /// bounds as `selfcal simulate`'s flags).
+    /// The bounds `is_valid` checks, as a user reads them.
+    pub const BOUNDS: &'static str = "beams > 0, −90 < lowest ≤ highest elevation < 90, 0 < fov ≤ 360, 0 < rate ≤ 100, 0.01 ≤ az step ≤ 10";
+
+    /// Whether the model is one a scan can be rendered from.
     pub fn is_valid(&self) -> bool {
         self.beams > 0
             && self.fov_deg > 0.0
@@ -204,14 +206,19 @@ impl Rig {
 impl SimOptions {
     /// How sensor `si` scans: its own model, else the drive's.
     pub fn model(&self, si: usize) -> SensorModel {
-        self.sensors[si].model.unwrap_or(SensorModel {
+        self.sensors[si].model.unwrap_or(self.drive_model())
+    }
+
+    /// How a sensor without a model of its own scans.
+    pub fn drive_model(&self) -> SensorModel {
+        SensorModel {
             beams: self.beams,
             elev_max_deg: self.elev_max_deg,
             elev_min_deg: self.elev_min_deg,
             fov_deg: self.fov_deg,
             rate_hz: self.rate_hz,
             az_step_deg: self.az_step_deg,
-        })
+        }
     }
 
     /// Scans sensor `si` takes over the drive.
