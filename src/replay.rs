@@ -60,6 +60,10 @@ pub struct ReplayStats {
     pub skipped: u64,
 }
 
+/// How late a paced replay may fall before it resumes the pace from where
+/// it is rather than catch up (wall time).
+const STALL: Duration = Duration::from_millis(250);
+
 /// Publishes `rec` until it ends or `stop` is set.
 pub fn replay(
     rec: &Recording,
@@ -108,8 +112,8 @@ pub fn replay(
         return Ok(ReplayStats::default());
     };
     let start_ns = first + (opts.start_s.max(0.0) * 1e9) as u64;
-    let wall0 = Instant::now();
-    let unix0 = std::time::SystemTime::now()
+    let mut wall0 = Instant::now();
+    let mut unix0 = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64);
     let mut stats = ReplayStats::default();
@@ -127,7 +131,19 @@ pub fn replay(
         if let Some(speed) = opts.speed {
             let due = Duration::from_secs_f64(rel / speed.max(1e-3));
             let el = wall0.elapsed();
-            if due > el {
+            if el > due + STALL {
+                // This process stalled (a disk busy with the recording's
+                // own pages, the scheduler): resume the pace from here,
+                // as a driver would, instead of publishing the backlog at
+                // once. A burst overflows the daemon's few-scan buffers
+                // (measured: `selfcal demo` with its replay stopped for
+                // 1.2 s lost 30 scans per sensor and alerted the knock
+                // 28.7 s after it instead of 13 s). Restamped scans keep
+                // the wall clock: the stall shows as a gap in the stamps.
+                let late = el - due;
+                wall0 += late;
+                unix0 += (late.as_secs_f64() * speed.max(1e-3) * 1e9) as u64;
+            } else if due > el {
                 // Sleep in short steps so a stop request is honoured promptly.
                 let mut left = due - el;
                 while left > Duration::ZERO && !stop.load(Ordering::Relaxed) {
