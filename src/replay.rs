@@ -163,7 +163,7 @@ pub fn replay(
             .clock_step
             .filter(|c| c.sensor == si && (stamp - first) as f64 * 1e-9 >= c.at_s)
         {
-            out_stamp = (out_stamp as i128 + (c.step_s * 1e9).round() as i128).max(0) as u64;
+            out_stamp = crate::handeye::clock::shifted_ns(out_stamp, -(c.step_s * 1e9).round() as i64);
         }
         let (_, publisher, notifier, name) = &ports[si];
         match ipc::publish_scan(publisher, notifier, name, seq[si], out_stamp, &pts) {

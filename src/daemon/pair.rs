@@ -21,7 +21,7 @@ use crate::config::Config;
 use crate::confirm::{RefitRun, RefitTest};
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
-use crate::handeye::clock::{clock_offset, shifted, ClockOffset};
+use crate::handeye::clock::{clock_offset, shifted, shifted_ns, ClockOffset};
 use crate::handeye::drift::{chi2_quantile, chi2_survival};
 use crate::handeye::pairs::travelled;
 use crate::handeye::TrajSample;
@@ -428,23 +428,20 @@ impl<'a> Pair<'a> {
                 self.stepped_ns += if is_ref { -step } else { step };
                 self.clock_stepped(if is_ref { self.reference } else { self.target }, step);
             }
-            if !is_ref && self.stepped_ns != 0 {
-                let back = |t: u64| (t as i128 - self.stepped_ns as i128).max(0) as u64;
-                m.update.stamp_ns = back(m.update.stamp_ns);
+            // The target's stamps onto the reference's clock: its steps,
+            // then its offset, in one move.
+            let late_ns = if is_ref {
+                0
+            } else {
+                self.stepped_ns + self.st.clock.map_or(0, |c| (c.offset_s * 1e9).round() as i64)
+            };
+            if late_ns != 0 {
+                m.update.stamp_ns = shifted_ns(m.update.stamp_ns, late_ns);
                 if let Some(sn) = &mut m.snapshot {
-                    sn.0 = back(sn.0);
+                    sn.0 = shifted_ns(sn.0, late_ns);
                 }
                 if let Some(sc) = &mut m.scan {
-                    sc.stamp_ns = back(sc.stamp_ns);
-                }
-            }
-            if let (false, Some(c)) = (is_ref, self.st.clock) {
-                m.update.stamp_ns = shifted(m.update.stamp_ns, c.offset_s);
-                if let Some(sn) = &mut m.snapshot {
-                    sn.0 = shifted(sn.0, c.offset_s);
-                }
-                if let Some(sc) = &mut m.scan {
-                    sc.stamp_ns = shifted(sc.stamp_ns, c.offset_s);
+                    sc.stamp_ns = shifted_ns(sc.stamp_ns, late_ns);
                 }
             }
             let s = TrajSample {

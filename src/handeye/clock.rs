@@ -235,7 +235,12 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
 
 /// A target stamp moved back by `offset_s` onto the reference's clock.
 pub fn shifted(stamp_ns: u64, offset_s: f64) -> u64 {
-    (stamp_ns as i128 - (offset_s * 1e9).round() as i128).max(0) as u64
+    shifted_ns(stamp_ns, (offset_s * 1e9).round() as i64)
+}
+
+/// A stamp moved back by `offset_ns` (forward when negative), never below 0.
+pub fn shifted_ns(stamp_ns: u64, offset_ns: i64) -> u64 {
+    (stamp_ns as i128 - offset_ns as i128).max(0) as u64
 }
 
 #[cfg(test)]
