@@ -243,9 +243,36 @@ struct SimulateArgs {
     /// Ground slope (dz/dx).
     #[arg(long, default_value_t = 0.01)]
     slope: f64,
-    /// Ground undulation amplitude (m), wavelength 120 m.
-    #[arg(long, default_value_t = 0.15)]
+    /// Ground undulation amplitude (m): the sum of the rolling road's four
+    /// waves (40–150 m), or the classic road's one (120 m).
+    #[arg(long, default_value_t = 0.4)]
     undulation: f64,
+    /// The road: rolling (several undulations, a crowned carriageway) or
+    /// classic (one sinusoid, no crossfall).
+    #[arg(long, value_enum, default_value_t = sim::ground::RoadKind::Rolling)]
+    road: sim::ground::RoadKind,
+    /// Crossfall of the rolling road's crown (dz per m across).
+    #[arg(long, default_value_t = 0.02)]
+    crossfall: f64,
+    /// A rigid vehicle without suspension, its attitude the road's gradient
+    /// at one point (the first simulator's vehicle).
+    #[arg(long)]
+    rigid_body: bool,
+    /// Body roll per lateral acceleration (deg per m/s²).
+    #[arg(long, default_value_t = 0.4)]
+    roll_gain: f64,
+    /// Body pitch per longitudinal acceleration (deg per m/s²).
+    #[arg(long, default_value_t = 0.3)]
+    pitch_gain: f64,
+    /// Body vibration amplitude in roll and pitch at 10 m/s (deg).
+    #[arg(long, default_value_t = 0.03)]
+    vibration: f64,
+    /// Wheelbase (m): the body averages the road over it.
+    #[arg(long, default_value_t = 2.8)]
+    wheelbase: f64,
+    /// Track (m).
+    #[arg(long, default_value_t = 1.6)]
+    track: f64,
     /// Beams per sensor.
     #[arg(long, default_value_t = 32)]
     beams: usize,
@@ -320,6 +347,17 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
     o.scene.movers = a.movers;
     o.scene.slope = a.slope;
     o.scene.undulation = a.undulation;
+    o.scene.road = a.road;
+    o.scene.crossfall = a.crossfall;
+    o.body = sim::body::BodyParams {
+        rigid: a.rigid_body,
+        roll_gain_deg: a.roll_gain,
+        pitch_gain_deg: a.pitch_gain,
+        vibration_deg: a.vibration,
+        wheelbase_m: a.wheelbase,
+        track_m: a.track,
+        ..o.body
+    };
     let mut sensors = a.rig.sensors();
     for (name, pose) in &a.mounts {
         let Some(s) = sensors.iter_mut().find(|s| &s.name == name) else {
@@ -365,11 +403,15 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         && a.speed <= 70.0
         && a.noise >= 0.0
         && (0.0..1.0).contains(&a.dropout)
-        && o.drive_model().is_valid())
+        && o.drive_model().is_valid()
+        && o.body.is_valid()
+        && a.crossfall.abs() <= 0.1
+        && (0.0..=5.0).contains(&a.undulation))
     {
         bail!(selfcal::error::Error::Input(format!(
-            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, {}",
-            sim::SensorModel::BOUNDS
+            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, |crossfall| ≤ 0.1, 0 ≤ undulation ≤ 5, {}, {}",
+            sim::SensorModel::BOUNDS,
+            sim::body::BodyParams::BOUNDS
         )));
     }
     if a.force {

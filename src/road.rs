@@ -378,7 +378,7 @@ fn stretch_at(traj: &[TrajSample], stretch: &[Option<u32>], t: u64) -> Option<u3
 mod tests {
     use super::*;
     use crate::geometry::iso_from_xyzrpy;
-    use crate::sim::scene::Ground;
+    use crate::sim::ground::Ground;
     use nalgebra::{Isometry3, Point3};
 
     /// A predicted pose, or a gap in the track, ends a stretch; the samples
@@ -417,12 +417,7 @@ mod tests {
     /// pass, fails this: 0.3° in pitch).
     #[test]
     fn recovers_both_mounts_over_an_undulating_road() {
-        let road = Ground {
-            sx: 0.01,
-            sy: -0.005,
-            amp: 0.15,
-            wavelength: 120.0,
-        };
+        let road = Ground::classic(0.01, -0.005, 0.15, 120.0);
         let deg = f64::to_radians;
         let mounts = [
             iso_from_xyzrpy(1.6, 0.0, 1.9, 0.0, deg(0.3), 0.0),

@@ -2,15 +2,18 @@
 //! drive and two (or more) ray-cast LiDARs, written as a v1 recording with
 //! its ground truth. Deterministic for a seed.
 
+pub mod body;
+pub mod ground;
 pub mod rng;
 pub mod scene;
 pub mod trajectory;
 
 use crate::error::Result;
-use crate::geometry::{iso_from_xyzrpy, PoseDeg};
+use crate::geometry::PoseDeg;
 use crate::recording::format::{encode_points, ExtrinsicChange, Field, GroundTruth, RecordingMeta, RecordingWriter, SensorMeta};
 use crate::recording::tum;
 use crate::scan::{Point, FLAG_HAS_T};
+use body::{Body, BodyParams};
 use nalgebra::{Isometry3, Vector3};
 use rng::Rng;
 use scene::{Scene, SceneParams};
@@ -92,6 +95,8 @@ pub struct SimOptions {
     pub rate_hz: f64,
     /// Scene parameters.
     pub scene: SceneParams,
+    /// The vehicle body on its suspension.
+    pub body: BodyParams,
     /// Beams (rings).
     pub beams: usize,
     /// Highest beam elevation (deg).
@@ -128,6 +133,7 @@ impl Default for SimOptions {
             stops: 0,
             rate_hz: 10.0,
             scene: SceneParams::default(),
+            body: BodyParams::default(),
             beams: 32,
             elev_max_deg: 6.0,
             elev_min_deg: -4.0,
@@ -266,6 +272,8 @@ pub struct World {
     /// The scene.
     pub scene: Scene,
     speed: SpeedProfile,
+    /// The body on its springs.
+    body: Body,
     /// Arc length at t = 0.
     s0: f64,
 }
@@ -351,19 +359,27 @@ impl World {
         };
         let path = Path::new(o.path, len.max(20.0));
         let scene = Scene::generate(&path, &SceneParams { seed: o.seed, ..o.scene });
-        World { path, scene, speed, s0 }
+        // Lateral acceleration v²κ, longitudinal dv/dt (central differences).
+        let accel = |t: f64| {
+            let v = speed.speed_at(t);
+            let (_, kappa) = path.at(s0 + speed.distance(t));
+            let h = 0.01;
+            (v * v * kappa, (speed.speed_at(t + h) - speed.speed_at(t - h)) / (2.0 * h))
+        };
+        let body = Body::new(o.body, o.duration_s, accel, &mut Rng::fork(o.seed, 0xB0D1));
+        World {
+            path,
+            scene,
+            speed,
+            body,
+            s0,
+        }
     }
 
-    /// The vehicle's pose at time `t` (s): on the ground, attitude from its slope.
+    /// The vehicle's pose at time `t` (s): the body on the road, on its springs.
     pub fn vehicle(&self, t: f64) -> Isometry3<f64> {
         let (q, _) = self.path.at(self.s0 + self.speed.distance(t));
-        let g = &self.scene.ground;
-        let (gx, gy) = g.grad(q.x, q.y);
-        let (s, c) = q.theta.sin_cos();
-        let along = gx * c + gy * s;
-        let left = -gx * s + gy * c;
-        // Nose up (rising ahead) is a negative pitch in R = Rz·Ry·Rx.
-        iso_from_xyzrpy(q.x, q.y, g.z(q.x, q.y), left.atan(), -along.atan(), q.theta)
+        self.body.pose(&self.scene.ground, q.x, q.y, q.theta, t, self.speed.speed_at(t))
     }
 }
 

@@ -5,6 +5,7 @@
 //! DDA (Amanatides & Woo 1987), so a ray costs the cells it crosses, not the
 //! number of objects.
 
+use super::ground::{Ground, RayOrigin, RoadKind};
 use super::rng::Rng;
 use super::trajectory::Path;
 use nalgebra::Vector3;
@@ -139,83 +140,6 @@ impl Shape {
     }
 }
 
-/// The ground surface: a plane with slope plus a gentle undulation.
-#[derive(Debug, Clone, Copy)]
-pub struct Ground {
-    /// Slope along x (dz/dx).
-    pub sx: f64,
-    /// Slope along y.
-    pub sy: f64,
-    /// Undulation amplitude (m).
-    pub amp: f64,
-    /// Undulation wavelength (m).
-    pub wavelength: f64,
-}
-
-impl Ground {
-    /// Height at (x, y).
-    pub fn z(&self, x: f64, y: f64) -> f64 {
-        let w = std::f64::consts::TAU / self.wavelength;
-        self.sx * x + self.sy * y + self.amp * (w * x).sin() * (w * y).cos()
-    }
-
-    /// Gradient (dz/dx, dz/dy).
-    pub fn grad(&self, x: f64, y: f64) -> (f64, f64) {
-        let w = std::f64::consts::TAU / self.wavelength;
-        (
-            self.sx + self.amp * w * (w * x).cos() * (w * y).cos(),
-            self.sy - self.amp * w * (w * x).sin() * (w * y).sin(),
-        )
-    }
-
-    /// First ray hit with the ground, for rays going down relative to it.
-    fn intersect(&self, from: &RayOrigin, d: &Vector3<f64>, tmax: f64) -> Option<f64> {
-        // h(t) = o_z + t d_z − g(o + t d); march coarse steps then bisect.
-        let o = &from.p;
-        let h = |t: f64| o.z + t * d.z - self.z(o.x + t * d.x, o.y + t * d.y);
-        let h0 = from.height;
-        if h0 <= 0.0 {
-            return None;
-        }
-        // Plane estimate seeds the search; slopes are small, so a few
-        // secant steps from there converge.
-        let (gx, gy) = from.grad;
-        let denom = d.z - gx * d.x - gy * d.y;
-        if denom >= -1e-4 {
-            return None;
-        }
-        let mut t = (h0 / -denom).min(tmax);
-        let mut tp = 0.0;
-        let (mut hp, mut ht) = (h0, h(t));
-        for _ in 0..12 {
-            if (ht).abs() < 1e-5 {
-                break;
-            }
-            let tn = t - ht * (t - tp) / (ht - hp);
-            if !tn.is_finite() {
-                return None;
-            }
-            tp = t;
-            hp = ht;
-            t = tn.clamp(0.0, tmax * 1.5);
-            ht = h(t);
-        }
-        (ht.abs() < 1e-3 && t > 0.0 && t < tmax).then_some(t)
-    }
-}
-
-/// A ray's origin with the ground under it: the same for every ray of a
-/// sensor pose, so computed once per pose (the ground's sines and cosines
-/// were a fifth of ray casting).
-#[derive(Debug, Clone, Copy)]
-pub struct RayOrigin {
-    p: Vector3<f64>,
-    /// Height above the ground, h(0) of [`Ground::intersect`].
-    height: f64,
-    /// The ground's gradient under the origin.
-    grad: (f64, f64),
-}
-
 /// A car driving along the path at its own speed and lateral offset.
 #[derive(Debug, Clone, Copy)]
 pub struct Mover {
@@ -236,8 +160,13 @@ pub struct SceneParams {
     pub density: f64,
     /// Ground slope magnitude (dz/dx).
     pub slope: f64,
-    /// Ground undulation amplitude (m).
+    /// Ground undulation amplitude (m): the sum of the rolling road's
+    /// waves, the classic road's one.
     pub undulation: f64,
+    /// Crossfall of the rolling road's crowned carriageway (dz/dy).
+    pub crossfall: f64,
+    /// Which road.
+    pub road: RoadKind,
     /// Number of moving cars.
     pub movers: usize,
 }
@@ -248,7 +177,9 @@ impl Default for SceneParams {
             seed: 1,
             density: 1.0,
             slope: 0.01,
-            undulation: 0.15,
+            undulation: 0.4,
+            crossfall: 0.02,
+            road: RoadKind::Rolling,
             movers: 4,
         }
     }
@@ -411,11 +342,18 @@ impl Scene {
                 &mut shapes,
             );
         }
-        let ground = Ground {
-            sx: p.slope,
-            sy: -0.5 * p.slope,
-            amp: p.undulation,
-            wavelength: 120.0,
+        // The road draws from its own stream: the objects stay where they
+        // were whichever road is laid.
+        let ground = match p.road {
+            RoadKind::Classic => Ground::classic(p.slope, -0.5 * p.slope, p.undulation, 120.0),
+            RoadKind::Rolling => Ground::rolling(
+                &mut Rng::fork(p.seed, 0x0040_AD),
+                p.slope,
+                -0.5 * p.slope,
+                p.undulation,
+                p.crossfall,
+                path,
+            ),
         };
         let movers = (0..p.movers)
             .map(|i| {
@@ -594,15 +532,10 @@ mod tests {
 
     #[test]
     fn ground_hit_matches_height() {
-        let g = Ground {
-            sx: 0.02,
-            sy: -0.01,
-            amp: 0.2,
-            wavelength: 50.0,
-        };
+        let g = Ground::classic(0.02, -0.01, 0.2, 50.0);
         let o = Vector3::new(3.0, 1.0, g.z(3.0, 1.0) + 1.9);
         let d = Vector3::new(1.0, 0.2, -0.06).normalize();
-        let scene = Scene::index(vec![], g, vec![]);
+        let scene = Scene::index(vec![], g.clone(), vec![]);
         let from = scene.origin(&o);
         let t = g.intersect(&from, &d, 200.0).unwrap();
         let p = o + d * t;
