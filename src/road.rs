@@ -1,13 +1,15 @@
-//! The road under the wheels: z, roll and pitch of both sensors relative to
-//! the ground the vehicle stands on, from a height field stitched along the
-//! path out of both sensors' ground samples.
+//! The road both sensors saw: z, roll and pitch of the target relative to
+//! the reference, from a height field stitched along the path out of both
+//! sensors' ground samples.
 //!
 //! A sensor aimed level sees the ground only tens of metres away (27–60 m
-//! for a 32-beam unit at −4°), and one scan's fit, extrapolated to the
-//! sensor, bends with the road's profile out there: per 10 s the tilt swings
-//! by tenths of a degree, and a front and a rear sensor see different
-//! stretches of road at any instant. But the front sees the road the
-//! vehicle will stand on, and the rear the road it stood on. So:
+//! for a 32-beam unit at −4°), and at any instant a front and a rear sensor
+//! see different stretches of road, which undulate and bend. The body the
+//! sensors sit on moves too: it rolls in turns, pitches under braking and
+//! vibrates on its springs, so neither sensor's attitude over the road
+//! under the wheels is constant. What is constant is the rigid mount
+//! between the two, and the road: the rear sees, seconds later, the road
+//! the front saw. So:
 //!
 //! 1. place every ground sample (bin means of a scan's ground inliers, in
 //!    the sensor's levelled frame) in the reference's odometry frame with
@@ -15,23 +17,28 @@
 //! 2. model the road as a height field H, bilinear on a grid along the
 //!    vehicle's path (the samples off the path are left out: the roadside
 //!    is not the road);
-//! 3. a sample (x, y, h) of sensor i, seen at world position w while the
-//!    vehicle's body point was at q, is linear in the unknowns:
-//!    h = Aᵢ x + Bᵢ y + Cᵢ + H(w) − H(q) − ∇H(q)·(w − q),
+//! 3. model the body at each reference scan ("knot") as a plane of the
+//!    world, height Z and gradient G at the body point q, free per knot
+//!    (linear between knots): the body's own motion is a nuisance the data
+//!    estimate, not noise to average;
+//! 4. a sample (x, y, h) of sensor i, seen at world position w at time t, is
+//!    linear in the unknowns: h = Aᵢ x + Bᵢ y + Cᵢ + H(w) − Z(t) − G(t)·(w − q),
 //!    the sensor's plane relative to the body (A, B, C, as in
-//!    `preprocess::ground::fit`) plus the road's height above the tangent
-//!    plane under the vehicle;
-//! 4. solve (H, A₀, B₀, C₀, A₁, B₁, C₁) by sparse least squares with a weak
-//!    smoothness prior on H, reweighted with a Cauchy loss.
+//!    `preprocess::ground::fit`) plus the road's height over the body's
+//!    plane; the reference's plane is its levelling (A₀ = B₀ = 0, C₀ = −h₀):
+//!    any common tilt of both mounts is a tilt of the body;
+//! 5. solve (A₁, B₁, C₁, Z, G, H) by sparse least squares with weak
+//!    smoothness priors on H and on the body, reweighted with a Cauchy loss.
 //!
-//! Adding a plane to H leaves every equation unchanged (that is the road's
-//! own slope, which no mount sees): a tiny ridge fixes it. What pins the
-//! mounts is that the road under the wheels must be the road both sensors
-//! saw ahead and behind.
+//! Each scan sees its stretch of road over a span of ranges, so the field
+//! is pinned up to a plane by the overlapping views, and the road the rear
+//! saw must be the road the front saw: that fixes the target's plane
+//! relative to the reference's. Adding a plane to H (and to the body) leaves
+//! every equation unchanged: a tiny ridge fixes it.
 
 use crate::calibrate::pose_at;
 use crate::geometry::{tilt_from_up, tilt_rotation, Se2};
-use crate::handeye::pairs::{travelled, TrajSample};
+use crate::handeye::pairs::TrajSample;
 use crate::preprocess::ground::GroundEstimate;
 use crate::vertical::GroundSummary;
 use faer::sparse::{SparseColMat, Triplet};
@@ -49,16 +56,28 @@ const SIGMA_SAMPLE_M: f64 = 0.02;
 /// σ of H's second difference over one cell (m): curvature up to
 /// ~2·10⁻³ /m² passes (a 500 m vertical curve), a kerb step does not.
 const SIGMA_BEND_M: f64 = 0.02;
+/// σ of the body's height change from one knot to the next beyond what its
+/// tilt carries it (m): loose, the road and the springs move it.
+const SIGMA_BODY_STEP_M: f64 = 0.05;
+/// σ of the body's tilt change from one knot to the next (rad, ~0.6°):
+/// loose, a turn's roll builds up within a few tenths of a second.
+const SIGMA_BODY_TILT: f64 = 0.01;
 /// Least-squares passes: the first unweighted, then reweighted (Cauchy).
 /// A redescending loss, not Huber: bins of a car's sill or a kerb sit
 /// centimetres above the road on one side of the path, and even at Huber's
-/// linear weight they bend the whole field into a bowl, which reads as
-/// both sensors pitched towards their view (measured: one 0.1 m-noise
-/// drive 0.12° off with Huber, 0.006° with Cauchy; the weights settle in
-/// about five passes).
+/// linear weight they bend the field, which reads as the sensors pitched
+/// towards their view.
 const PASSES: usize = 6;
 /// Samples needed per sensor for an answer.
 const MIN_SAMPLES: usize = 200;
+/// Cells of road both sensors must have seen: the rear must see road the
+/// front saw (a short drive seen only from far away shares none, and
+/// nothing ties the two sensors' planes together).
+const MIN_SHARED_CELLS: usize = 12;
+/// Columns of the target's plane (A₁, B₁, C₁).
+const MOUNT_COLS: usize = 3;
+/// Terms of one observation row: the mount, 4 field corners, 2 knots × 3.
+const ROW_TERMS: usize = 13;
 
 /// One sensor's input to the road model.
 pub struct RoadSensor<'a> {
@@ -77,8 +96,9 @@ pub const JACKKNIFE_BLOCKS: usize = 10;
 /// The road model's answer.
 #[derive(Debug, Clone)]
 pub struct RoadSolution {
-    /// Each sensor's height, roll and pitch over the road under the
-    /// vehicle (the summaries' σ kept).
+    /// Each sensor's height, roll and pitch over the body's plane: the
+    /// reference's is its levelling, the target's is relative to it (the
+    /// summaries' σ kept).
     pub mounts: [GroundSummary; 2],
     /// The same, solved again without each of `JACKKNIFE_BLOCKS`
     /// contiguous stretches of the drive (delete-one-block jackknife,
@@ -89,17 +109,47 @@ pub struct RoadSolution {
     pub replicates: Vec<[GroundSummary; 2]>,
 }
 
+/// Grid nodes of the height field: (stretch, i, j) → column.
+type Nodes = FxHashMap<(u32, i64, i64), usize>;
+/// A sparse row (column, coefficient) and its measured height; single
+/// precision (the daemon's window holds up to 512 scans a sensor),
+/// accumulated in double.
+type Row = (heapless::Vec<(u32, f32), ROW_TERMS>, f32);
+/// Upper triangle of a symmetric sparse matrix, (row ≥ col) → value.
+type Normal = FxHashMap<(usize, usize), f64>;
+
 /// Solves the road model for two sensors (reference first) along the
 /// reference's trajectory, with the vehicle's body point `body` in the
 /// reference's levelled frame. None when a sensor left too few samples on
-/// the path or the drive was too short.
+/// the path, or the two saw too little of the same road.
 pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f64>) -> Option<RoadSolution> {
     let stretch = stretches(traj);
-    // Nodes: every grid corner within the corridor of the body's path, one
-    // field per unbroken stretch of the track.
-    let mut nodes: FxHashMap<(u32, i64, i64), usize> = FxHashMap::default();
+    let nodes = corridor_nodes(traj, &stretch, body);
+    let knots = traj.len();
+    let n = MOUNT_COLS + 3 * knots + nodes.len();
+    let field = |seg: u32, w: &Vector2<f64>| field_corners(&nodes, MOUNT_COLS + 3 * knots, seg, w);
+    let obs = observe(traj, &stretch, &sensors, body, &field)?;
+    if obs.shared_cells < MIN_SHARED_CELLS {
+        return None;
+    }
+    let prior = priors(traj, &stretch, &nodes, body, n);
+    let (x, replicates) = robust_solve(n, &obs.rows, &obs.block_of, &prior)?;
+    let mounts = |x: &[f64]| {
+        let target = plane_to_mount(x[0], x[1], x[2], sensors[1].level);
+        [*sensors[0].level, target]
+    };
+    Some(RoadSolution {
+        mounts: mounts(&x),
+        replicates: replicates.iter().map(|xk| mounts(xk)).collect(),
+    })
+}
+
+/// Every grid corner within the corridor of the body's path, one field per
+/// unbroken stretch of the track.
+fn corridor_nodes(traj: &[TrajSample], stretch: &[Option<u32>], body: Vector2<f64>) -> Nodes {
+    let mut nodes = Nodes::default();
     let reach = (CORRIDOR_M / CELL_M).ceil() as i64 + 1;
-    for (s, seg) in traj.iter().zip(&stretch) {
+    for (s, seg) in traj.iter().zip(stretch) {
         let Some(seg) = *seg else { continue };
         let q = s.pose.apply(&body);
         let (ci, cj) = ((q.x / CELL_M).floor() as i64, (q.y / CELL_M).floor() as i64);
@@ -113,114 +163,97 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
             }
         }
     }
-    // The model stands on the road the vehicle drove over after (or
-    // before) seeing it: a drive shorter than twice the typical ground
-    // range leaves most samples beyond its ends, and the bowl direction
-    // unpinned (the 17 m KITTI split: 0.6° in pitch, against 0.16° for the
-    // medians). Then the summaries stand.
-    let driven = travelled(traj);
-    let mut ranges: Vec<f32> = sensors
-        .iter()
-        .flat_map(|s| s.grounds.iter().flat_map(|(_, g)| g.samples().iter().map(|p| p[0].hypot(p[1]))))
-        .collect();
-    if ranges.is_empty() {
-        return None;
+    nodes
+}
+
+/// Bilinear weights of the 4 corners of w's cell, as (column, weight),
+/// columns from `first`; None off the corridor.
+fn field_corners(nodes: &Nodes, first: usize, seg: u32, w: &Vector2<f64>) -> Option<[(usize, f64); 4]> {
+    let (fx, fy) = (w.x / CELL_M, w.y / CELL_M);
+    let (i, j) = (fx.floor() as i64, fy.floor() as i64);
+    let (u, v) = (fx - i as f64, fy - j as f64);
+    let mut out = [(0, 0.0); 4];
+    for (k, (di, dj)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
+        let idx = *nodes.get(&(seg, i + di, j + dj))?;
+        let wu = if di == 1 { u } else { 1.0 - u };
+        let wv = if dj == 1 { v } else { 1.0 - v };
+        out[k] = (first + idx, wu * wv);
     }
-    let mid = ranges.len() / 2;
-    let (_, median_range, _) = ranges.select_nth_unstable_by(mid, f32::total_cmp);
-    if driven < 2.0 * *median_range as f64 {
-        return None;
-    }
-    let nh = nodes.len();
-    let n = 6 + nh;
-    // Bilinear weights of the 4 corners of w's cell (columns of H).
-    let corners = |seg: u32, w: &Vector2<f64>| -> Option<[(usize, f64); 4]> {
-        let (fx, fy) = (w.x / CELL_M, w.y / CELL_M);
-        let (i, j) = (fx.floor() as i64, fy.floor() as i64);
-        let (u, v) = (fx - i as f64, fy - j as f64);
-        let mut out = [(0, 0.0); 4];
-        for (k, (di, dj)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
-            let idx = *nodes.get(&(seg, i + di, j + dj))?;
-            let wu = if di == 1 { u } else { 1.0 - u };
-            let wv = if dj == 1 { v } else { 1.0 - v };
-            out[k] = (6 + idx, wu * wv);
-        }
-        Some(out)
-    };
-    // Rows: (column, coefficient) lists and the measured height; single
-    // precision (≤ 27 terms, 224 bytes a row: the daemon's window holds up
-    // to 512 scans a sensor), accumulated in double.
-    let mut rows: Vec<(heapless::Vec<(u32, f32), 27>, f32)> = Vec::new();
-    let mut block_of: Vec<u8> = Vec::new();
+    Some(out)
+}
+
+/// The observation rows, the jackknife block of each, and how many field
+/// cells both sensors saw.
+struct Observations {
+    rows: Vec<Row>,
+    block_of: Vec<u8>,
+    shared_cells: usize,
+}
+
+/// One row per ground sample placed on the corridor (step 4 of the module
+/// doc). None when a sensor left fewer than `MIN_SAMPLES`.
+fn observe(
+    traj: &[TrajSample],
+    stretch: &[Option<u32>],
+    sensors: &[RoadSensor<'_>; 2],
+    body: Vector2<f64>,
+    field: &dyn Fn(u32, &Vector2<f64>) -> Option<[(usize, f64); 4]>,
+) -> Option<Observations> {
     // A ground estimate places samples only where the vehicle's pose is
-    // known: the body point, its stretch and its cell.
+    // known: both knots around its stamp in one stretch.
     let placed: Vec<Vec<_>> = sensors
         .iter()
         .map(|s| {
             s.grounds
                 .iter()
                 .filter_map(|(t, g)| {
-                    let (pose, seg) = (pose_at(traj, *t)?, stretch_at(traj, &stretch, *t)?);
-                    let q = pose.apply(&body);
-                    Some((*t, g, pose, seg, q, corners(seg, &q)?))
+                    let (pose, seg) = (pose_at(traj, *t)?, stretch_at(traj, stretch, *t)?);
+                    let i = traj.partition_point(|k| k.stamp_ns <= *t);
+                    let (a, b) = (traj[i - 1].stamp_ns, traj[i].stamp_ns);
+                    let u = (*t - a) as f64 / (b - a) as f64;
+                    Some((*t, g, pose, seg, [(i - 1, 1.0 - u), (i, u)]))
                 })
                 .collect()
         })
         .collect();
     // The blocks divide the time the placed samples span, not the
     // estimates': fits from before the trajectory's first pose (the
-    // daemon's window kept them, by count) left those blocks empty (a 51 s
-    // window: 6–8 replicates of 10, so no jackknife, and the vertical's σ
-    // fell back to the fits' spread, 5 cm / 0.2°: undetermined).
+    // daemon's window keeps them by count) would leave blocks empty.
     let (t_first, t_last) = placed.iter().flatten().fold((u64::MAX, 0), |(a, b), p| (a.min(p.0), b.max(p.0)));
     let span = (t_last.saturating_sub(t_first)).max(1) as f64;
     let block = |t: u64| (((t.saturating_sub(t_first)) as f64 / span * JACKKNIFE_BLOCKS as f64) as usize).min(JACKKNIFE_BLOCKS - 1) as u8;
+    let mut rows: Vec<Row> = Vec::new();
+    let mut block_of = Vec::new();
+    let mut seen_by: FxHashMap<usize, u8> = FxHashMap::default();
     for (si, (s, ps)) in sensors.iter().zip(&placed).enumerate() {
         let level = tilt_rotation(s.level.roll, s.level.pitch);
         let first = rows.len();
-        for &(t, g, pose, seg, q, cq) in ps {
-            // ∇H(q) by central differences one cell apart: exact on a
-            // quadratic road, where the bilinear cell's own slope is off by
-            // up to curvature × half a cell (measured on the clean loop: the
-            // relative pitch 0.087° → 0.062° off, with 48 samples a scan).
-            let mut grad_q: heapless::Vec<(usize, Vector2<f64>), 16> = heapless::Vec::new();
-            let mut all = true;
-            for (e, sgn) in [(Vector2::x(), 1.0), (Vector2::x(), -1.0), (Vector2::y(), 1.0), (Vector2::y(), -1.0)] {
-                let Some(c) = corners(seg, &(q + sgn * CELL_M * e)) else {
-                    all = false;
-                    break;
-                };
-                for (col, a) in c {
-                    let _ = grad_q.push((col, e * (sgn * a / (2.0 * CELL_M))));
-                }
-            }
-            if !all {
-                continue;
-            }
+        for &(t, g, pose, seg, knots) in ps {
+            let q = pose.apply(&body);
             let sensor_pose = pose.compose(&s.mount);
             for p in g.samples() {
                 let p = level * Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
                 let w = sensor_pose.apply(&Vector2::new(p.x, p.y));
-                let Some(cw) = corners(seg, &w) else { continue };
-                let mut row: heapless::Vec<(u32, f32), 27> = heapless::Vec::new();
-                let (c0, x0, y0) = (3 * si as u32, p.x as f32, p.y as f32);
-                let _ = row.extend_from_slice(&[(c0, x0), (c0 + 1, y0), (c0 + 2, 1.0)]);
-                let mut add = |c: usize, a: f64| match row.iter_mut().find(|(k, _)| *k as usize == c) {
-                    Some(e) => e.1 += a as f32,
-                    None => {
-                        let _ = row.push((c as u32, a as f32));
-                    }
-                };
+                let Some(cw) = field(seg, &w) else { continue };
+                let mut row: heapless::Vec<(u32, f32), ROW_TERMS> = heapless::Vec::new();
+                let mut h = p.z;
+                if si == 0 {
+                    h += s.level.height;
+                } else {
+                    let _ = row.extend_from_slice(&[(0, p.x as f32), (1, p.y as f32), (2, 1.0)]);
+                }
                 for (c, a) in cw {
-                    add(c, a);
+                    let _ = row.push((c as u32, a as f32));
+                    if a >= 0.25 {
+                        *seen_by.entry(c).or_insert(0) |= 1 << si;
+                    }
                 }
-                for (c, a) in cq {
-                    add(c, -a);
+                let d = w - q;
+                for (k, lam) in knots {
+                    let c = (MOUNT_COLS + 3 * k) as u32;
+                    let _ = row.extend_from_slice(&[(c, -lam as f32), (c + 1, (-lam * d.x) as f32), (c + 2, (-lam * d.y) as f32)]);
                 }
-                for (c, g) in &grad_q {
-                    add(*c, -g.dot(&(w - q)));
-                }
-                rows.push((row, p.z as f32));
+                rows.push((row, h as f32));
                 block_of.push(block(t));
             }
         }
@@ -228,46 +261,75 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
             return None;
         }
     }
-    // Smoothness of H: second differences along both grid axes.
+    let shared_cells = seen_by.values().filter(|&&m| m == 3).count();
+    Some(Observations {
+        rows,
+        block_of,
+        shared_cells,
+    })
+}
+
+/// The prior's terms, common to every solve: smoothness of H, of the body
+/// from knot to knot within a stretch, and the gauge (a plane added to H
+/// and the body), a ridge far below any data weight.
+fn priors(traj: &[TrajSample], stretch: &[Option<u32>], nodes: &Nodes, body: Vector2<f64>, n: usize) -> Normal {
+    let mut prior = Normal::default();
+    let mut add_term = |terms: &[(usize, f64)], weight: f64| {
+        for (a, &(ca, va)) in terms.iter().enumerate() {
+            for &(cb, vb) in &terms[..=a] {
+                *prior.entry((ca.max(cb), ca.min(cb))).or_insert(0.0) += weight * va * vb;
+            }
+        }
+    };
+    let first_node = MOUNT_COLS + 3 * traj.len();
     let bend_w = (SIGMA_SAMPLE_M / SIGMA_BEND_M).powi(2);
-    let mut bends: Vec<[usize; 3]> = Vec::new();
-    for (&(seg, i, j), &k) in &nodes {
+    for (&(seg, i, j), &k) in nodes {
         for (di, dj) in [(1, 0), (0, 1)] {
             if let (Some(&a), Some(&b)) = (nodes.get(&(seg, i - di, j - dj)), nodes.get(&(seg, i + di, j + dj))) {
-                bends.push([6 + a, 6 + k, 6 + b]);
+                add_term(&[(first_node + a, 1.0), (first_node + k, -2.0), (first_node + b, 1.0)], bend_w);
             }
         }
     }
-    // The prior's terms, common to every solve: smoothness of H and the
-    // gauge (a plane added to H), a ridge far below any data weight.
-    let mut prior: FxHashMap<(usize, usize), f64> = FxHashMap::default();
-    for b in &bends {
-        let c = [1.0, -2.0, 1.0];
-        for a in 0..3 {
-            for d in 0..=a {
-                *prior.entry((b[a].max(b[d]), b[a].min(b[d]))).or_insert(0.0) += bend_w * c[a] * c[d];
-            }
+    let (step_w, tilt_w) = (
+        (SIGMA_SAMPLE_M / SIGMA_BODY_STEP_M).powi(2),
+        (SIGMA_SAMPLE_M / SIGMA_BODY_TILT).powi(2),
+    );
+    for k in 1..traj.len() {
+        if stretch[k].is_none() || stretch[k] != stretch[k - 1] {
+            continue;
         }
+        let (a, b) = (MOUNT_COLS + 3 * (k - 1), MOUNT_COLS + 3 * k);
+        let dq = traj[k].pose.apply(&body) - traj[k - 1].pose.apply(&body);
+        add_term(&[(b, 1.0), (a, -1.0), (a + 1, -dq.x), (a + 2, -dq.y)], step_w);
+        add_term(&[(b + 1, 1.0), (a + 1, -1.0)], tilt_w);
+        add_term(&[(b + 2, 1.0), (a + 2, -1.0)], tilt_w);
     }
-    for k in 6..n {
+    for k in MOUNT_COLS..n {
         *prior.entry((k, k)).or_insert(0.0) += 1e-6;
     }
-    let factor_solve = |ata: &FxHashMap<(usize, usize), f64>, atb: &[f64]| -> Option<Vec<f64>> {
-        let trips: Vec<Triplet<usize, usize, f64>> = ata.iter().map(|(&(r, c), &v)| Triplet::new(r, c, v)).collect();
-        let m = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trips).ok()?;
-        let llt = m.sp_cholesky(Side::Lower).ok()?;
-        let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| atb[i]);
-        let sol = faer::linalg::solvers::Solve::solve(&llt, &rhs);
-        Some((0..n).map(|i| sol[(i, 0)]).collect())
-    };
+    prior
+}
+
+/// Solves the normal equations `ata` x = `atb` by sparse Cholesky.
+fn factor_solve(n: usize, ata: &Normal, atb: &[f64]) -> Option<Vec<f64>> {
+    let trips: Vec<Triplet<usize, usize, f64>> = ata.iter().map(|(&(r, c), &v)| Triplet::new(r, c, v)).collect();
+    let m = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trips).ok()?;
+    let llt = m.sp_cholesky(Side::Lower).ok()?;
+    let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| atb[i]);
+    let sol = faer::linalg::solvers::Solve::solve(&llt, &rhs);
+    Some((0..n).map(|i| sol[(i, 0)]).collect())
+}
+
+/// Iteratively reweighted least squares (Cauchy at 2 σ of the residuals'
+/// robust spread), then the delete-one-block jackknife at the final
+/// weights. Returns the solution and the replicates.
+fn robust_solve(n: usize, rows: &[Row], block_of: &[u8], prior: &Normal) -> Option<(Vec<f64>, Vec<Vec<f64>>)> {
     let mut weights = vec![1.0; rows.len()];
-    let mut x = vec![0.0; n];
-    let mut replicates = Vec::new();
     for pass in 0..PASSES {
         // Normal equations per block; the whole is their sum plus the prior.
-        let mut ata_b: Vec<FxHashMap<(usize, usize), f64>> = vec![FxHashMap::default(); JACKKNIFE_BLOCKS];
+        let mut ata_b: Vec<Normal> = vec![Normal::default(); JACKKNIFE_BLOCKS];
         let mut atb_b = vec![vec![0.0; n]; JACKKNIFE_BLOCKS];
-        for (((row, h), w), &bk) in rows.iter().zip(&weights).zip(&block_of) {
+        for (((row, h), w), &bk) in rows.iter().zip(&weights).zip(block_of) {
             let (ata, atb) = (&mut ata_b[bk as usize], &mut atb_b[bk as usize]);
             for (a, &(ca, va)) in row.iter().enumerate() {
                 let (ca, va) = (ca as usize, va as f64);
@@ -288,8 +350,12 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
                 *a += b;
             }
         }
-        x = factor_solve(&ata, &atb)?;
+        let x = factor_solve(n, &ata, &atb)?;
+        if x.iter().any(|v| !v.is_finite()) {
+            return None;
+        }
         if pass + 1 == PASSES {
+            let mut replicates = Vec::new();
             for (m, v) in ata_b.iter().zip(&atb_b) {
                 if m.is_empty() {
                     continue;
@@ -299,13 +365,12 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
                     *ata_k.entry(k).or_insert(0.0) -= e;
                 }
                 let atb_k: Vec<f64> = atb.iter().zip(v).map(|(a, b)| a - b).collect();
-                if let Some(xk) = factor_solve(&ata_k, &atb_k).filter(|xk| xk[..6].iter().all(|v| v.is_finite())) {
+                if let Some(xk) = factor_solve(n, &ata_k, &atb_k).filter(|xk| xk[..MOUNT_COLS].iter().all(|v| v.is_finite())) {
                     replicates.push(xk);
                 }
             }
-            break;
+            return Some((x, replicates));
         }
-        // Cauchy weights at 2 σ of the residuals' robust spread.
         let res: Vec<f64> = rows
             .iter()
             .map(|(row, h)| *h as f64 - row.iter().map(|&(c, v)| v as f64 * x[c as usize]).sum::<f64>())
@@ -315,28 +380,21 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
         let k = 2.0 * (1.4826 * a[a.len() / 2]).max(1e-3);
         weights = res.iter().map(|r| 1.0 / (1.0 + (r / k).powi(2))).collect();
     }
-    if x.iter().any(|v| !v.is_finite()) {
-        return None;
+    None
+}
+
+/// A sensor's height, roll and pitch from its plane h = a x + b y + c in
+/// its levelled frame `level`.
+fn plane_to_mount(a: f64, b: f64, c: f64, level: &GroundSummary) -> GroundSummary {
+    let v = Vector3::new(-a, -b, 1.0);
+    let up = tilt_rotation(level.roll, level.pitch).transpose() * (v / v.norm());
+    let (roll, pitch) = tilt_from_up(&up);
+    GroundSummary {
+        height: -c / v.norm(),
+        roll,
+        pitch,
+        ..*level
     }
-    let mounts = |x: &[f64]| {
-        [0, 1].map(|si| {
-            let (a, b, c) = (x[3 * si], x[3 * si + 1], x[3 * si + 2]);
-            let l = &sensors[si].level;
-            let v = Vector3::new(-a, -b, 1.0);
-            let up = tilt_rotation(l.roll, l.pitch).transpose() * (v / v.norm());
-            let (roll, pitch) = tilt_from_up(&up);
-            GroundSummary {
-                height: -c / v.norm(),
-                roll,
-                pitch,
-                ..**l
-            }
-        })
-    };
-    Some(RoadSolution {
-        mounts: mounts(&x),
-        replicates: replicates.iter().map(|xk| mounts(xk)).collect(),
-    })
 }
 
 /// Longest gap between two poses of one stretch (ns).
@@ -410,26 +468,29 @@ mod tests {
     }
 
     /// A front and a rear sensor (seeing the ground only 27–60 m away) on a
-    /// vehicle that circles over an undulating road: the road model must
-    /// give both mounts' height and tilt over the road under the wheels,
-    /// where each scan's own view of the ground is tilted by up to 0.4°, and
-    /// with a seventh of the samples raised 5 cm (plain least squares, one
-    /// pass, fails this: 0.3° in pitch).
+    /// vehicle that circles over an undulating road, its body rolled out
+    /// of the turn on its springs and pitching at 2 Hz: the road model must
+    /// give the rear's height and tilt relative to the front, where each
+    /// scan's own view of the ground is tilted by up to 0.7°, and with a
+    /// seventh of the samples raised 5 cm. A body taken as riding the road
+    /// rigidly reads the springs' roll as the mounts'.
     #[test]
-    fn recovers_both_mounts_over_an_undulating_road() {
+    fn recovers_the_relative_mount_of_a_body_on_its_springs() {
         let road = Ground::classic(0.01, -0.005, 0.15, 120.0);
         let deg = f64::to_radians;
         let mounts = [
             iso_from_xyzrpy(1.6, 0.0, 1.9, 0.0, deg(0.3), 0.0),
             iso_from_xyzrpy(-1.2, 0.05, 1.88, deg(0.3), deg(-0.2), deg(179.2)),
         ];
-        // The vehicle on the road at time t: a 60 m circle at 10 m/s.
+        // The vehicle on the road at time t: a 60 m circle at 10 m/s, the
+        // body rolled 0.5° out of the turn and pitching ±0.1° at 2 Hz.
         let vehicle = |t: f64| -> Isometry3<f64> {
             let a = t * 10.0 / 60.0;
             let (x, y, yaw) = (60.0 * a.cos(), 60.0 * a.sin(), a + std::f64::consts::FRAC_PI_2);
             let (gx, gy) = road.grad(x, y);
             let (along, left) = (gx * yaw.cos() + gy * yaw.sin(), -gx * yaw.sin() + gy * yaw.cos());
-            iso_from_xyzrpy(x, y, road.z(x, y), left.atan(), -along.atan(), yaw)
+            let springs = iso_from_xyzrpy(0.0, 0.0, 0.0, deg(0.5), deg(0.1) * (std::f64::consts::TAU * 2.0 * t).sin(), 0.0);
+            iso_from_xyzrpy(x, y, road.z(x, y), left.atan(), -along.atan(), yaw) * springs
         };
         let mut traj = Vec::new();
         let mut grounds: [Vec<(u64, GroundEstimate)>; 2] = [Vec::new(), Vec::new()];
@@ -446,7 +507,9 @@ mod tests {
                 ok: true,
             });
             for (si, m) in mounts.iter().enumerate() {
-                let s = v * m;
+                // The rear scans 50 ms after the front.
+                let ts = t + 0.05 * si as f64;
+                let s = vehicle(ts) * m;
                 let (_, _, yaw) = s.rotation.euler_angles();
                 let mut g = GroundEstimate::prior(0.0, 0.0, 0.0);
                 for r in (27..=60i32).step_by(3) {
@@ -462,7 +525,7 @@ mod tests {
                         }
                     }
                 }
-                grounds[si].push((stamp, g));
+                grounds[si].push(((ts * 1e9) as u64, g));
             }
         }
         // Levelling a little off the truth (as a drive's median would be).
@@ -478,8 +541,7 @@ mod tests {
         };
         let (lf, lr) = (level(1.92, 0.1, 0.2), level(1.86, 0.4, -0.35));
         let rel = mounts[0].inverse() * mounts[1];
-        let (_, _, yaw) = rel.rotation.euler_angles();
-        let x = Se2::new(rel.translation.x, rel.translation.y, yaw);
+        let x = crate::calibrate::planar_of(&rel, &lf, &lr);
         let body = Vector2::new(-1.6, 0.0);
         let run = |traj: &[TrajSample], rear: &[(u64, GroundEstimate)]| {
             let front = RoadSensor {
@@ -494,30 +556,34 @@ mod tests {
             };
             solve(traj, [front, rear], body)
         };
+        let vertical = |m: &[GroundSummary; 2]| {
+            let x = crate::calibrate::planar_of(&rel, &m[0], &m[1]);
+            let p = crate::geometry::PoseDeg::from_iso(&crate::calibrate::compose(&x, &m[0], &m[1]));
+            [p.z, p.roll_deg, p.pitch_deg]
+        };
+        let truth = crate::geometry::PoseDeg::from_iso(&rel);
         let sol = run(&traj, &grounds[1]).expect("enough samples on the path");
         // One replicate per left-out stretch; they move (the data differ)
         // and each is still an answer about the same mounts.
         assert_eq!(sol.replicates.len(), JACKKNIFE_BLOCKS);
-        let pitches: Vec<f64> = sol.replicates.iter().map(|r| r[1].pitch.to_degrees()).collect();
+        let pitches: Vec<f64> = sol.replicates.iter().map(|r| vertical(r)[2]).collect();
         let spread = pitches.iter().cloned().fold(f64::MIN, f64::max) - pitches.iter().cloned().fold(f64::MAX, f64::min);
         assert!(spread > 1e-6 && spread < 0.05, "replicate pitches {pitches:?}");
-        let out = sol.mounts;
-        for (g, (h, r, p)) in out.iter().zip([(1.9, 0.0, 0.3), (1.88, 0.3, -0.2)]) {
-            assert!((g.height - h).abs() < 0.003, "{g:?}");
-            assert!(
-                (g.roll.to_degrees() - r).abs() < 0.01 && (g.pitch.to_degrees() - p).abs() < 0.01,
-                "{g:?}"
-            );
-        }
+        let [z, roll, pitch] = vertical(&sol.mounts);
+        assert!((z - truth.z).abs() < 0.003, "z {z} vs {}", truth.z);
+        assert!(
+            (roll - truth.roll_deg).abs() < 0.01 && (pitch - truth.pitch_deg).abs() < 0.01,
+            "{roll} {pitch} vs {truth:?}"
+        );
         // Ground fits from before the trajectory's first pose (the daemon's
         // window keeps them by count, not time) place nothing and leave no
-        // stretch of the jackknife empty (7 replicates of 10 when the
-        // blocks divided the fits' span).
+        // stretch of the jackknife empty.
         let late = run(&traj[200..], &grounds[1]).expect("40 s of the drive");
         assert_eq!(late.replicates.len(), JACKKNIFE_BLOCKS);
         // Without its samples a sensor gives no answer.
         assert!(run(&traj, &[]).is_none());
-        // Nor does a drive shorter than twice the ground's range (50 m).
+        // Nor does a drive on which the rear never sees the road the front
+        // saw (5 s at 10 m/s against ground 27–60 m away).
         assert!(run(&traj[..50], &grounds[1]).is_none());
     }
 }

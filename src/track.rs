@@ -200,7 +200,7 @@ const MAX_ACCEL: f64 = 10.0;
 
 /// How far a ground fit may be from the levelling attitude and still feed
 /// it: height (m), roll and pitch (rad).
-pub const LEVEL_GATE: [f64; 3] = [0.15, 1.0 * std::f64::consts::PI / 180.0, 1.0 * std::f64::consts::PI / 180.0];
+pub const LEVEL_GATE: [f64; 3] = [0.3, 2.0 * std::f64::consts::PI / 180.0, 2.0 * std::f64::consts::PI / 180.0];
 
 /// Whether a ground attitude (height m, roll, pitch rad) is within
 /// `LEVEL_GATE` of `level`.
