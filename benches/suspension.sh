@@ -37,8 +37,8 @@ ev = open(sys.argv[2]).read()
 od = open(sys.argv[3]).read()
 rows = o if isinstance(o, list) else [o]
 errs = re.findall(r"error x ([-+0-9.]+) m  y ([-+0-9.]+) m  z ([-+0-9.]+) m  roll ([-+0-9.]+)°  pitch ([-+0-9.]+)°  yaw ([-+0-9.]+)°", ev)
-m3 = re.search(r"3-D ([0-9.]+) %", od); m2 = re.search(r"planar ([0-9.]+) %", od); mr = re.search(r"recovered ([0-9]+) of ([0-9]+)", od)
-odo = f"odo 3-D {m3.group(1) if m3 else '?'} % planar {m2.group(1) if m2 else '?'} % rec {mr.group(1) + '/' + mr.group(2) if mr else '?'}"
+m3 = re.search(r"3-D ([0-9.]+) %", od); m2 = re.search(r"planar ([0-9.]+) %", od); mr = re.search(r"([0-9]+) scans \(.*?([0-9]+) recovered", od)
+odo = f"odo 3-D {m3.group(1) if m3 else '?'} % planar {m2.group(1) if m2 else '?'} % rec {mr.group(2) + '/' + mr.group(1) if mr else '?'}"
 keys = ["x", "y", "z", "roll_deg", "pitch_deg", "yaw_deg"]; dofs = ["x", "y", "z", "roll", "pitch", "yaw"]
 for r, e in zip(rows, errs):
     e = [float(v) for v in e]; ob = [r["details"]["observable"][k] for k in dofs]
@@ -94,7 +94,7 @@ import re, sys
 rows = [l for l in open(sys.argv[1]) if re.match(r"\d+ ", l)]
 conv = [l for l in rows if " converged " in l]
 def f(l, k):
-    m = re.search(k + r" ([-+0-9.]+)", l); return abs(float(m.group(1))) if m else float("nan")
+    m = re.search(k + r"\s+([-+0-9.]+)", l); return abs(float(m.group(1))) if m else float("nan")
 ok = [l for l in conv if f(l, "planar") <= 1.0 and f(l, "yaw") <= 0.02 and f(l, "z") <= 2.0 and f(l, "roll") <= 0.05 and f(l, "pitch") <= 0.05 and "CONFIDENT" not in l]
 wrong = [l for l in rows if "CONFIDENT" in l]
 print(f"summary: {len(rows)} pairs, {len(conv)} converged, {len(ok)} converged within 1 cm / 0.02° yaw / 2 cm z / 0.05° roll and pitch, {len(wrong)} confident wrong")

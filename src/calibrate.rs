@@ -1170,6 +1170,13 @@ mod tests {
             ground: None,
             ground_rejected: None,
             level: GroundEstimate::prior(0.0, 0.0, 0.0),
+            vertical: crate::attitude::VerticalPose {
+                z: 0.0,
+                roll: 0.0,
+                pitch: 0.0,
+                registered: false,
+                matched: 0,
+            },
             source: crate::track::PoseSource::Registered,
             bev_points: 0,
             inliers: 0,

@@ -3,6 +3,7 @@
 
 use crate::geometry::{se2_of_iso, wrap_angle, Se2};
 use crate::recording::tum::TimedPose;
+use nalgebra::Isometry3;
 
 /// Relative odometry errors of an estimated trajectory against the truth.
 #[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
@@ -15,10 +16,32 @@ pub struct OdometryErrors {
     pub yaw_rms_1s_deg: f64,
     /// RMS translation error of relative motions over 1 s (m).
     pub trans_rms_1s_m: f64,
+    /// Mean relative translation error of the full 3-D poses over the same
+    /// segments (%): height and attitude over time count too.
+    pub trans3d_pct: f64,
+    /// Mean relative rotation error of the full 3-D poses (deg / 100 m).
+    pub rot3d_deg_per_100m: f64,
     /// Segments evaluated.
     pub segments: usize,
     /// Poses matched by stamp.
     pub matched: usize,
+}
+
+/// Pairs estimated and true poses by stamp (within 1 ms).
+fn associate3(est: &[TimedPose], gt: &[TimedPose]) -> Vec<(f64, Isometry3<f64>, Isometry3<f64>)> {
+    let mut out = Vec::new();
+    let mut j = 0;
+    for (t, p) in est {
+        while j + 1 < gt.len() && gt[j + 1].0 <= *t + 1e-3 {
+            j += 1;
+        }
+        if let Some((tg, g)) = gt.get(j) {
+            if (tg - t).abs() < 1e-3 {
+                out.push((*t, *p, *g));
+            }
+        }
+    }
+    out
 }
 
 /// Pairs estimated and true poses by stamp (within 1 ms), planar parts.
@@ -68,6 +91,26 @@ pub fn odometry_errors(est: &[TimedPose], gt: &[TimedPose]) -> OdometryErrors {
             segs += 1;
         }
     }
+    // The same segments on the full poses (the first frames of both
+    // trajectories need not agree: relative motions only).
+    let full = associate3(est, gt);
+    let (mut te3, mut re3, mut segs3) = (0.0, 0.0, 0usize);
+    if full.len() == n {
+        for i in (0..n).step_by(10) {
+            for len in (10..=100).step_by(10) {
+                let Some(j) = (i..n).find(|&j| dist[j] - dist[i] >= len as f64) else {
+                    break;
+                };
+                let g = full[i].2.inverse() * full[j].2;
+                let e = full[i].1.inverse() * full[j].1;
+                let err = g.inverse() * e;
+                let d = dist[j] - dist[i];
+                te3 += err.translation.vector.norm() / d;
+                re3 += err.rotation.angle().to_degrees() / d;
+                segs3 += 1;
+            }
+        }
+    }
     let (mut y2, mut t2, mut k) = (0.0, 0.0, 0usize);
     for i in 0..n {
         let Some(j) = (i + 1..n).find(|&j| pairs[j].0 - pairs[i].0 >= 1.0 - 1e-3) else {
@@ -83,6 +126,8 @@ pub fn odometry_errors(est: &[TimedPose], gt: &[TimedPose]) -> OdometryErrors {
         rot_deg_per_100m: if segs > 0 { 100.0 * re / segs as f64 } else { f64::NAN },
         yaw_rms_1s_deg: if k > 0 { (y2 / k as f64).sqrt() } else { f64::NAN },
         trans_rms_1s_m: if k > 0 { (t2 / k as f64).sqrt() } else { f64::NAN },
+        trans3d_pct: if segs3 > 0 { 100.0 * te3 / segs3 as f64 } else { f64::NAN },
+        rot3d_deg_per_100m: if segs3 > 0 { 100.0 * re3 / segs3 as f64 } else { f64::NAN },
         segments: segs,
         matched: n,
     }

@@ -1,4 +1,5 @@
 //! selfcal: always-on extrinsic calibration of non-overlapping LiDARs.
+pub mod attitude;
 pub mod calibrate;
 pub mod config;
 pub mod confirm;

@@ -587,8 +587,8 @@ fn cmd_odometry(a: OdometryArgs) -> Result<ExitCode> {
         let gt = tum::read(&gt_path).with_context(|| "--eval needs the true trajectory")?;
         let e = selfcal::eval::odometry_errors(&poses, &gt);
         out!(
-            "relative error: {:.3} % translation, {:.3} deg/100 m rotation (10-100 m, {} segments); over 1 s: yaw {:.4} deg RMS, translation {:.4} m RMS",
-            e.trans_pct, e.rot_deg_per_100m, e.segments, e.yaw_rms_1s_deg, e.trans_rms_1s_m
+            "relative error (10-100 m, {} segments): 3-D {:.3} % translation, {:.3} deg/100 m rotation; planar {:.3} %, {:.3} deg/100 m; over 1 s: yaw {:.4} deg RMS, translation {:.4} m RMS",
+            e.segments, e.trans3d_pct, e.rot3d_deg_per_100m, e.trans_pct, e.rot_deg_per_100m, e.yaw_rms_1s_deg, e.trans_rms_1s_m
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -3,7 +3,8 @@
 //! preprocess → predict → register on the GPIS field → update the motion
 //! model and the ground → (every `map_update_interval_s`) update the map.
 
-use crate::geometry::{iso_from_xyzrpy, iso_of_se2, tilt_rotation, PoseDeg, Se2};
+use crate::attitude::{AttitudeTrack, VerticalPose};
+use crate::geometry::{iso_from_xyzrpy, PoseDeg, Se2};
 use crate::gpis::map::{GpisMap, MapConfig, MapStats};
 use crate::icp::Target;
 use crate::kinematics::{KinematicConfig, KinematicModel};
@@ -96,6 +97,8 @@ pub struct TrackUpdate {
     pub ground_rejected: Option<[f64; 3]>,
     /// The smoothed attitude used to level the scan.
     pub level: GroundEstimate,
+    /// Height, roll and pitch in the odometry frame (`crate::attitude`).
+    pub vertical: VerticalPose,
     /// How the pose was obtained.
     pub source: PoseSource,
     /// BEV points of the scan.
@@ -171,6 +174,8 @@ pub struct SensorTrack {
     ground_window: heapless::HistoryBuf<GroundEstimate, GROUND_WINDOW>,
     /// How this sensor moves with the vehicle (its sideways axis, its lever).
     kinematic: KinematicModel,
+    /// Height and attitude in the odometry frame.
+    attitude: AttitudeTrack,
     /// Start (pose, seconds since) of the run of well-registered steps the
     /// kinematic fit learns its next velocity over (`LEARN_SPAN_S`).
     learn_from: Option<(Se2, f64)>,
@@ -243,6 +248,7 @@ impl SensorTrack {
             no_ground: 0,
             ground_rejections: 0,
             kinematic: KinematicModel::new(cfg.kinematic),
+            attitude: AttitudeTrack::new(),
             learn_from: None,
             cfg,
         }
@@ -295,6 +301,7 @@ impl SensorTrack {
             self.map.clear();
             self.surface = Target::new(Vec::new(), Vec::new());
             self.last_map_stamp = None;
+            self.attitude.reset();
         }
         if pre.deskewed {
             self.map_deskewed = true;
@@ -523,6 +530,13 @@ impl SensorTrack {
                 ground = None;
             }
         }
+        // 4b. Height and attitude: the accepted fit's samples registered on
+        // the ground seen before (a fit the lock refused is a roof, a wall's
+        // foot or a ring's cone as often as the road). A predicted pose
+        // places nothing.
+        let vertical = self
+            .attitude
+            .update(&pose, ground.as_ref().filter(|_| source != PoseSource::Predicted), &self.level);
         // A map that no scan registers on any more (a long gap, a scene
         // change) is restarted from here rather than followed blindly.
         if self.lost >= LOST_RESET_SCANS {
@@ -532,6 +546,7 @@ impl SensorTrack {
             self.quality = 0.0;
             self.lost = 0;
             self.counters.map_resets += 1;
+            self.attitude.reset();
         }
         // 5. Map update, amortised.
         // Amortised at the configured rate; sooner when the field covers too
@@ -556,6 +571,7 @@ impl SensorTrack {
             ground,
             ground_rejected,
             level: self.level,
+            vertical,
             source,
             bev_points: pre.bev.len() as u32,
             inliers: reg_info.0,
@@ -566,8 +582,7 @@ impl SensorTrack {
     }
 
     /// The 6-DoF sensor pose of an update in the odometry frame: planar
-    /// odometry for x, y, yaw; the ground estimate for z (height change over
-    /// the ground), roll and pitch.
+    /// odometry for x, y, yaw; the attitude track for z, roll and pitch.
     ///
     /// The frame is the first scan's levelled frame (z along the ground's
     /// normal, origin at the sensor), not its sensor frame: the first pose
@@ -576,11 +591,9 @@ impl SensorTrack {
     /// not the motion (a sensor pitched 10° across its travel read 1.6 %
     /// short and 1.8° off in heading after a 90° turn).
     pub fn pose3d(&self, u: &TrackUpdate) -> Isometry3<f64> {
-        let l0 = self.level0.unwrap_or(u.level);
-        let lk = tilt_rotation(u.level.roll, u.level.pitch);
-        let planar = iso_of_se2(&u.pose) * iso_from_xyzrpy(0.0, 0.0, u.level.height - l0.height, 0.0, 0.0, 0.0);
-        let lk_iso = Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_rotation_matrix(&lk));
-        planar * lk_iso
+        let v = &u.vertical;
+        iso_from_xyzrpy(u.pose.x, u.pose.y, v.z, 0.0, 0.0, u.pose.theta)
+            * Isometry3::from_parts(Translation3::identity(), UnitQuaternion::from_rotation_matrix(&v.tilt()))
     }
 
     /// The BEV points of the last processed scan (levelled sensor frame).
