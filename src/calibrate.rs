@@ -129,6 +129,10 @@ pub struct Details {
     /// Ground fits (accepted, rejected) per sensor (reference, target);
     /// z, roll and pitch need a majority accepted on both.
     pub ground_fits: ((usize, usize), (usize, usize)),
+    /// What the data gave for every DoF, the undetermined ones included:
+    /// for diagnosis, not for use (`extrinsic` carries the deployed value
+    /// on those).
+    pub unconstrained_estimate: PoseDeg,
     /// Full covariance of (x m, y m, yaw deg): x, y and yaw are correlated
     /// through the lever arm, which the per-DoF `std` cannot say.
     pub planar_covariance: [[f64; 3]; 3],
@@ -764,10 +768,12 @@ pub fn calibrate_pair(
         pitch_deg: vsig[2],
         yaw_deg: rad(cov[(2, 2)]),
     };
+    let unconstrained = PoseDeg::from_iso(&t_rt);
+    let (extrinsic, std) = deployed_where_undetermined(&unconstrained, &std, &PoseDeg::from_iso(&nominal), &observable);
     Ok(CalibrationResult {
         reference: rs.name.clone(),
         target: ts.name.clone(),
-        extrinsic: PoseDeg::from_iso(&t_rt),
+        extrinsic,
         std,
         status,
         details: Details {
@@ -789,6 +795,7 @@ pub fn calibrate_pair(
                 (r.grounds.len(), r.ground_rejected.len()),
                 (t.grounds.len(), t.ground_rejected.len()),
             ),
+            unconstrained_estimate: unconstrained,
             planar_covariance: {
                 let d = Vector3::new(1.0, 1.0, 1f64.to_degrees());
                 let c = Matrix3::from_fn(|i, j| cov[(i, j)] * d[i] * d[j]);
@@ -796,6 +803,29 @@ pub fn calibrate_pair(
             },
         },
     })
+}
+
+/// The estimate as it may be used: each DoF the data did not determine
+/// keeps the deployed value, its σ at least how far the data's guess is
+/// from it (a consumer that reads `extrinsic` and ignores `observable`
+/// must not get 30 cm of a guessed z).
+fn deployed_where_undetermined(estimate: &PoseDeg, std: &PoseDeg, deployed: &PoseDeg, observable: &Observability) -> (PoseDeg, PoseDeg) {
+    let o = [observable.x, observable.y, observable.z, observable.roll, observable.pitch, observable.yaw];
+    let (e, s, d) = (estimate.to_array(), std.to_array(), deployed.to_array());
+    let mut value = e;
+    let mut sigma = s;
+    for i in 0..6 {
+        if !o[i] {
+            let off = if i >= 3 {
+                crate::geometry::wrap_angle((e[i] - d[i]).to_radians()).to_degrees()
+            } else {
+                e[i] - d[i]
+            };
+            value[i] = d[i];
+            sigma[i] = s[i].max(off.abs());
+        }
+    }
+    (PoseDeg::from_array(value), PoseDeg::from_array(sigma))
 }
 
 /// The planar covariance a clock adds: a timing error places the target
@@ -1105,6 +1135,27 @@ mod tests {
         assert!((w[(1, 1)].sqrt() - 3.9).abs() < 1e-9 && w[(0, 0)] == cov[(0, 0)], "{w}");
         // Every DoF determined: nothing changes.
         assert_eq!(undetermined_widened(&cov, &x, &x0, &[true; 3]), cov);
+    }
+
+    /// An undetermined DoF publishes the deployed value, with a σ that
+    /// covers the data's guess; a determined one is left as estimated.
+    #[test]
+    fn an_undetermined_dof_keeps_the_deployed_value() {
+        let est = PoseDeg::from_array([-2.8, 0.05, 0.31, 0.3, 1.9, 179.9]);
+        let std = PoseDeg::from_array([0.01, 0.01, 0.02, 0.02, 0.2, 0.01]);
+        let deployed = PoseDeg::from_array([-2.7, 0.0, 0.0, 0.5, -0.2, -179.8]);
+        let obs = Observability {
+            x: true,
+            y: true,
+            z: false,
+            roll: true,
+            pitch: false,
+            yaw: true,
+        };
+        let (v, s) = deployed_where_undetermined(&est, &std, &deployed, &obs);
+        assert_eq!([v.x, v.y, v.roll_deg, v.yaw_deg], [est.x, est.y, est.roll_deg, est.yaw_deg]);
+        assert_eq!((v.z, v.pitch_deg), (deployed.z, deployed.pitch_deg));
+        assert!((s.z - 0.31).abs() < 1e-12 && (s.pitch_deg - 2.1).abs() < 1e-9 && s.x == std.x);
     }
 
     #[test]

@@ -164,6 +164,24 @@ impl PoseDeg {
         }
     }
 
+    /// (x, y, z, roll, pitch, yaw), the order of every per-DoF array.
+    pub fn to_array(&self) -> [f64; 6] {
+        [self.x, self.y, self.z, self.roll_deg, self.pitch_deg, self.yaw_deg]
+    }
+
+    /// The inverse of `to_array`.
+    pub fn from_array(v: [f64; 6]) -> Self {
+        let [x, y, z, roll_deg, pitch_deg, yaw_deg] = v;
+        PoseDeg {
+            x,
+            y,
+            z,
+            roll_deg,
+            pitch_deg,
+            yaw_deg,
+        }
+    }
+
     /// True when every field is finite.
     pub fn is_finite(&self) -> bool {
         [self.x, self.y, self.z, self.roll_deg, self.pitch_deg, self.yaw_deg]
