@@ -728,8 +728,11 @@ pub fn calibrate_pair(
         cov[(2, 2)].max(0.0).sqrt().to_degrees(),
     ];
     let judged = crate::handeye::solve::determined(&planar_sigma, &cfg.handeye);
+    // A DoF is determined by the motion's excitation, or by an accepted
+    // refinement on the maps; either way within the σ that is reported.
+    let refined_ok = refinement == "accepted";
     let obs = ex.map_or([false; 3], |e| {
-        [0, 1, 2].map(|i| e.observable[i] && (method != Method::Full || judged[i]))
+        [0, 1, 2].map(|i| (e.observable[i] || refined_ok) && (method != Method::Full || judged[i]))
     });
     let cov = undetermined_widened(&cov, &x, &x_nominal, &obs);
     let (observable, ground_on_path) = observability((rs, r, &gr), (ts, t, &gt), &obs, &vsig);
@@ -810,7 +813,14 @@ pub fn calibrate_pair(
 /// from it (a consumer that reads `extrinsic` and ignores `observable`
 /// must not get 30 cm of a guessed z).
 fn deployed_where_undetermined(estimate: &PoseDeg, std: &PoseDeg, deployed: &PoseDeg, observable: &Observability) -> (PoseDeg, PoseDeg) {
-    let o = [observable.x, observable.y, observable.z, observable.roll, observable.pitch, observable.yaw];
+    let o = [
+        observable.x,
+        observable.y,
+        observable.z,
+        observable.roll,
+        observable.pitch,
+        observable.yaw,
+    ];
     let (e, s, d) = (estimate.to_array(), std.to_array(), deployed.to_array());
     let mut value = e;
     let mut sigma = s;
@@ -875,7 +885,14 @@ fn refine_on_maps(
     t: &SensorData,
     cfg: &CalibrationConfig,
 ) -> (Se2, Matrix3<f64>, &'static str, usize, Option<PlanarEstimate>) {
-    if !h.excitation.observable.iter().all(|o| *o) {
+    // Map geometry is what rescues a short or gentle drive: where the
+    // motion did not determine the lever arm, but put it within the
+    // alignment's basin, the maps decide (and the χ² test below still
+    // holds them to the motion).
+    let sd = |i: usize| h.cov[(i, i)].max(0.0).sqrt();
+    let in_basin =
+        sd(0) <= cfg.refine.basin_sigma_m && sd(1) <= cfg.refine.basin_sigma_m && sd(2).to_degrees() <= cfg.refine.basin_sigma_deg;
+    if !(h.excitation.observable.iter().all(|o| *o) || in_basin) {
         return (h.x, h.cov, "not run", 0, None);
     }
     fn side(d: &SensorData) -> RefineSide<'_> {

@@ -133,6 +133,8 @@ impl Config {
             ("calibration.track.kinematic.min_speed_mps", k.min_speed_mps),
             ("daemon.change_margin_s", dm.change_margin_s),
             ("calibration.refine.sigma_floor_m", r.sigma_floor_m),
+            ("calibration.refine.basin_sigma_m", r.basin_sigma_m),
+            ("calibration.refine.basin_sigma_deg", r.basin_sigma_deg),
         ]);
         // Iteration counts and sizes: at least the least that works, and a
         // ceiling that keeps a typo from running for hours or allocating

@@ -76,6 +76,12 @@ pub struct RefineConfig {
     /// (m) in its consistency test and the reported σ (not in the fusion's
     /// weights): an error all its scans share, which batch means cannot see.
     pub sigma_floor_m: f64,
+    /// Where the motion leaves x, y or yaw undetermined, the refinement
+    /// still runs when the hand-eye's σ is within its basin: this (m) in x
+    /// and y (a third of the ICP's widest gate)...
+    pub basin_sigma_m: f64,
+    /// ...and this in yaw (deg).
+    pub basin_sigma_deg: f64,
 }
 
 impl Default for RefineConfig {
@@ -93,6 +99,8 @@ impl Default for RefineConfig {
             batch_s: 5.0,
             huber: 2.0,
             sigma_floor_m: 0.005,
+            basin_sigma_m: 0.08,
+            basin_sigma_deg: 0.5,
         }
     }
 }

@@ -8,7 +8,9 @@ use selfcal::recording::Recording;
 
 #[test]
 fn pcd_files_read_exactly_points_records() {
-    let dir = common::shared_data().join("kitti-straight-22");
+    let Some(dir) = common::shared_data_dir("kitti-straight-22") else {
+        return;
+    };
     let files = list_source(SourceKind::Pcd, &dir).unwrap();
     assert_eq!(files.len(), 22);
     let mut pts = Vec::new();
@@ -58,6 +60,9 @@ fn kitti_split(perturbation: PoseDeg) -> SplitOptions {
 
 #[test]
 fn dual_split_and_odometry_on_real_scans() {
+    let Some(dir) = common::shared_data_dir("kitti-straight-22") else {
+        return;
+    };
     let out = common::TempDir::new("kitti");
     let split = kitti_split(PoseDeg {
         x: 0.25,
@@ -67,7 +72,7 @@ fn dual_split_and_odometry_on_real_scans() {
     });
     let rep = import(
         SourceKind::Pcd,
-        &common::shared_data().join("kitti-straight-22"),
+        &dir,
         out.path(),
         Some(split),
         PoseDeg::default(),
@@ -172,7 +177,9 @@ fn kitti_split_straight_drive_yaw_within_a_fifth_of_a_degree() {
     use selfcal::calibrate::{calibrate, CalibrationConfig, Method, Status};
     let out = common::TempDir::new("kittical");
     let split = kitti_split(selfcal::sim::DEFAULT_NOMINAL_ERROR);
-    let src = common::shared_data().join("kitti-straight-22");
+    let Some(src) = common::shared_data_dir("kitti-straight-22") else {
+        return;
+    };
     import(
         SourceKind::Pcd,
         &src,

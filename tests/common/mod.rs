@@ -65,6 +65,18 @@ pub fn shared_data() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data")
 }
 
+/// The real-data folder `name` of `../shared/data`, or None, with a one-line
+/// skip message, on a clone of the repository alone (CI has it).
+pub fn shared_data_dir(name: &str) -> Option<PathBuf> {
+    let d = shared_data().join(name);
+    if d.is_dir() {
+        Some(d)
+    } else {
+        eprintln!("skipped: {} is not here (real data beside the checkout)", d.display());
+        None
+    }
+}
+
 /// Runs one sensor of a recording through a `SensorTrack`, returning TUM poses.
 pub fn run_odometry(rec: &selfcal::recording::Recording, sensor: &str) -> Vec<selfcal::recording::tum::TimedPose> {
     use selfcal::track::{SensorTrack, TrackConfig};
