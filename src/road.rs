@@ -109,6 +109,8 @@ pub struct RoadSolution {
     pub replicates: Vec<[GroundSummary; 2]>,
 }
 
+/// The 4 field columns a point is interpolated from, with their weights.
+type Corners = [(usize, f64); 4];
 /// Grid nodes of the height field: (stretch, i, j) → column.
 type Nodes = FxHashMap<(u32, i64, i64), usize>;
 /// A sparse row (column, coefficient) and its measured height; single
@@ -168,7 +170,7 @@ fn corridor_nodes(traj: &[TrajSample], stretch: &[Option<u32>], body: Vector2<f6
 
 /// Bilinear weights of the 4 corners of w's cell, as (column, weight),
 /// columns from `first`; None off the corridor.
-fn field_corners(nodes: &Nodes, first: usize, seg: u32, w: &Vector2<f64>) -> Option<[(usize, f64); 4]> {
+fn field_corners(nodes: &Nodes, first: usize, seg: u32, w: &Vector2<f64>) -> Option<Corners> {
     let (fx, fy) = (w.x / CELL_M, w.y / CELL_M);
     let (i, j) = (fx.floor() as i64, fy.floor() as i64);
     let (u, v) = (fx - i as f64, fy - j as f64);
@@ -197,7 +199,7 @@ fn observe(
     stretch: &[Option<u32>],
     sensors: &[RoadSensor<'_>; 2],
     body: Vector2<f64>,
-    field: &dyn Fn(u32, &Vector2<f64>) -> Option<[(usize, f64); 4]>,
+    field: &dyn Fn(u32, &Vector2<f64>) -> Option<Corners>,
 ) -> Option<Observations> {
     // A ground estimate places samples only where the vehicle's pose is
     // known: both knots around its stamp in one stretch.

@@ -200,7 +200,19 @@ fn kitti_split_straight_drive_yaw_within_a_fifth_of_a_degree() {
     eprintln!("{:?}, yaw error {:.3}° ± {:.3}°", r.status, e.delta.yaw_deg, r.std.yaw_deg);
     assert_eq!(r.status, Status::InsufficientExcitation);
     assert!(!r.details.observable.x && !r.details.observable.y, "{:?}", r.details.observable);
-    assert!(e.delta.yaw_deg.abs() <= 0.2, "yaw error {:.3}°", e.delta.yaw_deg);
+    // The data's yaw, determined or not, is within 0.2° (flagged, the
+    // result carries the deployed yaw, 2° off, with a σ that covers it).
+    let guess = selfcal::eval::calibration_errors(&r.details.unconstrained_estimate.to_iso(), &truth, &[]);
+    assert!(guess.delta.yaw_deg.abs() <= 0.2, "yaw error {:.3}°", guess.delta.yaw_deg);
+    if !r.details.observable.yaw {
+        let (n0, n1) = (rec.meta.sensors[0].nominal.to_iso(), rec.meta.sensors[1].nominal.to_iso());
+        let deployed = PoseDeg::from_iso(&(n0.inverse() * n1));
+        assert!(
+            (r.extrinsic.yaw_deg - deployed.yaw_deg).abs() < 1e-9,
+            "{:?} vs {deployed:?}",
+            r.extrinsic
+        );
+    }
     // Whatever the flag, the reported σ must cover the error.
     assert!(
         e.delta.yaw_deg.abs() <= 2.0 * r.std.yaw_deg,

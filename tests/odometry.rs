@@ -67,10 +67,12 @@ fn a_slow_sparse_drive_does_not_slide_along_what_it_sees() {
     // slides (33 % drift over 10–100 m segments, 14° yaw RMS over 1 s with
     // `kinematic.enabled = false`); the vehicle's learned no-sideways-slip
     // prior holds it (0.8 %, 0.5°).
-    let mut o = SimOptions {
+    // The first simulator's rigid vehicle: on a body on its springs the
+    // same drive's front drifts 4.9 % (limits.md).
+    let mut o = common::rigid_classic(SimOptions {
         speed: 3.0,
         ..SimOptions::default()
-    };
+    });
     o.scene.density = 0.15;
     let e = drive_errors("odoslow", &o, &["front"])[0];
     eprintln!("slow front: {e:?}");
@@ -113,10 +115,13 @@ fn a_pitched_sensor_is_reported_in_its_levelled_frame() {
     // off in heading (0.97 %, 0.35° RMS over 1 s). In the levelled frame:
     // 0.05 %, 0.03° (the truth's heading of a sensor tilted on a sloped
     // road is itself off by a few hundredths of a degree, hence 0.05°).
-    let mut o = SimOptions {
+    // On the rigid vehicle: on a body on its springs a pitched sensor's
+    // heading (the yaw of its Euler angles) moves with the body's roll, by
+    // sin 8° of it, which no planar track has; the 3-D errors measure that.
+    let mut o = common::rigid_classic(SimOptions {
         duration_s: 30.0,
         ..SimOptions::default()
-    };
+    });
     o.sensors[1].truth.pitch_deg = 8.0;
     o.sensors[1].nominal.pitch_deg = 8.0;
     let e = drive_errors("odotilt", &o, &["rear"])[0];

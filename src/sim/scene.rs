@@ -347,7 +347,7 @@ impl Scene {
         let ground = match p.road {
             RoadKind::Classic => Ground::classic(p.slope, -0.5 * p.slope, p.undulation, 120.0),
             RoadKind::Rolling => Ground::rolling(
-                &mut Rng::fork(p.seed, 0x0040_AD),
+                &mut Rng::fork(p.seed, 0x40AD),
                 p.slope,
                 -0.5 * p.slope,
                 p.undulation,
