@@ -228,6 +228,10 @@ struct SimulateArgs {
     /// Stop-and-go: stops evenly spaced over the drive (braking at 2 m/s², 6 s standing).
     #[arg(long, default_value_t = 0)]
     stops: u32,
+    /// Lateral acceleration the driver takes corners at (m/s²), braking
+    /// before and pulling away after them at 1.5 m/s²; 0 keeps the speed.
+    #[arg(long, default_value_t = 2.5)]
+    max_lateral_accel: f64,
     /// Gaussian range noise σ (m).
     #[arg(long, default_value_t = 0.0)]
     noise: f64,
@@ -332,6 +336,7 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         path: a.path,
         speed: a.speed,
         stops: a.stops,
+        max_lateral_accel: a.max_lateral_accel,
         range_noise: a.noise,
         dropout: a.dropout,
         beams: a.beams,
@@ -406,10 +411,11 @@ fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         && o.drive_model().is_valid()
         && o.body.is_valid()
         && a.crossfall.abs() <= 0.1
-        && (0.0..=5.0).contains(&a.undulation))
+        && (0.0..=5.0).contains(&a.undulation)
+        && (0.0..=10.0).contains(&a.max_lateral_accel))
     {
         bail!(selfcal::error::Error::Input(format!(
-            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, |crossfall| ≤ 0.1, 0 ≤ undulation ≤ 5, {}, {}",
+            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, |crossfall| ≤ 0.1, 0 ≤ undulation ≤ 5, 0 ≤ max lateral accel ≤ 10, {}, {}",
             sim::SensorModel::BOUNDS,
             sim::body::BodyParams::BOUNDS
         )));

@@ -91,6 +91,9 @@ pub struct SimOptions {
     /// Stops along the drive (stop-and-go: braking to a standstill,
     /// standing `STOP_S`, accelerating again), evenly spaced in time.
     pub stops: u32,
+    /// The lateral acceleration a driver takes corners at (m/s²), slowing
+    /// for them at `CORNER_ACCEL`; 0: the cruising speed throughout.
+    pub max_lateral_accel: f64,
     /// Scan rate (Hz).
     pub rate_hz: f64,
     /// Scene parameters.
@@ -131,6 +134,7 @@ impl Default for SimOptions {
             path: PathKind::Loop,
             speed: 8.0,
             stops: 0,
+            max_lateral_accel: 2.5,
             rate_hz: 10.0,
             scene: SceneParams::default(),
             body: BodyParams::default(),
@@ -286,46 +290,128 @@ pub const STOP_S: f64 = 6.0;
 /// Braking and acceleration at a stop (m/s²): an ordinary, unhurried one.
 const STOP_ACCEL: f64 = 2.0;
 
-/// Distance along the path over time: a constant speed, or stop-and-go.
+/// Distance along the path over time: the cruising speed, slowed for the
+/// corners, and stop-and-go.
 struct SpeedProfile {
     speed: f64,
     /// Centre times of the stops (s).
     stops: Vec<f64>,
-    /// Distance driven at each `TABLE_DT` (m), when there are stops.
-    table: Vec<f64>,
+    /// The corners' speed limit along the path, when the drive slows for them.
+    curve: Option<CurveSpeed>,
+    /// Distance driven and speed at each `TABLE_DT` (m, m/s), when the
+    /// speed is not constant.
+    table: Vec<(f64, f64)>,
 }
 
 /// Step of the distance table (s).
 const TABLE_DT: f64 = 1e-3;
+/// Comfortable longitudinal acceleration into and out of a corner (m/s²):
+/// drivers brake before a corner and pull away after it.
+const CORNER_ACCEL: f64 = 1.5;
+/// Step of the corner speed table (m of arc).
+const CURVE_DS: f64 = 0.5;
+
+/// The speed a driver takes along the path: at most `a_lat / |κ|` in a
+/// corner, reached and left at `CORNER_ACCEL` (a forward and a backward
+/// pass over the curvature limit).
+struct CurveSpeed {
+    closed_len: Option<f64>,
+    v: Vec<f64>,
+}
+
+impl CurveSpeed {
+    fn new(path: &Path, closed: bool, s0: f64, cruise: f64, a_lat: f64, extent: f64) -> CurveSpeed {
+        // A closed path is solved over three laps and the middle one kept,
+        // so that the lap's end brakes for the first corner too.
+        let (start, len) = if closed {
+            (-path.length(), 3.0 * path.length())
+        } else {
+            (0.0, extent)
+        };
+        let n = (len / CURVE_DS).ceil() as usize + 1;
+        let mut v: Vec<f64> = (0..n)
+            .map(|i| {
+                let (_, k) = path.at(s0 + start + i as f64 * CURVE_DS);
+                cruise.min((a_lat / k.abs().max(1e-9)).sqrt())
+            })
+            .collect();
+        for i in 1..n {
+            v[i] = v[i].min((v[i - 1] * v[i - 1] + 2.0 * CORNER_ACCEL * CURVE_DS).sqrt());
+        }
+        for i in (0..n - 1).rev() {
+            v[i] = v[i].min((v[i + 1] * v[i + 1] + 2.0 * CORNER_ACCEL * CURVE_DS).sqrt());
+        }
+        if closed {
+            let lap = (path.length() / CURVE_DS).round() as usize;
+            v = v[lap..(2 * lap + 1).min(n)].to_vec();
+        }
+        CurveSpeed {
+            closed_len: closed.then(|| path.length()),
+            v,
+        }
+    }
+
+    /// The limit at `d` metres driven.
+    fn at(&self, d: f64) -> f64 {
+        let d = match self.closed_len {
+            Some(l) => d.rem_euclid(l),
+            None => d,
+        };
+        let f = (d / CURVE_DS).clamp(0.0, (self.v.len() - 1) as f64);
+        let i = (f.floor() as usize).min(self.v.len().saturating_sub(2));
+        let u = f - i as f64;
+        self.v[i] + u * (self.v[(i + 1).min(self.v.len() - 1)] - self.v[i])
+    }
+}
 
 impl SpeedProfile {
-    fn new(speed: f64, stops: u32, duration: f64) -> Self {
+    fn new(speed: f64, stops: u32, duration: f64, curve: Option<CurveSpeed>) -> Self {
         let stops: Vec<f64> = (0..stops).map(|k| duration * (k as f64 + 0.5) / stops as f64).collect();
         let mut p = SpeedProfile {
             speed,
             stops,
+            curve,
             table: Vec::new(),
         };
-        if !p.stops.is_empty() {
+        if !p.stops.is_empty() || p.curve.is_some() {
             let n = (duration / TABLE_DT).ceil() as usize + 1;
             let mut s = 0.0;
-            p.table.push(0.0);
+            let mut v = p.limit(0.0, 0.0);
+            p.table.push((0.0, v));
             for i in 1..n {
-                // Trapezoid: the speed is piecewise linear in time.
-                s += 0.5 * TABLE_DT * (p.speed_at((i - 1) as f64 * TABLE_DT) + p.speed_at(i as f64 * TABLE_DT));
-                p.table.push(s);
+                // Trapezoid: the speed is piecewise linear over a step.
+                let t = i as f64 * TABLE_DT;
+                let v1 = p.limit(t, s + v * TABLE_DT);
+                s += 0.5 * TABLE_DT * (v + v1);
+                v = v1;
+                p.table.push((s, v));
             }
         }
+        p.curve = None;
         p
     }
 
-    /// Speed at `t` (s): full speed, or braking into, standing at and
-    /// pulling away from the nearest stop.
-    fn speed_at(&self, t: f64) -> f64 {
+    /// The speed allowed at `t` having driven `d`: full speed, the
+    /// corner's, or braking into, standing at and pulling away from the
+    /// nearest stop.
+    fn limit(&self, t: f64, d: f64) -> f64 {
+        let cruise = self.curve.as_ref().map_or(self.speed, |c| c.at(d));
         self.stops
             .iter()
             .map(|c| (STOP_ACCEL * ((t - c).abs() - 0.5 * STOP_S)).max(0.0))
-            .fold(self.speed, f64::min)
+            .fold(cruise, f64::min)
+    }
+
+    /// Speed at `t` (s).
+    fn speed_at(&self, t: f64) -> f64 {
+        if self.table.is_empty() {
+            return self.speed;
+        }
+        let f = (t / TABLE_DT).clamp(0.0, (self.table.len() - 1) as f64);
+        let i = (f.floor() as usize).min(self.table.len().saturating_sub(2));
+        let u = f - i as f64;
+        let (a, b) = (self.table[i].1, self.table[(i + 1).min(self.table.len() - 1)].1);
+        a + u * (b - a)
     }
 
     /// Distance driven by `t` (s); before 0 and after the table, at the speed there.
@@ -339,18 +425,19 @@ impl SpeedProfile {
             return self.speed_at(0.0) * t;
         }
         if f >= last as f64 {
-            return self.table[last] + self.speed_at(t) * (t - last as f64 * TABLE_DT);
+            return self.table[last].0 + self.speed_at(t) * (t - last as f64 * TABLE_DT);
         }
         let i = f.floor() as usize;
-        self.table[i] + (self.table[i + 1] - self.table[i]) * (f - i as f64)
+        self.table[i].0 + (self.table[i + 1].0 - self.table[i].0) * (f - i as f64)
     }
 }
 
 impl World {
     /// Builds the world for `o`.
     pub fn new(o: &SimOptions) -> World {
-        let speed = SpeedProfile::new(o.speed, o.stops, o.duration_s);
-        let driven = speed.distance(o.duration_s);
+        // The path is laid for the drive at its cruising speed; a drive
+        // that slows for the corners covers less of it.
+        let driven = SpeedProfile::new(o.speed, o.stops, o.duration_s, None).distance(o.duration_s);
         // A straight road extends a sensor range beyond both ends of the
         // drive: a rear sensor at the start must not look into a void.
         let (len, s0) = match o.path {
@@ -359,6 +446,11 @@ impl World {
         };
         let path = Path::new(o.path, len.max(20.0));
         let scene = Scene::generate(&path, &SceneParams { seed: o.seed, ..o.scene });
+        let curve = (o.max_lateral_accel > 0.0).then(|| {
+            let closed = o.path != PathKind::Straight;
+            CurveSpeed::new(&path, closed, s0, o.speed, o.max_lateral_accel, path.length())
+        });
+        let speed = SpeedProfile::new(o.speed, o.stops, o.duration_s, curve);
         // Lateral acceleration v²κ, longitudinal dv/dt (central differences).
         let accel = |t: f64| {
             let v = speed.speed_at(t);
@@ -565,7 +657,7 @@ mod tests {
     #[test]
     fn stop_and_go_stands_still_at_each_stop_and_drives_on() {
         let (v, duration) = (8.0, 90.0);
-        let p = SpeedProfile::new(v, 3, duration);
+        let p = SpeedProfile::new(v, 3, duration, None);
         for c in [15.0, 45.0, 75.0] {
             let held = (p.distance(c + 0.45 * STOP_S) - p.distance(c - 0.45 * STOP_S)).abs();
             assert!(held < 1e-9, "moved {held} m while standing at {c} s");
@@ -587,7 +679,7 @@ mod tests {
             last = s;
         }
         // No stops: exactly the constant speed (the default drives stay as they were).
-        let c = SpeedProfile::new(v, 0, duration);
+        let c = SpeedProfile::new(v, 0, duration, None);
         assert_eq!(c.distance(12.3), v * 12.3);
     }
 }

@@ -93,7 +93,7 @@ pub fn run_odometry(rec: &selfcal::recording::Recording, sensor: &str) -> Vec<se
 }
 
 /// `o` in the first simulator's world: a rigid vehicle on one sinusoid of
-/// road. A test whose scenario was found there (a track that slips, a
+/// road, at one speed through the corners. A test whose scenario was found there (a track that slips, a
 /// lock that walks, a clock timed from the yaw increments) keeps it; the
 /// suspension's effect on the same DoF is measured by
 /// `benches/suspension.sh` and the tests of the default world.
@@ -101,5 +101,6 @@ pub fn rigid_classic(mut o: selfcal::sim::SimOptions) -> selfcal::sim::SimOption
     o.body.rigid = true;
     o.scene.road = selfcal::sim::ground::RoadKind::Classic;
     o.scene.undulation = 0.15;
+    o.max_lateral_accel = 0.0;
     o
 }
