@@ -11,7 +11,7 @@
 #   cargo build --release && bash benches/suspension.sh [WORKDIR]
 # JOBS=2 runs two drives at a time; drives are deleted after use.
 set -euo pipefail
-B="$(cd "$(dirname "$0")/.." && pwd)/target/release/selfcal"
+B="${SELFCAL:-$(cd "$(dirname "$0")/.." && pwd)/target/release/selfcal}"
 W="${1:-/tmp/selfcal-suspension}"
 mkdir -p "$W"
 one() {
@@ -22,7 +22,7 @@ one() {
     "$B" simulate --out "$d" "$@" >/dev/null
     "$B" calibrate "$d" --out "$W/r$i.tmp.json" >/dev/null 2>&1 || true
     "$B" eval "$d" "$W/r$i.tmp.json" >"$W/e$i.txt" 2>&1 || true
-    ref=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['reference'])" "$d/meta.json" 2>/dev/null || echo front)
+    ref=$(sed -n 's/^reference *= *"\(.*\)"/\1/p' "$d/recording.toml" | head -1)
     "$B" odometry "$d" --sensor "$ref" --out "$W/o$i.tum" --eval >"$W/o$i.txt" 2>&1 || true
     mv "$W/r$i.tmp.json" "$W/r$i.json" 2>/dev/null || true
     rm -rf "$d"

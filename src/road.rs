@@ -38,7 +38,7 @@
 
 use crate::calibrate::pose_at;
 use crate::geometry::{tilt_from_up, tilt_rotation, Se2};
-use crate::handeye::pairs::TrajSample;
+use crate::handeye::pairs::{travelled, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
 use crate::vertical::GroundSummary;
 use faer::sparse::{SparseColMat, Triplet};
@@ -130,6 +130,9 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
     let knots = traj.len();
     let n = MOUNT_COLS + 3 * knots + nodes.len();
     let field = |seg: u32, w: &Vector2<f64>| field_corners(&nodes, MOUNT_COLS + 3 * knots, seg, w);
+    if !long_enough(traj, &sensors) {
+        return None;
+    }
     let obs = observe(traj, &stretch, &sensors, body, &field)?;
     if obs.shared_cells < MIN_SHARED_CELLS {
         return None;
@@ -144,6 +147,24 @@ pub fn solve(traj: &[TrajSample], sensors: [RoadSensor<'_>; 2], body: Vector2<f6
         mounts: mounts(&x),
         replicates: replicates.iter().map(|xk| mounts(xk)).collect(),
     })
+}
+
+/// Whether the drive is at least twice the ground samples' median range:
+/// the tilt between the sensors is pinned by the road the vehicle drove
+/// over after (or before) seeing it, over a baseline of that range; on a
+/// shorter drive most samples lie beyond its ends (the 17 m KITTI split:
+/// the model put the pitch 0.6° off at a σ of 0.13°).
+fn long_enough(traj: &[TrajSample], sensors: &[RoadSensor<'_>; 2]) -> bool {
+    let mut ranges: Vec<f32> = sensors
+        .iter()
+        .flat_map(|s| s.grounds.iter().flat_map(|(_, g)| g.samples().iter().map(|p| p[0].hypot(p[1]))))
+        .collect();
+    if ranges.is_empty() {
+        return false;
+    }
+    let mid = ranges.len() / 2;
+    let (_, median_range, _) = ranges.select_nth_unstable_by(mid, f32::total_cmp);
+    travelled(traj) >= 2.0 * *median_range as f64
 }
 
 /// Every grid corner within the corridor of the body's path, one field per
