@@ -7,7 +7,7 @@ use crate::error::{Error, Result};
 use crate::geometry::{iso_from_xyzrpy, se2_of_iso, tilt_rotation, PoseDeg, Se2};
 use crate::gpis::cell::SurfacePoint;
 use crate::handeye::clock::{clock_offset, shifted, ClockConfig, ClockOffset};
-use crate::handeye::pairs::travelled;
+use crate::handeye::pairs::{pose_at, travelled};
 use crate::handeye::{motion_pairs, solve, Excitation, HandEyeConfig, HandEyeSolution, PairConfig, PairStats, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
 use crate::recording::Recording;
@@ -347,19 +347,6 @@ fn run_sensor(
         return Err(Error::Input(format!("sensor {:?}: fewer than two usable scans", s.name)));
     }
     Ok(run)
-}
-
-/// Interpolated planar pose at `t`, from a trajectory.
-pub(crate) fn pose_at(traj: &[TrajSample], t: u64) -> Option<Se2> {
-    let i = traj.partition_point(|s| s.stamp_ns <= t);
-    if i == 0 || i >= traj.len() {
-        return None;
-    }
-    let (a, b) = (&traj[i - 1], &traj[i]);
-    Some(
-        a.pose
-            .interpolate(&b.pose, (t - a.stamp_ns) as f64 / (b.stamp_ns - a.stamp_ns) as f64),
-    )
 }
 
 /// Whether a track's ground lock is trusted: the lock (the median of the

@@ -2,41 +2,12 @@
 //! defaults; unknown keys are errors (a typo must not silently fall back to
 //! a default on a vehicle), and range checks name the key.
 
-use crate::calibrate::CalibrationConfig;
-use crate::daemon::{default_sensors, DaemonConfig, SensorConfig};
 use crate::error::{Error, Result};
-use crate::ipc::IpcConfig;
-use crate::monitor::MonitorConfig;
-use serde::Deserialize;
 use std::path::Path;
 
-/// The whole file.
-#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct Config {
-    /// Per-sensor pipeline and calibration settings (offline and daemon).
-    pub calibration: CalibrationConfig,
-    /// The daemon's sliding-window drift monitor.
-    pub monitor: MonitorConfig,
-    /// The daemon.
-    pub daemon: DaemonConfig,
-    /// Shared-memory services.
-    pub ipc: IpcConfig,
-    /// The vehicle's LiDARs; the first is the reference.
-    pub sensors: Vec<SensorConfig>,
-}
-
-impl Default for Config {
-    fn default() -> Self {
-        Config {
-            calibration: CalibrationConfig::default(),
-            monitor: MonitorConfig::default(),
-            daemon: DaemonConfig::default(),
-            ipc: IpcConfig::default(),
-            sensors: default_sensors(),
-        }
-    }
-}
+/// The whole file: its sections are the daemon's (`crate::daemon::Config`);
+/// reading and checking it lives here.
+pub use crate::daemon::Config;
 
 impl Config {
     /// Parses and validates TOML text; `path` names the file in errors.

@@ -18,12 +18,12 @@
 
 mod pair;
 
-use crate::calibrate::{ScanCadence, SnapshotCadence};
-use crate::config::Config;
+use crate::calibrate::{CalibrationConfig, ScanCadence, SnapshotCadence};
 use crate::error::{Error, Result};
 use crate::geometry::PoseDeg;
 use crate::handeye::clock::ClockOffset;
-use crate::ipc::{self, messages as msg};
+use crate::ipc::{self, messages as msg, IpcConfig};
+use crate::monitor::MonitorConfig;
 use crate::refine::{ScanSample, SurfaceSnapshot};
 use crate::store::Store;
 use crate::track::{PoseSource, ScanDropped, SensorTrack, TrackUpdate};
@@ -53,6 +53,34 @@ pub enum Mode {
     Shadow,
     /// Write a confirmed estimate as a new store version and deploy it.
     Active,
+}
+
+/// The whole file.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Per-sensor pipeline and calibration settings (offline and daemon).
+    pub calibration: CalibrationConfig,
+    /// The daemon's sliding-window drift monitor.
+    pub monitor: MonitorConfig,
+    /// The daemon.
+    pub daemon: DaemonConfig,
+    /// Shared-memory services.
+    pub ipc: IpcConfig,
+    /// The vehicle's LiDARs; the first is the reference.
+    pub sensors: Vec<SensorConfig>,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            calibration: CalibrationConfig::default(),
+            monitor: MonitorConfig::default(),
+            daemon: DaemonConfig::default(),
+            ipc: IpcConfig::default(),
+            sensors: default_sensors(),
+        }
+    }
 }
 
 /// One sensor of the vehicle.

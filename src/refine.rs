@@ -223,7 +223,7 @@ fn localise_all(
     let mut fields: Vec<Option<Field>> = (0..into.snapshots.len()).map(|_| None).collect();
     let mut out = Vec::new();
     for s in from.scans {
-        let Some(p_into) = crate::calibrate::pose_at(into.traj, s.stamp_ns) else {
+        let Some(p_into) = crate::handeye::pairs::pose_at(into.traj, s.stamp_ns) else {
             continue;
         };
         // The scan's pose (at its points' time) in `into`'s frame.

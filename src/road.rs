@@ -36,9 +36,8 @@
 //! relative to the reference's. Adding a plane to H (and to the body) leaves
 //! every equation unchanged: a tiny ridge fixes it.
 
-use crate::calibrate::pose_at;
 use crate::geometry::{tilt_from_up, tilt_rotation, Se2};
-use crate::handeye::pairs::{travelled, TrajSample};
+use crate::handeye::pairs::{pose_at, travelled, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
 use crate::vertical::GroundSummary;
 use faer::sparse::{SparseColMat, Triplet};

@@ -17,8 +17,8 @@ use super::{LiveCounters, Mode, PairState, SensorConfig, TrackMsg, CLOCK_TRACK, 
 use crate::calibrate::{
     calibrate_pair, nominal_ground, planar_of, CalibrationConfig, CalibrationResult, Method, SensorData, SensorInfo, Status,
 };
-use crate::config::Config;
 use crate::confirm::{RefitRun, RefitTest};
+use crate::daemon::Config;
 use crate::error::{Error, Result};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
 use crate::handeye::clock::{clock_offset, shifted, shifted_ns, ClockOffset};

@@ -18,6 +18,19 @@ pub struct TrajSample {
     pub ok: bool,
 }
 
+/// Interpolated planar pose at `t`, from a trajectory.
+pub fn pose_at(traj: &[TrajSample], t: u64) -> Option<Se2> {
+    let i = traj.partition_point(|s| s.stamp_ns <= t);
+    if i == 0 || i >= traj.len() {
+        return None;
+    }
+    let (a, b) = (&traj[i - 1], &traj[i]);
+    Some(
+        a.pose
+            .interpolate(&b.pose, (t - a.stamp_ns) as f64 / (b.stamp_ns - a.stamp_ns) as f64),
+    )
+}
+
 /// Distance travelled along a trajectory (m).
 pub fn travelled(traj: &[TrajSample]) -> f64 {
     traj.windows(2).map(|w| (w[1].pose.t() - w[0].pose.t()).norm()).sum()
