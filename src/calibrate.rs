@@ -114,7 +114,7 @@ pub struct Details {
     /// not: what `full` fused with the hand-eye, or refused.
     pub refinement_estimate: Option<PlanarEstimate>,
     /// Whether the map-level refinement was run and accepted.
-    pub refinement: &'static str,
+    pub refinement: RefineOutcome,
     /// Scans the refinement localised (both directions).
     pub refine_scans: usize,
     /// Reference sensor's ground over the drive.
@@ -129,6 +129,8 @@ pub struct Details {
     /// Ground fits (accepted, rejected) per sensor (reference, target);
     /// z, roll and pitch need a majority accepted on both.
     pub ground_fits: ((usize, usize), (usize, usize)),
+    /// The deployed (nominal) T_ref_target the data were tested against.
+    pub deployed: PoseDeg,
     /// What the data gave for every DoF, the undetermined ones included:
     /// for diagnosis, not for use (`extrinsic` carries the deployed value
     /// on those).
@@ -136,6 +138,31 @@ pub struct Details {
     /// Full covariance of (x m, y m, yaw deg): x, y and yaw are correlated
     /// through the lever arm, which the per-DoF `std` cannot say.
     pub planar_covariance: [[f64; 3]; 3],
+}
+
+/// What became of the map-level refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum RefineOutcome {
+    /// Not run: the motion neither determined x, y and yaw nor put them
+    /// within its basin (or another method was asked for).
+    #[serde(rename = "not run")]
+    NotRun,
+    /// Run, and refused (no answer, or inconsistent with the motion).
+    #[serde(rename = "rejected")]
+    Rejected,
+    /// Run, consistent with the motion, and fused with it.
+    #[serde(rename = "accepted")]
+    Accepted,
+}
+
+impl std::fmt::Display for RefineOutcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            RefineOutcome::NotRun => "not run",
+            RefineOutcome::Rejected => "rejected",
+            RefineOutcome::Accepted => "accepted",
+        })
+    }
 }
 
 /// A planar X between the two sensors' levelled frames (not the 3-D
@@ -612,7 +639,7 @@ pub fn calibrate(
             .map(|si| sc.spawn(move || run_sensor(rec, si, cfg, want_cloud, &tick)))
             .collect();
         hs.into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(Error::Input("a sensor thread panicked".into()))))
+            .map(|h| h.join().unwrap_or_else(|_| Err(Error::Internal("a sensor thread panicked".into()))))
             .collect()
     });
     let runs: Vec<SensorData> = runs.into_iter().collect::<Result<_>>()?;
@@ -678,7 +705,7 @@ pub fn calibrate_pair(
 
     let (pairs, pstats) = motion_pairs(&r.traj, &t.traj, x_nominal.t().norm(), &cfg.pairs);
     let he = solve(&pairs, &x_nominal, &cfg.handeye);
-    let (mut refinement, mut refine_scans, mut refined) = ("not run", 0, None);
+    let (mut refinement, mut refine_scans, mut refined) = (RefineOutcome::NotRun, 0, None);
     let (x, cov) = match (method, &he) {
         (Method::BevIcp, _) => bev_icp(r, t, &x_nominal).unwrap_or((x_nominal, Matrix3::identity())),
         (_, None) => (x_nominal, Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.1))),
@@ -717,7 +744,7 @@ pub fn calibrate_pair(
     let judged = crate::handeye::solve::determined(&planar_sigma, &cfg.handeye);
     // A DoF is determined by the motion's excitation, or by an accepted
     // refinement on the maps; either way within the σ that is reported.
-    let refined_ok = refinement == "accepted";
+    let refined_ok = refinement == RefineOutcome::Accepted;
     let obs = ex.map_or([false; 3], |e| {
         [0, 1, 2].map(|i| (e.observable[i] || refined_ok) && (method != Method::Full || judged[i]))
     });
@@ -785,6 +812,7 @@ pub fn calibrate_pair(
                 (r.grounds.len(), r.ground_rejected.len()),
                 (t.grounds.len(), t.ground_rejected.len()),
             ),
+            deployed: PoseDeg::from_iso(&nominal),
             unconstrained_estimate: unconstrained,
             planar_covariance: {
                 let d = Vector3::new(1.0, 1.0, 1f64.to_degrees());
@@ -871,7 +899,7 @@ fn refine_on_maps(
     r: &SensorData,
     t: &SensorData,
     cfg: &CalibrationConfig,
-) -> (Se2, Matrix3<f64>, &'static str, usize, Option<PlanarEstimate>) {
+) -> (Se2, Matrix3<f64>, RefineOutcome, usize, Option<PlanarEstimate>) {
     // Map geometry is what rescues a short or gentle drive: where the
     // motion did not determine the lever arm, but put it within the
     // alignment's basin, the maps decide (and the χ² test below still
@@ -880,7 +908,7 @@ fn refine_on_maps(
     let in_basin =
         sd(0) <= cfg.refine.basin_sigma_m && sd(1) <= cfg.refine.basin_sigma_m && sd(2).to_degrees() <= cfg.refine.basin_sigma_deg;
     if !(h.excitation.observable.iter().all(|o| *o) || in_basin) {
-        return (h.x, h.cov, "not run", 0, None);
+        return (h.x, h.cov, RefineOutcome::NotRun, 0, None);
     }
     fn side(d: &SensorData) -> RefineSide<'_> {
         RefineSide {
@@ -890,7 +918,7 @@ fn refine_on_maps(
         }
     }
     let Some(rf) = refine(&side(r), &side(t), &h.x, &cfg.track.map, &cfg.refine) else {
-        return (h.x, h.cov, "rejected", 0, None);
+        return (h.x, h.cov, RefineOutcome::Rejected, 0, None);
     };
     let (xr, cr) = (rf.x, rf.cov);
     // Its error, as its consistency test and the reported σ take it: never
@@ -915,7 +943,7 @@ fn refine_on_maps(
     // as determined before.
     if d2 > cfg.refine.chi2_accept {
         let cov = if cfg.refine.refusal_widens { widened_to(&h.cov, &d) } else { h.cov };
-        return (h.x, cov, "rejected", rf.scans, own);
+        return (h.x, cov, RefineOutcome::Rejected, rf.scans, own);
     }
     // Fuse, do not replace. The weights are each estimate's observed
     // scatter: the hand-eye scaled by its own residuals (its pair
@@ -928,8 +956,8 @@ fn refine_on_maps(
     // refinement's.
     let weight = crate::handeye::inflated_to(&h.cov_fit, h.cov_cluster.as_ref());
     match crate::refine::fuse_weighted(&h.x, &weight, &h.cov, &xr, &cr, &cr_err) {
-        Some((xf, cf)) => (xf, cf, "accepted", rf.scans, own),
-        None => (h.x, h.cov, "rejected", rf.scans, own),
+        Some((xf, cf)) => (xf, cf, RefineOutcome::Accepted, rf.scans, own),
+        None => (h.x, h.cov, RefineOutcome::Rejected, rf.scans, own),
     }
 }
 

@@ -409,7 +409,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
         for h in handles {
             match h.join() {
                 Ok(Err(e)) => first_err = first_err.or(Some(e)),
-                Err(_) => first_err = first_err.or(Some(Error::Input("a sensor thread panicked".into()))),
+                Err(_) => first_err = first_err.or(Some(Error::Internal("a sensor thread panicked".into()))),
                 Ok(Ok(())) => {}
             }
         }
@@ -420,7 +420,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
                     report.state.pairs.insert(name, st);
                 }
                 Ok(Err(e)) => first_err = first_err.or(Some(e)),
-                Err(_) => first_err = first_err.or(Some(Error::Input("a pair thread panicked".into()))),
+                Err(_) => first_err = first_err.or(Some(Error::Internal("a pair thread panicked".into()))),
             }
         }
         state.pairs.extend(report.state.pairs.clone());

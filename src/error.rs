@@ -37,6 +37,9 @@ pub enum Error {
     /// Shared-memory transport (iceoryx2) failed.
     #[error("ipc: {0}")]
     Ipc(String),
+    /// A bug: a thread panicked, an invariant broke. Not the input's fault.
+    #[error("internal error: {0} (a bug; please report it with the log)")]
+    Internal(String),
 }
 
 /// Shorthand result.

@@ -6,6 +6,7 @@ pub mod confirm;
 pub mod daemon;
 pub mod error;
 pub mod eval;
+pub mod export;
 pub mod geometry;
 pub mod gpis;
 pub mod handeye;

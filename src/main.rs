@@ -73,6 +73,8 @@ enum Cmd {
     Calibrate(CalibrateArgs),
     /// Compare a calibration result with the recording's ground truth.
     Eval(EvalArgs),
+    /// Write a calibration result in a perception stack's file (Autoware, Apollo, URDF, JSON).
+    Export(ExportArgs),
     /// Print the effective configuration (defaults, or a file after validation).
     Config(ConfigArgs),
 }
@@ -105,6 +107,7 @@ fn main() -> ExitCode {
         Cmd::Bench(a) => cmd_bench(a),
         Cmd::Calibrate(a) => cmd_calibrate(a),
         Cmd::Eval(a) => cmd_eval(a),
+        Cmd::Export(a) => cmd_export(a),
         Cmd::Config(a) => cmd_config(a),
     };
     match res {
@@ -820,6 +823,45 @@ fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
     } else {
         ExitCode::from(exit::NOT_CONVERGED)
     })
+}
+
+#[derive(Args)]
+struct ExportArgs {
+    /// Result JSON written by `calibrate`.
+    result: PathBuf,
+    /// The stack's file format.
+    #[arg(long, value_enum)]
+    format: selfcal::export::Format,
+    /// Write here (default: standard output).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// `selfcal export`: the result in the file a perception stack reads; a
+/// result that did not converge is written too (its undetermined DoF carry
+/// the deployed value), with a warning.
+fn cmd_export(a: ExportArgs) -> Result<ExitCode> {
+    let pairs = selfcal::export::read_result(&a.result)?;
+    for p in pairs.iter().filter(|p| p.status != "converged") {
+        eprintln!(
+            "selfcal: warning: {} → {} is {}: its undetermined DoF carry the deployed value",
+            p.parent, p.child, p.status
+        );
+    }
+    let text = selfcal::export::render(&pairs, a.format);
+    match &a.out {
+        Some(path) => selfcal::store::write_atomic(path, text.as_bytes())?,
+        None => {
+            use std::io::Write as _;
+            let mut o = std::io::stdout();
+            if let Err(e) = o.write_all(text.as_bytes()) {
+                if e.kind() != std::io::ErrorKind::BrokenPipe {
+                    return Err(e.into());
+                }
+            }
+        }
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 #[derive(Args)]

@@ -96,7 +96,12 @@ fn clean_loop_full_is_accurate_and_beats_the_baselines() {
     assert!(planar < bp, "full {planar} vs bev-icp {bp}");
     // The refinement ran and was used: both directions localise most of
     // the kept scans (120 per sensor over 60 s; 180 measured).
-    assert_eq!(full.details.refinement, "accepted", "{:?}", full.details);
+    assert_eq!(
+        full.details.refinement,
+        selfcal::calibrate::RefineOutcome::Accepted,
+        "{:?}",
+        full.details
+    );
     assert!(full.details.refine_scans >= 120, "{}", full.details.refine_scans);
     // Both estimates that were fused are in the result, consistent with
     // each other, and the fused σ is below the hand-eye's.
