@@ -34,6 +34,7 @@ impl Config {
         let t = &self.calibration.track;
         let (p, g, m, o, k) = (&t.preprocess, &t.preprocess.ground, &t.map, &t.odometry, &t.kinematic);
         let (c, r, dm) = (&self.calibration, &self.calibration.refine, &self.daemon);
+        let sq = &self.monitor.sequential;
         let owned = |v: &[(&str, f64)]| v.iter().map(|(k, v)| (k.to_string(), *v)).collect::<Vec<_>>();
         // Lengths, times, angles and scales. The ceiling is no physical
         // limit: it keeps a mistyped exponent from overflowing a stamp in
@@ -87,6 +88,13 @@ impl Config {
             ("monitor.drift.false_alarm_rate", self.monitor.drift.false_alarm_rate),
             ("monitor.drift.deployed_sigma_m", self.monitor.drift.deployed_sigma_m),
             ("monitor.drift.deployed_sigma_deg", self.monitor.drift.deployed_sigma_deg),
+            ("monitor.sequential.arl_h", sq.arl_h),
+            ("monitor.sequential.short_interval_s", sq.short_interval_s),
+            ("monitor.sequential.max_post_s", sq.max_post_s),
+            ("monitor.sequential.max_pair_share", sq.max_pair_share),
+            ("monitor.sequential.scale_history_s", sq.scale_history_s),
+            ("monitor.sequential.determined_sigma_m", sq.determined_sigma_m),
+            ("monitor.sequential.determined_sigma_deg", sq.determined_sigma_deg),
             ("daemon.sensor_timeout_s", dm.sensor_timeout_s),
             ("daemon.estimate_period_s", dm.estimate_period_s),
             ("daemon.refit_period_s", dm.refit_period_s),
@@ -106,6 +114,11 @@ impl Config {
             ("calibration.refine.sigma_floor_m", r.sigma_floor_m),
             ("calibration.refine.basin_sigma_m", r.basin_sigma_m),
             ("calibration.refine.basin_sigma_deg", r.basin_sigma_deg),
+            ("monitor.sequential.long_interval_s", sq.long_interval_s),
+            ("monitor.sequential.min_post_s", sq.min_post_s),
+            ("monitor.sequential.pre_s", sq.pre_s),
+            ("monitor.sequential.scale_guard_s", sq.scale_guard_s),
+            ("monitor.sequential.floor_sigma_m", sq.floor_sigma_m),
         ]);
         // Iteration counts and sizes: at least the least that works, and a
         // ceiling that keeps a typo from running for hours or allocating
@@ -132,6 +145,7 @@ impl Config {
             ("calibration.refine.max_iterations", r.max_iterations as usize, 1, 1000),
             ("calibration.refine.min_points", r.min_points, 1, usize::MAX),
             ("monitor.drift.hysteresis", self.monitor.drift.hysteresis as usize, 1, 1000),
+            ("monitor.sequential.warmup_pairs", sq.warmup_pairs, 2, 10_000),
             ("daemon.channel_capacity", dm.channel_capacity, 1, 1 << 16),
             ("daemon.snapshots_kept", dm.snapshots_kept, 1, 1000),
             ("daemon.clock_step_scans", dm.clock_step_scans, 2, 1000),
@@ -280,6 +294,31 @@ impl Config {
         }
         if self.monitor.drift.false_alarm_rate >= 0.5 {
             return bad("monitor.drift.false_alarm_rate", "must be below 0.5");
+        }
+        // The sequential test's spans: bounded, so a typo neither loops on
+        // a pair of zero length nor holds hours of evidence.
+        for (key, v, lo, hi) in [
+            ("monitor.sequential.short_interval_s", sq.short_interval_s, 0.05, 10.0),
+            ("monitor.sequential.max_post_s", sq.max_post_s, 1.0, 600.0),
+            ("monitor.sequential.pre_s", sq.pre_s, 0.0, 600.0),
+            ("monitor.sequential.scale_history_s", sq.scale_history_s, 10.0, 3600.0),
+            ("monitor.sequential.max_pair_share", sq.max_pair_share, 0.01, 1.0),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return bad(key, &format!("must be within [{lo}, {hi}]"));
+            }
+        }
+        if sq.long_interval_s != 0.0 && !(sq.short_interval_s..=60.0).contains(&sq.long_interval_s) {
+            return bad(
+                "monitor.sequential.long_interval_s",
+                "must be 0 (none) or between short_interval_s and 60 s",
+            );
+        }
+        if sq.min_post_s >= sq.max_post_s {
+            return bad("monitor.sequential.min_post_s", "must be below max_post_s");
+        }
+        if sq.scale_guard_s >= sq.scale_history_s {
+            return bad("monitor.sequential.scale_guard_s", "must be below scale_history_s");
         }
         // The window must fit the fixed-capacity history at 10 Hz.
         if self.monitor.window_s > crate::monitor::HISTORY as f64 / 10.0 {

@@ -16,7 +16,10 @@
 //! behind the channel and never delays intake. Shutdown is cooperative:
 //! a stop flag, checked at least every `POLL` by every thread.
 
+pub mod offline;
 mod pair;
+pub mod policy;
+mod window;
 
 use crate::calibrate::{CalibrationConfig, ScanCadence, SnapshotCadence};
 use crate::error::{Error, Result};
@@ -25,6 +28,7 @@ use crate::handeye::clock::ClockOffset;
 use crate::ipc::{self, messages as msg, IpcConfig};
 use crate::monitor::MonitorConfig;
 use crate::refine::{ScanSample, SurfaceSnapshot};
+use crate::scan::Point;
 use crate::store::Store;
 use crate::track::{PoseSource, ScanDropped, SensorTrack, TrackUpdate};
 use crossbeam_channel::{Receiver, Sender, TrySendError};
@@ -159,7 +163,7 @@ pub fn default_sensors() -> Vec<SensorConfig> {
 
 /// A track update on its way to the pair threads.
 #[derive(Debug, Clone)]
-struct TrackMsg {
+pub struct TrackMsg {
     update: TrackUpdate,
     snapshot: Option<SurfaceSnapshot>,
     /// A scan kept for the refinement (every `refine.scan_interval_s`).
@@ -499,17 +503,8 @@ fn sensor_thread(
     let _ = ready.send(Ok(()));
 
     let expected: Option<[u8; msg::SENSOR_NAME_LEN]> = msg::encode_name(name);
-    let mut track = SensorTrack::new(name, &nominal, cfg.calibration.track);
-    let mut step_back = StepBack::default();
-    // Invalid points and predicted poses of the tracks before a restart.
-    let mut before_restart = (0, 0);
-    // Told to the pairs with the restarted track's first update, which
-    // need not be the scan that told the step (it may be rejected).
-    let mut restarted = None;
-    let mut counters = msg::SensorCounters::default();
+    let mut front = SensorFrontEnd::new(cfg, name, nominal);
     let mut last_seq: Option<u64> = None;
-    let mut snaps = SnapshotCadence::new(&cfg.calibration);
-    let mut cadence = ScanCadence::new(&cfg.calibration.refine);
     let mut silent = false;
     let mut latency = HistoryBuf::<u32, 1024>::new();
     while !stop.load(Ordering::Relaxed) {
@@ -549,78 +544,37 @@ fn sensor_thread(
             silent = false;
             let h = *sample.user_header();
             let pts = sample.payload();
-            counters.scans += 1;
+            front.counters.scans += 1;
             if let Some(l) = last_seq {
                 if h.seq > l + 1 {
-                    counters.dropped_scans += h.seq - l - 1;
+                    front.counters.dropped_scans += h.seq - l - 1;
                 }
             }
             last_seq = Some(h.seq);
             if h.version != msg::IPC_VERSION || h.point_count as usize != pts.len() || Some(h.sensor) != expected {
-                counters.dropped_scans += 1;
+                front.counters.dropped_scans += 1;
                 tracing::debug!(sensor = name, seq = h.seq, "malformed scan header dropped");
-                live.set(&counters);
+                live.set(&front.counters);
                 continue;
             }
-            let mut processed = track.process(h.stamp_ns, pts);
-            let step = match processed {
-                Err(ScanDropped::OutOfOrder { stamp_ns, last_ns }) => {
-                    step_back.out_of_order(stamp_ns, last_ns, cfg.daemon.clock_step_scans)
-                }
-                Ok(_) => {
-                    step_back.accepted();
-                    None
-                }
-                Err(_) => None,
-            };
-            if let Some(step_ns) = step {
-                tracing::warn!(
-                    sensor = name,
-                    step_s = step_ns as f64 * 1e-9,
-                    "the clock stepped back: the track restarts on the new stamps"
-                );
-                let (invalid, predicted) = invalid_and_predicted(&track);
-                before_restart = (before_restart.0 + invalid, before_restart.1 + predicted);
-                track = SensorTrack::new(name, &nominal, cfg.calibration.track);
-                snaps = SnapshotCadence::new(&cfg.calibration);
-                cadence = ScanCadence::new(&cfg.calibration.refine);
-                restarted = step;
-                processed = track.process(h.stamp_ns, pts);
-            }
+            let m = front.scan(h.stamp_ns, pts);
             drop(sample);
-            let (invalid, predicted) = invalid_and_predicted(&track);
-            counters.invalid_points = before_restart.0 + invalid;
-            counters.predicted = before_restart.1 + predicted;
-            let u = match processed {
-                Ok(u) => u,
-                Err(e) => {
-                    counters.dropped_scans += 1;
-                    tracing::debug!(sensor = name, "scan dropped: {e}");
-                    live.set(&counters);
-                    continue;
+            if let Some(m) = m {
+                let now_ns = unix_ns();
+                // Latency is measurable only when the driver stamps with this clock.
+                if now_ns >= h.stamp_ns && now_ns - h.stamp_ns < 5_000_000_000 {
+                    latency.write(((now_ns - h.stamp_ns) / 1000) as u32);
                 }
-            };
-            let now_ns = unix_ns();
-            // Latency is measurable only when the driver stamps with this clock.
-            if now_ns >= h.stamp_ns && now_ns - h.stamp_ns < 5_000_000_000 {
-                latency.write(((now_ns - h.stamp_ns) / 1000) as u32);
-            }
-            let snapshot = snaps.take(&track, &u, u.source == PoseSource::Registered);
-            let scan = cadence.take(&track, &u, u.source == PoseSource::Registered);
-            let m = TrackMsg {
-                update: u,
-                snapshot,
-                scan,
-                restarted: std::mem::take(&mut restarted),
-            };
-            for o in &outs {
-                if o.send(m.clone()) {
-                    counters.dropped_scans += 1;
+                for o in &outs {
+                    if o.send(m.clone()) {
+                        front.counters.dropped_scans += 1;
+                    }
                 }
             }
-            live.set(&counters);
+            live.set(&front.counters);
         }
     }
+    let counters = front.counters;
     let mut l: Vec<u32> = latency.oldest_ordered().copied().collect();
     if !l.is_empty() {
         l.sort_unstable();
@@ -636,6 +590,96 @@ fn sensor_thread(
     drop(sub);
     drop(node);
     Ok(())
+}
+
+/// One sensor's front end, the same in the daemon and in `selfcal
+/// monitor`: a scan in, its track update with what the pairs keep of it
+/// out, a clock stepped back told apart from stale scans.
+pub struct SensorFrontEnd {
+    name: String,
+    nominal: PoseDeg,
+    track_cfg: crate::track::TrackConfig,
+    calibration: CalibrationConfig,
+    clock_step_scans: usize,
+    track: SensorTrack,
+    step_back: StepBack,
+    /// Invalid points and predicted poses of the tracks before a restart.
+    before_restart: (u64, u64),
+    /// Told to the pairs with the restarted track's first update, which
+    /// need not be the scan that told the step (it may be rejected).
+    restarted: Option<i64>,
+    snaps: SnapshotCadence,
+    cadence: ScanCadence,
+    /// Scans seen and dropped, points refused, poses predicted.
+    pub counters: msg::SensorCounters,
+}
+
+impl SensorFrontEnd {
+    /// The front end of sensor `name` at its deployed `nominal`.
+    pub fn new(cfg: &Config, name: &str, nominal: PoseDeg) -> Self {
+        SensorFrontEnd {
+            name: name.to_string(),
+            nominal,
+            track_cfg: cfg.calibration.track,
+            calibration: cfg.calibration,
+            clock_step_scans: cfg.daemon.clock_step_scans,
+            track: SensorTrack::new(name, &nominal, cfg.calibration.track),
+            step_back: StepBack::default(),
+            before_restart: (0, 0),
+            restarted: None,
+            snaps: SnapshotCadence::new(&cfg.calibration),
+            cadence: ScanCadence::new(&cfg.calibration.refine),
+            counters: msg::SensorCounters::default(),
+        }
+    }
+
+    /// One scan (already counted in `counters.scans`): the message for the
+    /// pairs, or None when the scan was dropped (counted).
+    pub fn scan(&mut self, stamp_ns: u64, pts: &[Point]) -> Option<TrackMsg> {
+        let mut processed = self.track.process(stamp_ns, pts);
+        let step = match processed {
+            Err(ScanDropped::OutOfOrder { stamp_ns, last_ns }) => self.step_back.out_of_order(stamp_ns, last_ns, self.clock_step_scans),
+            Ok(_) => {
+                self.step_back.accepted();
+                None
+            }
+            Err(_) => None,
+        };
+        if let Some(step_ns) = step {
+            tracing::warn!(
+                sensor = %self.name,
+                step_s = step_ns as f64 * 1e-9,
+                "the clock stepped back: the track restarts on the new stamps"
+            );
+            let (invalid, predicted) = invalid_and_predicted(&self.track);
+            self.before_restart = (self.before_restart.0 + invalid, self.before_restart.1 + predicted);
+            self.track = SensorTrack::new(&self.name, &self.nominal, self.track_cfg);
+            self.snaps = SnapshotCadence::new(&self.calibration);
+            self.cadence = ScanCadence::new(&self.calibration.refine);
+            self.restarted = step;
+            processed = self.track.process(stamp_ns, pts);
+        }
+        let (invalid, predicted) = invalid_and_predicted(&self.track);
+        self.counters.invalid_points = self.before_restart.0 + invalid;
+        self.counters.predicted = self.before_restart.1 + predicted;
+        let u = match processed {
+            Ok(u) => u,
+            Err(e) => {
+                self.counters.dropped_scans += 1;
+                tracing::debug!(sensor = %self.name, "scan dropped: {e}");
+                return None;
+            }
+        };
+        let registered = u.source == PoseSource::Registered;
+        let snapshot = self.snaps.take(&self.track, &u, registered);
+        let scan = self.cadence.take(&self.track, &u, registered);
+        Some(TrackMsg {
+            update: u,
+            snapshot,
+            scan,
+            restarted: self.restarted.take(),
+        })
+    }
 }
 
 /// A track's invalid points (every reason) and predicted poses.

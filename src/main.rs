@@ -26,6 +26,8 @@ macro_rules! out {
     }};
 }
 
+mod cmd_monitor;
+
 /// Exit codes: scripts and systemd tell failures apart by them.
 mod exit {
     /// A runtime failure (I/O, a thread died).
@@ -71,6 +73,8 @@ enum Cmd {
     Bench(BenchArgs),
     /// Calibrate every sensor of a recording against the reference.
     Calibrate(CalibrateArgs),
+    /// Run the daemon's drift decisions over a recording, offline and deterministic.
+    Monitor(cmd_monitor::MonitorArgs),
     /// Compare a calibration result with the recording's ground truth.
     Eval(EvalArgs),
     /// Write a calibration result in a perception stack's file (Autoware, Apollo, URDF, JSON).
@@ -106,6 +110,7 @@ fn main() -> ExitCode {
         Cmd::Odometry(a) => cmd_odometry(a),
         Cmd::Bench(a) => cmd_bench(a),
         Cmd::Calibrate(a) => cmd_calibrate(a),
+        Cmd::Monitor(a) => cmd_monitor::cmd_monitor(a),
         Cmd::Eval(a) => cmd_eval(a),
         Cmd::Export(a) => cmd_export(a),
         Cmd::Config(a) => cmd_config(a),

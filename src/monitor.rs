@@ -6,6 +6,7 @@
 
 use crate::geometry::Se2;
 use crate::handeye::drift::{DriftConfig, DriftDetector, DriftTest};
+use crate::handeye::sequential::{ChangeAlarm, SequentialConfig, SequentialTest};
 use crate::handeye::{motion_pairs, HandEyeConfig, PairConfig, PairStats, TrajSample};
 use heapless::HistoryBuf;
 
@@ -26,6 +27,8 @@ pub struct MonitorConfig {
     pub handeye: HandEyeConfig,
     /// Drift test.
     pub drift: DriftConfig,
+    /// The sequential change test on every motion pair.
+    pub sequential: SequentialConfig,
 }
 
 impl Default for MonitorConfig {
@@ -45,6 +48,7 @@ impl Default for MonitorConfig {
                 ..HandEyeConfig::default()
             },
             drift: DriftConfig::default(),
+            sequential: SequentialConfig::default(),
         }
     }
 }
@@ -71,6 +75,7 @@ pub struct PairMonitor {
     reference: HistoryBuf<TrajSample, HISTORY>,
     target: HistoryBuf<TrajSample, HISTORY>,
     detector: DriftDetector,
+    sequential: SequentialTest,
     next_decision_ns: Option<u64>,
 }
 
@@ -82,6 +87,14 @@ impl PairMonitor {
             reference: HistoryBuf::new(),
             target: HistoryBuf::new(),
             detector: DriftDetector::new(cfg.drift),
+            sequential: SequentialTest::new(
+                cfg.sequential,
+                nalgebra::Vector3::new(
+                    cfg.drift.deployed_sigma_m,
+                    cfg.drift.deployed_sigma_m,
+                    cfg.drift.deployed_sigma_deg.to_radians(),
+                ),
+            ),
             next_decision_ns: None,
             cfg,
         }
@@ -103,9 +116,51 @@ impl PairMonitor {
         self.detector.suspect()
     }
 
-    /// Forgets a suspicion (after a refinement dismissed or applied it).
+    /// Forgets a suspicion (after a refinement dismissed or applied it);
+    /// the sequential test starts over on the deployed value.
     pub fn reset_suspicion(&mut self) {
         self.detector = DriftDetector::new(self.cfg.drift);
+        self.sequential.rearm();
+    }
+
+    /// Takes a change the sequential test found as the suspicion: only
+    /// windows that could see it clear it.
+    pub fn suspect_change(&mut self, change: nalgebra::Vector3<f64>) {
+        self.detector.suspect_change(change);
+    }
+
+    /// The sequential test over the pairs completed since the last call.
+    /// Once it has alarmed it waits for the suspicion to be resolved, and
+    /// starts over when the window tests clear it.
+    pub fn poll_change(&mut self) -> Option<ChangeAlarm> {
+        if !self.cfg.sequential.enabled {
+            return None;
+        }
+        if self.sequential.latched() && !self.detector.suspect() {
+            self.sequential.rearm();
+        }
+        // Only the tail the test has not consumed, with a sample before it.
+        let from = self.sequential.needs_from();
+        let tail = |h: &HistoryBuf<TrajSample, HISTORY>| -> Vec<TrajSample> {
+            let before = h.oldest_ordered().take_while(|s| s.stamp_ns < from).count();
+            h.oldest_ordered().skip(before.saturating_sub(1)).copied().collect()
+        };
+        let (r, t) = (tail(&self.reference), tail(&self.target));
+        let alarm = self.sequential.update(&r, &t, &self.deployed, &self.cfg.pairs);
+        let st = self.sequential.state;
+        tracing::trace!(
+            stamp_ns = r.last().map_or(0, |s| s.stamp_ns),
+            d2 = st.statistic,
+            threshold = st.threshold,
+            dof = st.dof,
+            "sequential"
+        );
+        alarm
+    }
+
+    /// The sequential test's strongest change time so far.
+    pub fn sequential_state(&self) -> crate::handeye::sequential::SequentialState {
+        self.sequential.state
     }
 
     /// Restores a suspicion (state resumed after a restart).
@@ -130,6 +185,7 @@ impl PairMonitor {
             s.stamp_ns = f(s.stamp_ns);
             self.target.write(s);
         }
+        self.sequential.forget_pairs();
     }
 
     /// Forgets both trajectories and the suspicion: their stamps no longer
@@ -139,6 +195,7 @@ impl PairMonitor {
         self.target.clear();
         self.next_decision_ns = None;
         self.reset_suspicion();
+        self.sequential.forget();
     }
 
     /// Adds a reference sample; out-of-order samples are ignored (false).

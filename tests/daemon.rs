@@ -1,13 +1,16 @@
-//! The daemon and its publishers as separate processes over iceoryx2. Every
-//! test has its own iceoryx2 prefix and service root, so tests run in
-//! parallel and never meet a daemon running on the machine.
+//! The daemon and its publishers as separate processes over iceoryx2: what
+//! needs processes (IPC, signals, the store under SIGKILL, publishers and
+//! clocks coming and going). The decisions themselves are tested
+//! in-process (`monitor.rs`). Every test has its own iceoryx2 prefix and
+//! service root, so tests run in parallel and never meet a daemon running
+//! on the machine.
 
 mod common;
 
 use common::TempDir;
 use selfcal::config::Config;
 use selfcal::daemon::{DaemonState, Mode, SensorConfig};
-use selfcal::sim::{trajectory::PathKind, SimOptions};
+use selfcal::sim::SimOptions;
 use selfcal::store::Store;
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
@@ -270,165 +273,6 @@ fn a_version_deployed_while_running_is_the_one_tested() {
         logtext.contains("following a version deployed by someone else") && logtext.contains(&format!("version={}", v.version)),
         "{logtext}"
     );
-}
-
-#[test]
-fn straight_drive_gives_no_xy_alert() {
-    let _turn = wall_clock();
-    let tmp = TempDir::new("straight");
-    let o = SimOptions {
-        duration_s: 30.0,
-        path: PathKind::Straight,
-        ..SimOptions::default()
-    };
-    // Deployed rear wrong in x and y only: a straight drive cannot see it.
-    let mut s = sensors(&o, true);
-    s[1].extrinsic.x += 0.3;
-    s[1].extrinsic.y -= 0.2;
-    let rec = drive(&tmp, &o);
-    let cfg = config(tmp.path(), "straight", Mode::Shadow, s);
-    let _domain = Domain(cfg.clone());
-    let log = drive_daemon(tmp.path(), &cfg, &rec, "4");
-    let p = state(tmp.path()).pairs["front-rear"].clone();
-    assert!(p.decisions > 5, "{p:?}");
-    assert_eq!(p.alerts, 0, "{p:?}\n{}", std::fs::read_to_string(&log).unwrap());
-}
-
-/// A rear whose stamps run 50 ms late, the truth deployed. On the raw
-/// stamps the drift test's rotation gate rejects every turn, so no window
-/// is excited and no refit runs (the version that timed the clock in the
-/// refits never timed it). The pair thread times it on its longer tracks,
-/// corrects the stamps as they arrive, and those its windows hold, and
-/// saves the offset; the windows after it agree with the truth.
-#[test]
-fn a_late_clock_is_timed_corrected_and_saved() {
-    let _turn = wall_clock();
-    let tmp = TempDir::new("clock");
-    // The first simulator's rigid vehicle: on a body on its springs the
-    // offset's σ from the yaw increments is 4.9 ms, not under 2 ms.
-    let mut o = common::rigid_classic(SimOptions {
-        duration_s: 180.0,
-        seed: 5,
-        ..SimOptions::default()
-    });
-    o.sensors[1].clock_error_s = 0.05;
-    let s = sensors(&o, true);
-    let rec = drive(&tmp, &o);
-    let cfg = config(tmp.path(), "clock", Mode::Shadow, s);
-    let _domain = Domain(cfg.clone());
-    let log = drive_daemon(tmp.path(), &cfg, &rec, "3");
-    let text = std::fs::read_to_string(&log).unwrap();
-    let p = state(tmp.path()).pairs["front-rear"].clone();
-    let c = p.clock.unwrap_or_else(|| panic!("no clock offset saved: {p:?}\n{text}"));
-    assert!((c.offset_s - 0.05).abs() < 2e-3 && c.std_s < 2e-3, "{c:?}");
-    assert!(p.refinements > 0, "{p:?}");
-    assert_eq!(p.alerts, 0, "{p:?}\n{text}");
-    // The windows are re-stamped, not dropped: an excited window is refitted
-    // at the next refit period (here 2 s after the correction). Dropped, as
-    // before, the window refilled for 51 s and the first refit came 60 s
-    // after it, at this drive's next turns.
-    let stamp = |l: &str| l.split("stamp_ns=").nth(1)?.split(' ').next()?.parse::<u64>().ok();
-    let mut lines = text.lines().skip_while(|l| !l.contains("clock is off"));
-    let fixed = lines
-        .next()
-        .and_then(stamp)
-        .unwrap_or_else(|| panic!("no correction logged:\n{text}"));
-    let refit = lines.find(|l| l.contains("window estimate")).and_then(stamp);
-    assert!(
-        refit.is_some_and(|t| t < fixed + 25_000_000_000),
-        "correction at {fixed}, next refit at {refit:?}\n{text}"
-    );
-}
-
-/// A knock in pitch alone: the motion test cannot see it, and the refits
-/// determine pitch only now and then (the road model flags it on short or
-/// bumpy stretches). The refits that could see it must confirm it (a
-/// refit with pitch flagged neither counts nor breaks the run); before
-/// `confirm::RefitRun`, each of those restarted the run and 180 s of this
-/// drive gave no alert. In active mode the knock is written to pitch, and
-/// the other DoF stay near their (true) deployed values.
-#[test]
-fn a_pitch_knock_is_confirmed_by_the_refits_that_saw_it() {
-    let _turn = wall_clock();
-    let tmp = TempDir::new("pitch");
-    let knock = selfcal::geometry::PoseDeg {
-        pitch_deg: 0.5,
-        ..Default::default()
-    };
-    let o = SimOptions {
-        duration_s: 200.0,
-        seed: 5,
-        change: Some((30.0, knock)),
-        ..SimOptions::default()
-    };
-    let s = sensors(&o, true);
-    let truth_after = selfcal::geometry::PoseDeg::from_iso(&(s[0].extrinsic.to_iso().inverse() * s[1].extrinsic.to_iso() * knock.to_iso()));
-    let rec = drive(&tmp, &o);
-    let rear_after = selfcal::geometry::PoseDeg::from_iso(&(s[1].extrinsic.to_iso() * knock.to_iso()));
-    let cfg = config(tmp.path(), "pitch", Mode::Active, s);
-    let _domain = Domain(cfg.clone());
-    let log = drive_daemon(tmp.path(), &cfg, &rec, "4");
-    let p = state(tmp.path()).pairs["front-rear"].clone();
-    let log = std::fs::read_to_string(&log).unwrap();
-    assert!(p.alerts >= 1, "{p:?}\n{log}");
-    let a = p.last_alert_pose.unwrap();
-    // The alerted estimate has the knocked pitch, and nothing else moved.
-    assert!((a.pitch_deg - truth_after.pitch_deg).abs() < 0.05, "{a:?} vs {truth_after:?}");
-    assert!((a.roll_deg - truth_after.roll_deg).abs() < 0.05, "{a:?} vs {truth_after:?}");
-    assert!((a.x - truth_after.x).hypot(a.y - truth_after.y) < 0.02, "{a:?} vs {truth_after:?}");
-    // Written: the pitch, to a few hundredths; the rest where the deployed
-    // (true) value was, or where the window's estimate puts it (written
-    // only where it is expected nearer the truth, `confirm::applied_dofs`:
-    // measured 0 mm / 0.000° here, and x, y 9.7 mm off when every
-    // determined DoF was written; the bound is the estimate's accuracy).
-    let cur = Store::open(&tmp.path().join("store")).unwrap().current().unwrap().unwrap();
-    let r = cur.sensors["rear"];
-    assert!(cur.version >= 2, "{cur:?}\n{log}");
-    // On the body on its springs the window's vertical is good to a few
-    // hundredths (measured 0.026° and 0.031°), the 0.05° bar.
-    assert!((r.pitch_deg - rear_after.pitch_deg).abs() < 0.05, "{r:?} vs {rear_after:?}");
-    assert!((r.roll_deg - rear_after.roll_deg).abs() < 0.05, "{r:?} vs {rear_after:?}");
-    assert!((r.x - rear_after.x).hypot(r.y - rear_after.y) < 0.015, "{r:?} vs {rear_after:?}");
-    // (z measured 5.3 mm off on the body on its springs; the bar is 2 cm.)
-    assert!((r.z - rear_after.z).abs() < 0.01, "{r:?} vs {rear_after:?}");
-    assert!((r.yaw_deg - rear_after.yaw_deg).abs() < 0.02, "{r:?} vs {rear_after:?}");
-}
-
-/// Shadow mode, the truth deployed, the rear yawed 0.3° at 45 s: alerted
-/// once, with the knock's yaw. Before the refits of a suspicion used the
-/// data since its change point, the alert carried a yaw blending both
-/// mounts (+0.16° in a 3× replay, where a second alert followed 25 s
-/// later; this test fails on that daemon); with them but the old
-/// persistence test, a second alert came 2 s after the first, on a pitch
-/// the first had not determined.
-#[test]
-fn a_yaw_knock_in_shadow_mode_is_alerted_once_with_its_yaw() {
-    let _turn = wall_clock();
-    let tmp = TempDir::new("yawknock");
-    let knock = selfcal::geometry::PoseDeg {
-        yaw_deg: 0.3,
-        ..Default::default()
-    };
-    let o = SimOptions {
-        duration_s: 120.0,
-        seed: 5,
-        change: Some((45.0, knock)),
-        ..SimOptions::default()
-    };
-    let s = sensors(&o, true);
-    let truth_after = selfcal::geometry::PoseDeg::from_iso(&(s[0].extrinsic.to_iso().inverse() * s[1].extrinsic.to_iso() * knock.to_iso()));
-    let rec = drive(&tmp, &o);
-    let cfg = config(tmp.path(), "yawknock", Mode::Shadow, s);
-    let _domain = Domain(cfg.clone());
-    let log = drive_daemon(tmp.path(), &cfg, &rec, "4");
-    let p = state(tmp.path()).pairs["front-rear"].clone();
-    let log = std::fs::read_to_string(&log).unwrap();
-    assert_eq!(p.alerts, 1, "{p:?}\n{log}");
-    let a = p.last_alert_pose.unwrap();
-    let dyaw = selfcal::geometry::wrap_angle((a.yaw_deg - truth_after.yaw_deg).to_radians()).to_degrees();
-    assert!(dyaw.abs() < 0.05, "{a:?} vs {truth_after:?}\n{log}");
-    // Shadow mode never writes the store.
-    assert!(Store::open(&tmp.path().join("store")).unwrap().current().unwrap().is_none());
 }
 
 #[test]
@@ -710,27 +554,6 @@ fn a_clock_step_of_one_sensor_is_taken_off_its_stamps() {
     eprintln!("decisions {}, alerts {}", pair.decisions, pair.alerts);
     assert!(pair.decisions >= 12, "{} decisions\n{logtext}", pair.decisions);
     assert_eq!(pair.alerts, 0, "{logtext}");
-}
-
-/// Ten minutes of driving with the right extrinsic deployed: not one alert
-/// (false-alarm rate 1e-4 per test, ~600 tests, hysteresis 3). Replayed at
-/// 6× so the test takes about two minutes.
-#[test]
-fn ten_minutes_without_drift_give_no_alert() {
-    let _turn = wall_clock();
-    let tmp = TempDir::new("tenmin");
-    let o = SimOptions {
-        duration_s: 600.0,
-        seed: 11,
-        ..SimOptions::default()
-    };
-    let rec = drive(&tmp, &o);
-    let cfg = config(tmp.path(), "tenmin", Mode::Shadow, sensors(&o, true));
-    let _domain = Domain(cfg.clone());
-    let log = drive_daemon(tmp.path(), &cfg, &rec, "6");
-    let p = state(tmp.path()).pairs["front-rear"].clone();
-    assert!(p.decisions >= 400, "{p:?}");
-    assert_eq!(p.alerts, 0, "{p:?}\n{}", std::fs::read_to_string(&log).unwrap());
 }
 
 /// Three sensors in active mode: each pair applies its own target, and no

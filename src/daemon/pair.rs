@@ -1,46 +1,25 @@
-//! One pair thread of the daemon: the target's track against the
-//! reference's, the method run on a moving window.
-//!
-//! [`Pair::step`] is the loop's body and reads as the procedure: take the
-//! tracks' updates, time the target's clock, follow a version deployed by
-//! someone else, re-level the planar extrinsic under test, and hand each
-//! decision of the motion monitor to [`Pair::decide`]:
-//!
-//! 1. place the change point (the first positive test, less a margin);
-//! 2. when the window is excited and a refit is due, re-estimate on the
-//!    data after it (`calibrate_pair`, the offline command's pipeline);
-//! 3. a confirmed change being applied (active mode): write what the
-//!    estimate determined better than the deployed value;
-//! 4. otherwise: confirm the drift (alert), or dismiss the suspicion.
+//! One pair thread of the daemon: the adapter around the pair's
+//! [`PairPolicy`]. It takes the sensor threads' messages, follows the
+//! store, carries out the policy's actions (alerts on iceoryx2, applies
+//! into the store) and publishes the estimate on the wall clock.
 
-use super::{LiveCounters, Mode, PairState, SensorConfig, TrackMsg, CLOCK_TRACK, POLL, STATE_FILE};
-use crate::calibrate::{
-    calibrate_pair, nominal_ground, planar_of, CalibrationConfig, CalibrationResult, Method, SensorData, SensorInfo, Status,
-};
-use crate::confirm::{RefitRun, RefitTest};
+use super::policy::{Action, PairPolicy};
+use super::{LiveCounters, PairState, TrackMsg, POLL, STATE_FILE};
 use crate::daemon::Config;
 use crate::error::{Error, Result};
-use crate::geometry::{wrap_angle, PoseDeg, Se2};
-use crate::handeye::clock::{clock_offset, shifted, shifted_ns, ClockOffset};
-use crate::handeye::drift::{chi2_quantile, chi2_survival};
-use crate::handeye::pairs::travelled;
-use crate::handeye::TrajSample;
+use crate::geometry::PoseDeg;
 use crate::ipc::{self, messages as msg, AlertService, EstimateService, EventNotifier, EventService, Ipc};
-use crate::monitor::{Decision, PairMonitor, HISTORY};
-use crate::preprocess::ground::GroundEstimate;
-use crate::refine::{ScanSample, SurfaceSnapshot};
 use crate::store::Store;
-use crate::track::PoseSource;
-use crate::vertical::summarize;
 use crossbeam_channel::{Receiver, Sender};
 use iceoryx2::node::Node;
 use iceoryx2::port::publisher::Publisher;
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-/// The loop of one pair: `Pair::step` until `stop`, then the state saved.
+/// The loop of one pair: messages in, the policy's step, its actions out,
+/// until `stop`; then the state saved.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn pair_thread(
     cfg: &Config,
@@ -63,26 +42,98 @@ pub(super) fn pair_thread(
         }
     };
     let _ = ready.send(Ok(()));
-    let mut pair = Pair::new(cfg, ti, name, deployed_sensors, st, store);
+    let deployed_version = store.lock().ok().and_then(|s| s.current().ok().flatten()).map_or(0, |v| v.version);
+    let mut policy = PairPolicy::new(cfg, ti, name, deployed_sensors, deployed_version, st);
+    let mut complaints = StoreComplaints::default();
+    let mut next_store_check = Instant::now();
     let mut next_publish = Instant::now();
     let save_period = Duration::from_secs_f64(cfg.daemon.state_period_s.max(1.0));
     let mut next_save = Instant::now() + save_period;
     while !stop.load(Ordering::Relaxed) {
-        pair.step(&rx_ref, &rx_tgt, &ports)?;
+        receive(&mut policy, &rx_ref, &rx_tgt);
+        // A version someone else deployed: once a second, a file read.
+        if Instant::now() >= next_store_check {
+            next_store_check = Instant::now() + Duration::from_secs(1);
+            let (r, t) = policy.sensors();
+            let sensors = [r.name.as_str(), t.name.as_str()];
+            if let Some(v) = newer_deployed(store, policy.name(), sensors, policy.deployed_version(), &mut complaints) {
+                policy.follow(v);
+            }
+        }
+        for action in policy.step() {
+            carry_out(&mut policy, action, &ports, store)?;
+        }
         if Instant::now() >= next_publish {
             next_publish += Duration::from_secs_f64(cfg.daemon.estimate_period_s.max(0.05));
             if next_publish < Instant::now() {
                 next_publish = Instant::now();
             }
-            pair.publish(&ports, &live[0], &live[ti]);
+            let e = policy.estimate_message(live[0].get(), live[ti].get());
+            if let Err(e) = ports.estimate.send_copy(e) {
+                tracing::warn!("estimate publish failed: {e:?}");
+            }
         }
         if Instant::now() >= next_save {
             next_save = Instant::now() + save_period;
-            pair.save();
+            save(store, policy.name(), policy.state());
         }
     }
-    pair.save();
-    Ok(pair.st)
+    save(store, policy.name(), policy.state());
+    Ok(policy.state().clone())
+}
+
+/// Waits up to `POLL` for the sensor threads' messages and hands them all over.
+fn receive(policy: &mut PairPolicy, rx_ref: &Receiver<TrackMsg>, rx_tgt: &Receiver<TrackMsg>) {
+    let mut got = Vec::new();
+    crossbeam_channel::select! {
+        recv(rx_ref) -> m => if let Ok(m) = m { got.push((true, m)) },
+        recv(rx_tgt) -> m => if let Ok(m) = m { got.push((false, m)) },
+        default(POLL) => {},
+    }
+    got.extend(rx_ref.try_iter().map(|m| (true, m)));
+    got.extend(rx_tgt.try_iter().map(|m| (false, m)));
+    for (is_ref, m) in got {
+        policy.take(is_ref, m);
+    }
+}
+
+/// One action of the policy: an alert published, an apply committed.
+fn carry_out(policy: &mut PairPolicy, action: Action, ports: &Ports, store: &Mutex<Store>) -> Result<()> {
+    match action {
+        Action::Alert(a) => {
+            if let Err(e) = ports.alert.send_copy(a) {
+                tracing::error!("alert publish failed: {e:?}");
+            }
+            let _ = ports.alert_event.notify();
+        }
+        Action::Apply {
+            reference,
+            target,
+            pose,
+            reason,
+        } => {
+            let committed = store
+                .lock()
+                .map_err(|_| Error::Internal("store lock poisoned".into()))?
+                .commit_sensor(&reference, &target, pose, &reason);
+            match committed {
+                Ok(v) => policy.committed(&v),
+                Err(e) => policy.commit_failed(&e),
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Writes a pair's state into `state.json`, beside the other pairs'.
+fn save(store: &Mutex<Store>, name: &str, st: &PairState) {
+    if let Ok(s) = store.lock() {
+        let mut all: super::DaemonState = s.read_json(STATE_FILE).ok().flatten().unwrap_or_default();
+        all.pairs.insert(name.to_string(), st.clone());
+        if let Err(e) = s.write_json(STATE_FILE, &all) {
+            tracing::warn!("could not save the daemon state: {e}");
+        }
+    }
 }
 
 /// The pair's iceoryx2 ports. Fields drop in order: the ports before
@@ -112,873 +163,11 @@ impl Ports {
     }
 }
 
-/// The bounded window one pair thread holds of each sensor.
-#[derive(Default)]
-struct Window {
-    grounds: Vec<(u64, GroundEstimate)>,
-    /// Ground fits the track rejected: stamp, height, roll, pitch.
-    ground_rejected: Vec<(u64, [f64; 3])>,
-    snapshots: Vec<SurfaceSnapshot>,
-    /// Scans for the refinement, over the monitor's history.
-    scans: VecDeque<ScanSample>,
-    newest_ns: u64,
-}
-
-impl Window {
-    fn push(&mut self, m: &TrackMsg, snapshots_kept: usize) {
-        if let Some(g) = m.update.ground {
-            if self.grounds.len() >= HISTORY {
-                self.grounds.remove(0);
-            }
-            self.grounds.push((m.update.stamp_ns, g));
-        }
-        if let Some(g) = m.update.ground_rejected {
-            if self.ground_rejected.len() >= HISTORY {
-                self.ground_rejected.remove(0);
-            }
-            self.ground_rejected.push((m.update.stamp_ns, g));
-        }
-        if let Some(s) = &m.snapshot {
-            if self.snapshots.len() >= snapshots_kept.max(1) {
-                self.snapshots.remove(0);
-            }
-            self.snapshots.push(s.clone());
-        }
-        if let Some(s) = &m.scan {
-            let horizon = (HISTORY as f64 / 10.0 * 1e9) as u64;
-            while self.scans.front().is_some_and(|f| f.stamp_ns + horizon < s.stamp_ns) {
-                self.scans.pop_front();
-            }
-            self.scans.push_back(s.clone());
-        }
-        self.newest_ns = self.newest_ns.max(m.update.stamp_ns);
-    }
-
-    /// Moves every stamp held through `f` (a clock offset resolved later).
-    fn restamp(&mut self, f: impl Fn(u64) -> u64) {
-        self.grounds.iter_mut().for_each(|(t, _)| *t = f(*t));
-        self.ground_rejected.iter_mut().for_each(|(t, _)| *t = f(*t));
-        self.snapshots.iter_mut().for_each(|s| s.0 = f(s.0));
-        self.scans.iter_mut().for_each(|s| s.stamp_ns = f(s.stamp_ns));
-        self.newest_ns = f(self.newest_ns);
-    }
-
-    /// The window from `from_ns` on, as the pair stage takes it.
-    fn data(&self, traj: Vec<TrajSample>, from_ns: u64) -> SensorData {
-        // The ground fits are kept by count, not time, and span longer than
-        // the trajectory when some are rejected: the ones before its first
-        // pose describe a stretch (perhaps a mount) the window has no poses for.
-        let from_ns = from_ns.max(traj.first().map_or(0, |s| s.stamp_ns));
-        SensorData {
-            predicted: traj.iter().filter(|s| !s.ok).count() as u64,
-            traj,
-            grounds: self.grounds.iter().filter(|(t, _)| *t >= from_ns).copied().collect(),
-            // Over the span the kept ground fits cover, so the two sets compare.
-            ground_rejected: {
-                let since = from_ns.max(self.grounds.first().map_or(0, |(t, _)| *t));
-                self.ground_rejected.iter().filter(|(t, _)| *t >= since).map(|(_, g)| *g).collect()
-            },
-            snapshots: self.snapshots.iter().filter(|(t, ..)| *t >= from_ns).cloned().collect(),
-            scans: self.scans.iter().filter(|s| s.stamp_ns >= from_ns).cloned().collect(),
-            cloud: Vec::new(),
-        }
-    }
-}
-
-/// An estimate and how it compares with the deployed extrinsic.
-struct Verdict {
-    pose: PoseDeg,
-    std: PoseDeg,
-    status: Status,
-    observable: [bool; 6],
-    /// (x, y, yaw) block with its correlations.
-    planar_cov: [[f64; 3]; 3],
-}
-
-/// One refit of the window and its test of the deployed extrinsic.
-struct Refit {
-    res: CalibrationResult,
-    /// The DoF it determined (x, y, z, roll, pitch, yaw) and their indices.
-    observable: [bool; 6],
-    idx: Vec<usize>,
-    /// Estimate − deployed, its σ, and the variance of the difference.
-    delta: [f64; 6],
-    sd: [f64; 6],
-    var: [f64; 6],
-    /// Its status allows a verdict at all.
-    usable: bool,
-    test: RefitTest,
-}
-
-/// What the pair knows of a change: where it began, and what of it is
-/// still to be written.
-#[derive(Default)]
-struct Change {
-    /// Estimates use data from here on: data from before a confirmed
-    /// change describe another mount.
-    epoch_from: u64,
-    /// The change point of a suspicion: the first positive test, less
-    /// `change_margin_s`.
-    segment_from: Option<u64>,
-    /// Active mode: a confirmed change waits for the epoch's estimate.
-    pending_apply: bool,
-    /// A version has been written for it; retries wait a refit period.
-    partially_applied: bool,
-    /// DoF an alert found changed that no post-change estimate has determined yet.
-    pending_dofs: [bool; 6],
-    /// The run of refits that saw a drift the motion test does not cover.
-    refits: RefitRun,
-}
-
-impl Change {
-    /// Forgets a suspicion and an apply in progress (not the epoch): they
-    /// were about a deployed value or stamps no longer current, or done.
-    fn forget(&mut self) {
-        self.segment_from = None;
-        self.pending_apply = false;
-        self.partially_applied = false;
-        self.pending_dofs = [false; 6];
-        self.refits.reset();
-    }
-}
-
-/// The last alert this run published (`PairState::last_alert_pose` is its value).
-struct LastAlert {
-    at: Instant,
-    /// The DoF it determined and their σ.
-    determined: [bool; 6],
-    sd: [f64; 6],
-    /// Its estimate has been written (active mode): a drift against the
-    /// deployed value is then a new change, whatever the alert said.
-    /// Without this, a knock after an applied correction was taken for the
-    /// old drift persisting: its first confirming refit (d² 51.6 > 28.4)
-    /// was within the persistence test's doubled variance of the last
-    /// alert, and the demo's knock was alerted 19.4 s after it, not
-    /// 16.3–16.4 s (two runs, before the segment rule).
-    deployed: bool,
-}
-
 /// What the store check last complained about, so each is said once.
 #[derive(Default)]
 struct StoreComplaints {
     unreadable: Option<String>,
     refused: Option<u32>,
-}
-
-/// One pair's state between steps.
-struct Pair<'a> {
-    cfg: &'a Config,
-    reference: &'a SensorConfig,
-    target: &'a SensorConfig,
-    name: String,
-    name_bytes: [u8; msg::PAIR_NAME_LEN],
-    store: &'a Mutex<Store>,
-    /// The window's calibration settings (see `Pair::new`).
-    window_cal: CalibrationConfig,
-    /// The deployed value's σ per DoF, from the drift test's settings.
-    cov_deployed: [f64; 6],
-    st: PairState,
-
-    deployed_sensors: BTreeMap<String, PoseDeg>,
-    /// T_ref_target of `deployed_sensors`.
-    deployed: PoseDeg,
-    deployed_version: u32,
-    next_store_check: Instant,
-    complaints: StoreComplaints,
-
-    monitor: PairMonitor,
-    reference_window: Window,
-    target_window: Window,
-    /// The last minutes of both tracks, on corrected stamps, for the clock.
-    clock_tracks: (VecDeque<TrajSample>, VecDeque<TrajSample>),
-    next_clock_ns: u64,
-    /// How far the target's time base is ahead of the reference's from
-    /// clock steps (ns, as the sensor threads measured them), taken off
-    /// its stamps at the door, before the clock offset. Not saved: a step
-    /// is in the drive, the offset is in the setup.
-    stepped_ns: i64,
-
-    change: Change,
-    next_refit_ns: u64,
-    last_alert: Option<LastAlert>,
-
-    /// What is published: the motion test's last statistic and threshold,
-    /// the last refit's estimate.
-    last_test: Option<(f64, f64)>,
-    estimate: Option<Verdict>,
-}
-
-impl<'a> Pair<'a> {
-    fn new(
-        cfg: &'a Config,
-        ti: usize,
-        name: String,
-        deployed_sensors: BTreeMap<String, PoseDeg>,
-        mut st: PairState,
-        store: &'a Mutex<Store>,
-    ) -> Self {
-        let deployed_version = store.lock().ok().and_then(|s| s.current().ok().flatten()).map_or(0, |v| v.version);
-        let mut monitor = PairMonitor::new(Se2::IDENTITY, cfg.monitor);
-        monitor.restore_suspicion(st.suspect);
-        // The target's clock (`st.clock`), corrected as its messages arrive, by what the
-        // last minutes of both tracks resolved (`clock_tracks`, on the corrected
-        // stamps, measure what is left). Correcting at the door, not per
-        // window, because every consumer pairs by stamp: the drift test's
-        // motion pairs too, whose rotation gate rejects every turn at 50 ms
-        // (no window excited, so no refit, ever). A clock does not move with
-        // the mount: the offset spans epochs, and restarts (`state.json`).
-        st.clock = st.clock.filter(|c| c.applied);
-        if let Some(c) = st.clock {
-            tracing::info!(pair = %name, offset_ms = c.offset_s * 1e3, std_ms = c.std_s * 1e3, "the target's stamps are corrected by the clock offset saved in the state");
-        }
-        // The window's estimates without the hand-eye's block jackknife: until
-        // a change is confirmed, a window straddles it, and blocks before and
-        // after a knock disagree by the knock. The jackknife would report that
-        // as noise and leave the knocked DoF undetermined (measured: the demo's
-        // knock alerted 40 s after it instead of 16 s, and not applied); the
-        // drift test and the epochs are what handle a change here. For the
-        // same reason a refinement refused by the hand-eye does not widen its
-        // σ here: the maps and the pairs of a straddling window disagree by the
-        // knock (with the widening the demo's knock was alerted 31 s after it,
-        // not 17 s).
-        let window_cal = CalibrationConfig {
-            handeye: crate::handeye::HandEyeConfig {
-                jackknife_blocks: 0,
-                ..cfg.calibration.handeye
-            },
-            refine: crate::refine::RefineConfig {
-                refusal_widens: false,
-                ..cfg.calibration.refine
-            },
-            ..cfg.calibration
-        };
-        let d = cfg.monitor.drift;
-        let (m, deg) = (d.deployed_sigma_m, d.deployed_sigma_deg);
-        let (reference, target) = (&cfg.sensors[0], &cfg.sensors[ti]);
-        Pair {
-            cfg,
-            reference,
-            target,
-            name_bytes: msg::encode_name(&name).unwrap_or([0; msg::PAIR_NAME_LEN]),
-            name,
-            store,
-            window_cal,
-            cov_deployed: [m, m, m, deg, deg, deg],
-            st,
-            deployed: t_ref_target(reference, target, &deployed_sensors),
-            deployed_sensors,
-            deployed_version,
-            next_store_check: Instant::now(),
-            complaints: StoreComplaints::default(),
-            monitor,
-            reference_window: Window::default(),
-            target_window: Window::default(),
-            clock_tracks: (VecDeque::with_capacity(CLOCK_TRACK), VecDeque::with_capacity(CLOCK_TRACK)),
-            next_clock_ns: 0,
-            stepped_ns: 0,
-            change: Change::default(),
-            next_refit_ns: 0,
-            last_alert: None,
-            last_test: None,
-            estimate: None,
-        }
-    }
-
-    /// A sensor as the pair stage takes it, at its deployed extrinsic.
-    fn info(&self, s: &SensorConfig) -> SensorInfo {
-        SensorInfo {
-            name: s.name.clone(),
-            nominal: self.deployed_sensors.get(&s.name).copied().unwrap_or(s.extrinsic),
-        }
-    }
-
-    /// T_ref_target of vehicle-frame extrinsics.
-    fn t_ref_target(&self, sensors: &BTreeMap<String, PoseDeg>) -> PoseDeg {
-        t_ref_target(self.reference, self.target, sensors)
-    }
-
-    /// One turn of the loop: waits up to `POLL` for track updates.
-    fn step(&mut self, rx_ref: &Receiver<TrackMsg>, rx_tgt: &Receiver<TrackMsg>, ports: &Ports) -> Result<()> {
-        self.receive(rx_ref, rx_tgt);
-        self.time_clock();
-        self.follow_store();
-        self.relevel();
-        if let Some(d) = self.monitor.poll() {
-            self.decide(&d, ports)?;
-            self.st.suspect = self.monitor.is_suspect();
-        }
-        Ok(())
-    }
-
-    /// Takes what the sensor threads sent, the target's stamps corrected by
-    /// the clock offset.
-    fn receive(&mut self, rx_ref: &Receiver<TrackMsg>, rx_tgt: &Receiver<TrackMsg>) {
-        let mut got = Vec::new();
-        crossbeam_channel::select! {
-            recv(rx_ref) -> m => if let Ok(m) = m { got.push((true, m)) },
-            recv(rx_tgt) -> m => if let Ok(m) = m { got.push((false, m)) },
-            default(POLL) => {},
-        }
-        got.extend(rx_ref.try_iter().map(|m| (true, m)));
-        got.extend(rx_tgt.try_iter().map(|m| (false, m)));
-        for (is_ref, mut m) in got {
-            if let Some(step) = m.restarted {
-                // A step of one sensor's clock leaves the two in different
-                // time bases; a step of both (one host clock) cancels here.
-                self.stepped_ns += if is_ref { -step } else { step };
-                self.clock_stepped(if is_ref { self.reference } else { self.target }, step);
-            }
-            // The target's stamps onto the reference's clock: its steps,
-            // then its offset, in one move.
-            let late_ns = if is_ref {
-                0
-            } else {
-                self.stepped_ns + self.st.clock.map_or(0, |c| (c.offset_s * 1e9).round() as i64)
-            };
-            if late_ns != 0 {
-                m.update.stamp_ns = shifted_ns(m.update.stamp_ns, late_ns);
-                if let Some(sn) = &mut m.snapshot {
-                    sn.0 = shifted_ns(sn.0, late_ns);
-                }
-                if let Some(sc) = &mut m.scan {
-                    sc.stamp_ns = shifted_ns(sc.stamp_ns, late_ns);
-                }
-            }
-            let s = TrajSample {
-                stamp_ns: m.update.stamp_ns,
-                pose: m.update.pose,
-                cov: m.update.cov,
-                ok: m.update.source != PoseSource::Predicted,
-            };
-            let kept = self.cfg.daemon.snapshots_kept;
-            let (track, fresh) = if is_ref {
-                self.reference_window.push(&m, kept);
-                (&mut self.clock_tracks.0, self.monitor.push_reference(s))
-            } else {
-                self.target_window.push(&m, kept);
-                (&mut self.clock_tracks.1, self.monitor.push_target(s))
-            };
-            if fresh {
-                if track.len() == CLOCK_TRACK {
-                    track.pop_front();
-                }
-                track.push_back(s);
-            }
-        }
-    }
-
-    /// A sensor's clock stepped back, and its thread restarted the track
-    /// on the new stamps: everything held on the old ones is dropped (the
-    /// windows, both histories, the clock's tracks, the epoch and any
-    /// suspicion), as it can no longer be paired by stamp. What belongs to
-    /// the setup stays: the deployed value, the counters, the target's
-    /// clock offset. When both sensors share the clock that stepped, this
-    /// runs once for each, a scan or so apart. The step itself is taken off
-    /// the target's later stamps (`stepped_ns`), so a step of one sensor's
-    /// clock alone still pairs; what the step's measure missed (a scan lost
-    /// at the step: a period) the clock timing then resolves.
-    fn clock_stepped(&mut self, sensor: &SensorConfig, step_ns: i64) {
-        tracing::warn!(
-            pair = %self.name,
-            sensor = %sensor.name,
-            step_s = step_ns as f64 * 1e-9,
-            target_ahead_s = self.stepped_ns as f64 * 1e-9,
-            "a clock stepped back: the pair's windows start over"
-        );
-        self.monitor.forget_history();
-        self.reference_window = Window::default();
-        self.target_window = Window::default();
-        self.clock_tracks.0.clear();
-        self.clock_tracks.1.clear();
-        self.next_clock_ns = 0;
-        self.next_refit_ns = 0;
-        self.change = Change::default();
-    }
-
-    /// The clock, every refit period, excited or not. A newly resolved
-    /// offset moves every later target stamp: what the windows hold on
-    /// the old stamps starts a new epoch, as after a confirmed change.
-    fn time_clock(&mut self) {
-        let now = self.reference_window.newest_ns;
-        if !self.window_cal.clock.enabled || now < self.next_clock_ns {
-            return;
-        }
-        self.next_clock_ns = now + (self.cfg.daemon.refit_period_s.max(1.0) * 1e9) as u64;
-        let left = clock_offset(
-            self.clock_tracks.0.make_contiguous(),
-            self.clock_tracks.1.make_contiguous(),
-            &self.window_cal.clock,
-        );
-        let Some(r) = left.filter(|r| r.applied) else { return };
-        let total = ClockOffset {
-            offset_s: self.st.clock.map_or(0.0, |c| c.offset_s) + r.offset_s,
-            ..r
-        };
-        tracing::warn!(pair = %self.name, stamp_ns = now, offset_ms = total.offset_s * 1e3, std_ms = total.std_s * 1e3, "the target's clock is off: its stamps are corrected, those held too, from here on");
-        // What the windows hold is re-stamped, not dropped: dropped, the
-        // pair saw nothing for a window's length (51 s) after a correction.
-        // Verdicts taken on the old stamps are not kept.
-        let fix = |t: u64| shifted(t, r.offset_s);
-        self.clock_tracks.1.iter_mut().for_each(|s| s.stamp_ns = fix(s.stamp_ns));
-        self.monitor.restamp_target(fix);
-        self.monitor.reset_suspicion();
-        self.target_window.restamp(fix);
-        self.st.clock = Some(total);
-        self.change.forget();
-    }
-
-    /// A version someone else deployed (`selfcal store rollback`, an
-    /// operator's commit, another pair's apply) is what perception now
-    /// uses, so it is what this pair tests from now on. Once a second: a
-    /// file read, against a decision about every second.
-    fn follow_store(&mut self) {
-        if Instant::now() < self.next_store_check {
-            return;
-        }
-        self.next_store_check = Instant::now() + Duration::from_secs(1);
-        let sensors = [self.reference.name.as_str(), self.target.name.as_str()];
-        let Some(v) = newer_deployed(self.store, &self.name, sensors, self.deployed_version, &mut self.complaints) else {
-            return;
-        };
-        let moved = self.t_ref_target(&v.sensors) != self.deployed;
-        self.deployed_sensors = v.sensors;
-        self.deployed = self.t_ref_target(&self.deployed_sensors);
-        self.deployed_version = v.version;
-        if moved {
-            // Suspicions and a pending apply were about the old value.
-            tracing::warn!(pair = %self.name, version = v.version, reason = %v.reason, "following a version deployed by someone else");
-            self.monitor.reset_suspicion();
-            self.change.forget();
-        }
-    }
-
-    /// The planar extrinsic under test lives in levelled frames: re-level
-    /// it with the grounds seen so far.
-    fn relevel(&mut self) {
-        let (hr, ht) = self.monitor.histories();
-        let gr =
-            summarize(&self.reference_window.grounds, travelled(&hr)).unwrap_or_else(|| nominal_ground(&self.info(self.reference).nominal));
-        let gt = summarize(&self.target_window.grounds, travelled(&ht)).unwrap_or_else(|| nominal_ground(&self.info(self.target).nominal));
-        self.monitor.set_deployed(planar_of(&self.deployed.to_iso(), &gr, &gt));
-    }
-
-    /// One decision of the motion monitor: change point, refit when due,
-    /// then apply, confirm or dismiss.
-    fn decide(&mut self, d: &Decision, ports: &Ports) -> Result<()> {
-        self.st.decisions += 1;
-        // A window that could not have seen a drift (standing, or a
-        // suspicion about DoF it did not determine) agrees with nothing.
-        if !d.test.positive && d.test.conclusive {
-            self.st.agreements += 1;
-        }
-        self.last_test = Some((d.test.statistic, d.test.threshold));
-        let now = d.stamp_ns;
-        self.place_change_point(d);
-        let from = self.estimate_from(d.suspect);
-        let excited = d.test.window.excitation.observable.iter().all(|o| *o);
-        if !(excited && self.refit_due(now, from, d.suspect)) {
-            return Ok(());
-        }
-        self.next_refit_ns = now + (self.cfg.daemon.refit_period_s.max(1.0) * 1e9) as u64;
-        self.st.refinements += 1;
-        if let Some(r) = self.refit(now, from, d.suspect) {
-            if self.change.pending_apply {
-                self.apply(&r, now, from)?;
-            } else {
-                self.confirm_or_dismiss(&r, d, now, ports);
-            }
-            self.st.estimate = Some((r.res.extrinsic, r.res.std, format!("{:?}", r.res.status)));
-            self.estimate = Some(Verdict {
-                pose: r.res.extrinsic,
-                std: r.res.std,
-                status: r.res.status,
-                observable: r.observable,
-                planar_cov: r.res.details.planar_covariance,
-            });
-        }
-        release_heap();
-        Ok(())
-    }
-
-    /// Change point: the window before the first positive test may
-    /// predate the change, so a value to deploy is estimated only on what
-    /// follows it (detection may use the whole, blended window). Only a
-    /// conclusive negative drops it: a window that saw nothing between two
-    /// positives is no evidence the change went away.
-    fn place_change_point(&mut self, d: &Decision) {
-        let c = &mut self.change;
-        if d.test.positive && c.segment_from.is_none() {
-            let margin_ns = (self.cfg.daemon.change_margin_s.max(0.0) * 1e9) as u64;
-            c.segment_from = Some(if self.st.decisions == 1 {
-                0
-            } else {
-                d.stamp_ns.saturating_sub(margin_ns)
-            });
-        } else if !d.test.positive && d.test.conclusive && !d.suspect && !c.pending_apply {
-            c.segment_from = None;
-        }
-    }
-
-    /// Where a refit's data begin. Estimates use the current epoch only. A
-    /// suspected change is tested on what followed its change point: a
-    /// window straddling it blends the two mounts and is no test of either.
-    /// (Measured on the demo: the first refit after the knock was
-    /// suspected, 12 s after it, held 18 s of the old mount, found d² 0.4
-    /// and dismissed it; the alert came 5 s later.) A short segment
-    /// determines yaw at once and x, y once it holds a turn; what it did
-    /// not determine neither confirms nor dismisses.
-    fn estimate_from(&self, suspect: bool) -> u64 {
-        let c = &self.change;
-        match c.segment_from {
-            Some(s) if suspect && !c.pending_apply => s.max(c.epoch_from),
-            _ => c.epoch_from,
-        }
-    }
-
-    /// A refit is due every refit period, on every decision while a drift
-    /// is suspected, and, for a change being applied, once the data since
-    /// the change span `min_apply_s` (then every refit period for the DoF
-    /// still awaited).
-    fn refit_due(&self, now: u64, from: u64, suspect: bool) -> bool {
-        let c = &self.change;
-        if !c.pending_apply {
-            return suspect || now >= self.next_refit_ns;
-        }
-        let first = self.monitor.histories().0.first().map_or(now, |s| s.stamp_ns);
-        let min_apply_ns = (self.cfg.daemon.min_apply_s.max(1.0) * 1e9) as u64;
-        now.saturating_sub(from.max(first)) >= min_apply_ns && (!c.partially_applied || now >= self.next_refit_ns)
-    }
-
-    /// The pair stage on the window from `from`, tested against the
-    /// deployed value. None when the estimate failed (too little data).
-    fn refit(&mut self, now: u64, from: u64, suspect: bool) -> Option<Refit> {
-        let (hr, ht) = self.monitor.histories();
-        let cut = |v: &[TrajSample]| v.iter().filter(|s| s.stamp_ns >= from).copied().collect::<Vec<_>>();
-        let (r, t) = (self.reference_window.data(cut(&hr), from), self.target_window.data(cut(&ht), from));
-        let res = match calibrate_pair(
-            &self.info(self.reference),
-            &self.info(self.target),
-            &r,
-            &t,
-            &self.window_cal,
-            Method::Full,
-        ) {
-            Ok(res) => res,
-            Err(e) => {
-                tracing::debug!(pair = %self.name, "window estimate failed: {e}");
-                return None;
-            }
-        };
-        let o = res.details.observable;
-        let observable = [o.x, o.y, o.z, o.roll, o.pitch, o.yaw];
-        let delta = pose_delta(&res.extrinsic, &self.deployed);
-        let s = &res.std;
-        let sd = [s.x, s.y, s.z, s.roll_deg, s.pitch_deg, s.yaw_deg];
-        let idx: Vec<usize> = (0..6).filter(|&i| observable[i]).collect();
-        let usable = matches!(res.status, Status::Converged | Status::InsufficientExcitation);
-        let var: [f64; 6] = std::array::from_fn(|i| sd[i].powi(2) + self.cov_deployed[i].powi(2));
-        // (While a confirmed change is being applied the run is moot; it is
-        // reset once the apply is done.)
-        let test = self
-            .change
-            .refits
-            .test(now, &delta, &var, &observable, usable, self.cfg.monitor.drift.false_alarm_rate);
-        let e = &res.extrinsic;
-        tracing::info!(
-            pair = %self.name, stamp_ns = now, suspect, pending_apply = self.change.pending_apply,
-            d2 = format!("{:.1}", test.statistic), threshold = format!("{:.1}", test.threshold),
-            conclusive = test.conclusive, status = ?res.status, x = e.x, y = e.y,
-            z = e.z, roll = e.roll_deg, pitch = e.pitch_deg, yaw = e.yaw_deg,
-            std = ?sd.map(|v| (v * 1e4).round() / 1e4), ?observable,
-            clock_ms = ?res.details.clock_offset.map(|c| (format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3), c.applied)),
-            corrected_ms = self.st.clock.map(|c| format!("{:+.1} ± {:.1}", c.offset_s * 1e3, c.std_s * 1e3)),
-            "window estimate"
-        );
-        Some(Refit {
-            res,
-            observable,
-            idx,
-            delta,
-            sd,
-            var,
-            usable,
-            test,
-        })
-    }
-
-    /// Active mode, a change confirmed: the epoch's estimate replaces what
-    /// it is expected to know better (`confirm::applied_dofs`), as a new
-    /// store version. DoF still undetermined since the change (x, y need a
-    /// turn) are retried as the epoch grows, up to a full history.
-    fn apply(&mut self, r: &Refit, now: u64, from: u64) -> Result<()> {
-        let apply = crate::confirm::applied_dofs(&r.observable, &r.delta, &r.sd, &self.cov_deployed);
-        let c = &mut self.change;
-        // A retry writes a version only for a DoF still awaited: the others
-        // ride along then, but alone they are the last apply's values moved
-        // by the estimate's noise (the demo wrote a fifth version, z by
-        // 0.1 mm, waiting for a y that the epoch determined and found unmoved).
-        let writes_awaited = !c.partially_applied || apply.iter().any(|&i| c.pending_dofs[i]);
-        if r.usable && !r.idx.is_empty() && apply.is_empty() {
-            tracing::warn!(pair = %self.name, delta = ?r.delta, "the epoch's estimate is no better on any DoF it determined: kept as deployed");
-            for &i in &r.idx {
-                c.pending_dofs[i] = false;
-            }
-        } else if r.usable && !apply.is_empty() && writes_awaited {
-            // Only what the data determined changes; the rest stays as deployed.
-            let mut a = msg::pose_array(&self.deployed);
-            let e = msg::pose_array(&r.res.extrinsic);
-            for &i in &apply {
-                a[i] = e[i];
-            }
-            let target_vehicle = self.info(self.reference).nominal.to_iso() * msg::array_pose(&a).to_iso();
-            // Only this pair's target changes, on top of whatever the other
-            // pairs have deployed since this thread last looked.
-            let committed = self
-                .store
-                .lock()
-                .map_err(|_| Error::Input("store lock poisoned".into()))?
-                .commit_sensor(
-                    &self.reference.name,
-                    &self.target.name,
-                    PoseDeg::from_iso(&target_vehicle),
-                    &format!("drift confirmed on {}", self.name),
-                );
-            match committed {
-                Ok(ver) => {
-                    self.deployed = self.t_ref_target(&ver.sensors);
-                    self.deployed_sensors = ver.sensors;
-                    self.deployed_version = ver.version;
-                    tracing::warn!(pair = %self.name, version = ver.version, dofs = ?apply, determined = ?r.idx, "applied a confirmed extrinsic");
-                    // A DoF found moved stays awaited until written: one
-                    // determined but looser than its change is not evidence
-                    // that it stayed (the demo: x 3.8 cm off the deployed at
-                    // σ 4.2 cm, dropped, and never written; the next refit
-                    // had it at σ 2.7 cm).
-                    for &i in &apply {
-                        self.change.pending_dofs[i] = false;
-                    }
-                    if let Some(l) = &mut self.last_alert {
-                        l.deployed = true;
-                    }
-                }
-                Err(e) => tracing::error!(pair = %self.name, "store write failed, nothing applied: {e}"),
-            }
-        }
-        let c = &mut self.change;
-        let span = now.saturating_sub(from) as f64 * 1e-9;
-        c.partially_applied = true;
-        let awaited = c.pending_dofs.iter().any(|p| *p);
-        if !awaited || span > HISTORY as f64 / 10.0 {
-            if awaited {
-                tracing::warn!(pair = %self.name, dofs = ?c.pending_dofs, "awaited since the change and not written (undetermined, or never expected nearer the truth): kept as deployed");
-            }
-            c.forget();
-            self.monitor.reset_suspicion();
-        }
-        Ok(())
-    }
-
-    /// A confirmation is the refinement agreeing with the motion test, or
-    /// every refit that could see it over a whole history (51.2 s) seeing
-    /// a drift on DoF the motion test does not cover (`confirm`). Two
-    /// refits in a row were not enough: both held the same 20 s of a rear
-    /// track sliding, and the road model read it as 0.19° of roll (a false
-    /// alarm on a 10-minute drive, seed 7); a stretch like that leaves the
-    /// history, a moved mount stays. Only a refit that determined the
-    /// planar DoF the motion test suspects can dismiss it.
-    fn confirm_or_dismiss(&mut self, r: &Refit, d: &Decision, now: u64, ports: &Ports) {
-        let history_ns = (HISTORY as f64 / 10.0 * 1e9) as u64;
-        let confirmed = r.test.positive && (d.suspect || self.change.refits.held(now).is_some_and(|h| h >= history_ns));
-        if confirmed {
-            if !self.persists(r)
-                || self
-                    .last_alert
-                    .as_ref()
-                    .is_none_or(|l| l.at.elapsed().as_secs_f64() >= self.cfg.daemon.realert_period_s)
-            {
-                self.alert(r, now, ports);
-            }
-        } else if d.suspect && !r.test.positive && [0, 1, 5].iter().all(|&i| r.observable[i]) {
-            tracing::info!(pair = %self.name, "refinement dismissed the suspected drift");
-            self.monitor.reset_suspicion();
-            self.change.segment_from = None;
-        }
-    }
-
-    /// The confirmed drift is the last alert's, not yet deployed: compared
-    /// on the DoF both determined, each at both σ. A refit on a short
-    /// segment alerts on yaw alone, or with a roll at σ 0.19°, and those
-    /// are no value to compare a later refit's 0.02° against (the rear
-    /// yawed 0.3°, shadow mode: a second alert 2 s after the first, on a
-    /// pitch the first had not determined; in CI, one 29 s after it, on a
-    /// roll the first had 0.14° off at σ 0.19°).
-    fn persists(&self, r: &Refit) -> bool {
-        let (Some(last), Some(pose)) = (&self.last_alert, &self.st.last_alert_pose) else {
-            return false;
-        };
-        if last.deployed {
-            return false;
-        }
-        let dd = pose_delta(&r.res.extrinsic, pose);
-        let both: Vec<usize> = r.idx.iter().copied().filter(|&i| last.determined[i]).collect();
-        let d2: f64 = both
-            .iter()
-            .map(|&i| dd[i].powi(2) / (r.sd[i].powi(2) + last.sd[i].powi(2) + self.cov_deployed[i].powi(2)))
-            .sum();
-        d2 <= chi2_quantile(both.len().max(1), self.cfg.monitor.drift.false_alarm_rate)
-    }
-
-    /// Publishes a drift alert for a confirmed change and starts its epoch;
-    /// active mode then waits to apply it.
-    fn alert(&mut self, r: &Refit, now: u64, ports: &Ports) {
-        let c = &mut self.change;
-        c.epoch_from = c.segment_from.unwrap_or(c.epoch_from);
-        if self.cfg.daemon.mode == Mode::Active {
-            c.pending_apply = true;
-            c.partially_applied = false;
-            // What the confirming refit found moved (2σ), and what it could
-            // not see (a refit on the segment after the change point holds
-            // yaw long before x and y), is waited for until the epoch's
-            // estimate determines it.
-            let moved = crate::confirm::moved(&r.delta, &r.var, &r.observable);
-            c.pending_dofs = std::array::from_fn(|i| moved[i] || !r.observable[i]);
-        } else {
-            self.st.would_apply += 1;
-            tracing::warn!(pair = %self.name, delta = ?r.delta, "shadow mode: would apply a confirmed extrinsic");
-        }
-        self.st.alerts += 1;
-        self.st.last_alert_pose = Some(r.res.extrinsic);
-        self.last_alert = Some(LastAlert {
-            at: Instant::now(),
-            determined: r.observable,
-            sd: r.sd,
-            deployed: false,
-        });
-        let (d2, thr, delta) = (r.test.statistic, r.test.threshold, r.delta);
-        let major = r.idx.iter().any(|&i| delta[i].abs() >= if i < 3 { 0.1 } else { 1.0 });
-        let a = msg::DriftAlert {
-            version: msg::IPC_VERSION,
-            severity: if major { msg::SEVERITY_MAJOR } else { msg::SEVERITY_DRIFT },
-            stamp_ns: now,
-            pair: self.name_bytes,
-            delta,
-            pose: msg::pose_array(&r.res.extrinsic),
-            std: r.sd,
-            statistic: d2,
-            threshold: thr,
-            confidence: 1.0 - chi2_survival(r.idx.len(), d2),
-            observable: msg::observable_bits(r.observable),
-            mode: self.mode_code(),
-            applied: 0,
-            new_version: 0,
-        };
-        tracing::warn!(pair = %self.name, d2, thr, ?delta, observable = ?r.observable, "DRIFT ALERT");
-        if let Err(e) = ports.alert.send_copy(a) {
-            tracing::error!("alert publish failed: {e:?}");
-        }
-        let _ = ports.alert_event.notify();
-    }
-
-    fn mode_code(&self) -> u32 {
-        if self.cfg.daemon.mode == Mode::Active {
-            msg::MODE_ACTIVE
-        } else {
-            msg::MODE_SHADOW
-        }
-    }
-
-    /// The estimate message: the last refit's estimate, or the deployed
-    /// value at its σ before there is one.
-    fn publish(&self, ports: &Ports, reference: &LiveCounters, target: &LiveCounters) {
-        let (pose, std, status, source, observable, planar_cov) = match &self.estimate {
-            Some(v) => (
-                v.pose,
-                v.std,
-                status_code(v.status),
-                msg::SOURCE_REFINED,
-                msg::observable_bits(v.observable),
-                Some(v.planar_cov),
-            ),
-            None => (
-                self.deployed,
-                msg::array_pose(&self.cov_deployed),
-                msg::STATUS_DEPLOYED,
-                msg::SOURCE_DEPLOYED,
-                0,
-                None,
-            ),
-        };
-        let sd = msg::pose_array(&std);
-        let mut covariance = [0.0; 36];
-        for i in 0..6 {
-            covariance[i * 7] = sd[i] * sd[i];
-        }
-        // The estimate's planar block keeps its x–y–yaw correlations
-        // (indices 0, 1, 5 of x y z roll pitch yaw); the vertical DoF
-        // come from independent ground fits and stay diagonal.
-        if let Some(c) = planar_cov {
-            const IDX: [usize; 3] = [0, 1, 5];
-            for (a, &i) in IDX.iter().enumerate() {
-                for (b, &j) in IDX.iter().enumerate() {
-                    covariance[i * 6 + j] = c[a][b];
-                }
-            }
-        }
-        let (statistic, threshold) = self.last_test.unwrap_or((0.0, 0.0));
-        let e = msg::ExtrinsicEstimate {
-            version: msg::IPC_VERSION,
-            status,
-            stamp_ns: self.reference_window.newest_ns.max(self.target_window.newest_ns),
-            pair: self.name_bytes,
-            pose: msg::pose_array(&pose),
-            covariance,
-            observable,
-            source,
-            mode: self.mode_code(),
-            deployed_version: self.deployed_version,
-            deployed: msg::pose_array(&self.deployed),
-            statistic,
-            threshold,
-            reference: reference.get(),
-            target: target.get(),
-            decisions: self.st.decisions,
-            agreements: self.st.agreements,
-            refinements: self.st.refinements,
-            alerts: self.st.alerts,
-        };
-        if let Err(e) = ports.estimate.send_copy(e) {
-            tracing::warn!("estimate publish failed: {e:?}");
-        }
-    }
-
-    /// Writes this pair's state into `state.json`, beside the other pairs'.
-    fn save(&self) {
-        if let Ok(s) = self.store.lock() {
-            let mut all: super::DaemonState = s.read_json(STATE_FILE).ok().flatten().unwrap_or_default();
-            all.pairs.insert(self.name.clone(), self.st.clone());
-            if let Err(e) = s.write_json(STATE_FILE, &all) {
-                tracing::warn!("could not save the daemon state: {e}");
-            }
-        }
-    }
-}
-
-/// T_ref_target of vehicle-frame extrinsics (`sensors`, falling back on
-/// the config's for a sensor they do not name).
-fn t_ref_target(reference: &SensorConfig, target: &SensorConfig, sensors: &BTreeMap<String, PoseDeg>) -> PoseDeg {
-    let pose = |s: &SensorConfig| sensors.get(&s.name).copied().unwrap_or(s.extrinsic).to_iso();
-    PoseDeg::from_iso(&(pose(reference).inverse() * pose(target)))
-}
-
-fn pose_delta(a: &PoseDeg, b: &PoseDeg) -> [f64; 6] {
-    [
-        a.x - b.x,
-        a.y - b.y,
-        a.z - b.z,
-        wrap_angle((a.roll_deg - b.roll_deg).to_radians()).to_degrees(),
-        wrap_angle((a.pitch_deg - b.pitch_deg).to_radians()).to_degrees(),
-        wrap_angle((a.yaw_deg - b.yaw_deg).to_radians()).to_degrees(),
-    ]
 }
 
 /// The store's current version when this pair should test against it from
@@ -1017,26 +206,6 @@ fn newer_deployed(
         return None;
     }
     Some(v)
-}
-
-/// A refit allocates ~10 MB for a fraction of a second (maps rebuilt from
-/// the snapshots); glibc keeps freed memory in the thread's arena, which
-/// would read as RSS growth. Handing it back keeps RSS at what is live.
-fn release_heap() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: malloc_trim only releases free heap pages; it has no preconditions.
-    unsafe {
-        libc::malloc_trim(0);
-    }
-}
-
-fn status_code(s: Status) -> u32 {
-    match s {
-        Status::Converged => msg::STATUS_CONVERGED,
-        Status::InsufficientExcitation => msg::STATUS_INSUFFICIENT_EXCITATION,
-        Status::DegenerateScene => msg::STATUS_DEGENERATE_SCENE,
-        Status::Diverged => msg::STATUS_DIVERGED,
-    }
 }
 
 #[cfg(test)]

@@ -200,6 +200,14 @@ impl DriftDetector {
         self.suspected = None;
     }
 
+    /// A drift found elsewhere (the sequential test), with its change on
+    /// the DoF it determined: what a clearing window must be able to see.
+    pub fn suspect_change(&mut self, change: Vector3<f64>) {
+        self.suspect = true;
+        self.run = 0;
+        self.suspected = Some(change);
+    }
+
     /// True while a drift is suspected.
     pub fn suspect(&self) -> bool {
         self.suspect

@@ -6,6 +6,7 @@
 pub mod clock;
 pub mod drift;
 pub mod pairs;
+pub mod sequential;
 pub mod solve;
 
 pub use pairs::{motion_pairs, MotionPair, PairConfig, PairStats, TrajSample};

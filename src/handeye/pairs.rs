@@ -209,55 +209,90 @@ fn pairs_at(
     let step = ((cfg.step_s * 1e9) as u64).max(1);
     let mut t = start;
     while t + dt <= end {
-        let ends = (
-            interp(reference, t),
-            interp(reference, t + dt),
-            interp(target, t),
-            interp(target, t + dt),
-        );
+        out.extend(pair_at(reference, target, hard, lever_m, cfg, t, dt, st));
         t += step;
-        let (Some(ra), Some(rb), Some(ta), Some(tb)) = ends else {
-            st.unregistered += 1;
-            continue;
-        };
-        let dist = (rb.0.t() - ra.0.t()).norm();
-        let floor = cfg.min_sigma_m + cfg.drift_per_m * dist;
-        let (a, cov_ta, var_ra) = relative(&ra, &rb, floor);
-        let (b, cov_tb, _) = relative(&ta, &tb, floor);
-        if a.t().norm() < cfg.min_translation_m && a.theta.abs() < 1f64.to_radians() {
-            st.still += 1;
-            continue;
-        }
-        if wrap_angle(a.theta - b.theta).abs() > cfg.rotation_gate_deg.to_radians() {
-            st.rotation_rejected += 1;
-            continue;
-        }
-        if cfg.length_gate_sigma > 0.0 {
-            let lever = lever_m.abs() + cfg.lever_margin_m;
-            let sigma = (cov_ta.trace() + cov_tb.trace()).sqrt();
-            let bound = 2.0 * (0.5 * a.theta).sin().abs() * lever + cfg.length_gate_sigma * sigma;
-            if (a.t().norm() - b.t().norm()).abs() > bound {
-                st.length_rejected += 1;
-                continue;
-            }
-        }
-        let (i, j) = (
-            reference.partition_point(|s| s.stamp_ns <= t - step),
-            reference.partition_point(|s| s.stamp_ns < t - step + dt),
-        );
-        if hard[j.min(hard.len() - 1)] > hard[i.saturating_sub(1).min(hard.len() - 1)] {
-            st.implausible += 1;
-            continue;
-        }
-        out.push(MotionPair {
-            t0_ns: t - step,
-            a,
-            b,
-            cov_ta,
-            cov_tb,
-            var_ra: var_ra.max(1e-10),
-        });
     }
+}
+
+/// The motion pair over [t0, t0 + dt] alone, gated as `motion_pairs`
+/// gates (the sequential test takes its pairs one at a time, as they
+/// complete). The reason a pair is skipped is counted in `st`.
+pub fn motion_pair_at(
+    reference: &[TrajSample],
+    target: &[TrajSample],
+    t0: u64,
+    dt: u64,
+    lever_m: f64,
+    cfg: &PairConfig,
+    st: &mut PairStats,
+) -> Option<MotionPair> {
+    // The reference's samples around the interval are all the gates look at.
+    let i = reference.partition_point(|s| s.stamp_ns < t0).saturating_sub(1);
+    let j = (reference.partition_point(|s| s.stamp_ns <= t0 + dt) + 1).min(reference.len());
+    let near = &reference[i..j];
+    let hard = hard_steps(near, cfg.max_lateral_accel);
+    pair_at(near, target, &hard, lever_m, cfg, t0, dt, st)
+}
+
+/// The pair starting at `t`, or None (and why, in `st`).
+#[allow(clippy::too_many_arguments)]
+fn pair_at(
+    reference: &[TrajSample],
+    target: &[TrajSample],
+    hard: &[u32],
+    lever_m: f64,
+    cfg: &PairConfig,
+    t: u64,
+    dt: u64,
+    st: &mut PairStats,
+) -> Option<MotionPair> {
+    let ends = (
+        interp(reference, t),
+        interp(reference, t + dt),
+        interp(target, t),
+        interp(target, t + dt),
+    );
+    let (Some(ra), Some(rb), Some(ta), Some(tb)) = ends else {
+        st.unregistered += 1;
+        return None;
+    };
+    let dist = (rb.0.t() - ra.0.t()).norm();
+    let floor = cfg.min_sigma_m + cfg.drift_per_m * dist;
+    let (a, cov_ta, var_ra) = relative(&ra, &rb, floor);
+    let (b, cov_tb, _) = relative(&ta, &tb, floor);
+    if a.t().norm() < cfg.min_translation_m && a.theta.abs() < 1f64.to_radians() {
+        st.still += 1;
+        return None;
+    }
+    if wrap_angle(a.theta - b.theta).abs() > cfg.rotation_gate_deg.to_radians() {
+        st.rotation_rejected += 1;
+        return None;
+    }
+    if cfg.length_gate_sigma > 0.0 {
+        let lever = lever_m.abs() + cfg.lever_margin_m;
+        let sigma = (cov_ta.trace() + cov_tb.trace()).sqrt();
+        let bound = 2.0 * (0.5 * a.theta).sin().abs() * lever + cfg.length_gate_sigma * sigma;
+        if (a.t().norm() - b.t().norm()).abs() > bound {
+            st.length_rejected += 1;
+            return None;
+        }
+    }
+    let (i, j) = (
+        reference.partition_point(|s| s.stamp_ns <= t),
+        reference.partition_point(|s| s.stamp_ns < t + dt),
+    );
+    if hard[j.min(hard.len() - 1)] > hard[i.saturating_sub(1).min(hard.len() - 1)] {
+        st.implausible += 1;
+        return None;
+    }
+    Some(MotionPair {
+        t0_ns: t,
+        a,
+        b,
+        cov_ta,
+        cov_tb,
+        var_ra: var_ra.max(1e-10),
+    })
 }
 
 #[cfg(test)]
