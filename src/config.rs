@@ -295,9 +295,10 @@ impl Config {
         if self.monitor.drift.false_alarm_rate >= 0.5 {
             return bad("monitor.drift.false_alarm_rate", "must be below 0.5");
         }
-        // The sequential test's spans: bounded, so a typo neither loops on
-        // a pair of zero length nor holds hours of evidence.
+        // The spans held: bounded, so a typo neither loops on a pair of
+        // zero length nor holds hours of evidence.
         for (key, v, lo, hi) in [
+            ("monitor.history_s", self.monitor.history_s, 10.0, 600.0),
             ("monitor.sequential.short_interval_s", sq.short_interval_s, 0.05, 10.0),
             ("monitor.sequential.max_post_s", sq.max_post_s, 1.0, 600.0),
             ("monitor.sequential.pre_s", sq.pre_s, 0.0, 600.0),
@@ -320,9 +321,8 @@ impl Config {
         if sq.scale_guard_s >= sq.scale_history_s {
             return bad("monitor.sequential.scale_guard_s", "must be below scale_history_s");
         }
-        // The window must fit the fixed-capacity history at 10 Hz.
-        if self.monitor.window_s > crate::monitor::HISTORY as f64 / 10.0 {
-            return bad("monitor.window_s", "must fit the 512-sample history (≤ 51.2 s at 10 Hz)");
+        if !(self.monitor.window_s > 0.0 && self.monitor.window_s <= self.monitor.history_s) {
+            return bad("monitor.window_s", "must be positive and at most monitor.history_s");
         }
         if self.ipc.service_root.is_empty() || self.ipc.service_root.contains(char::is_whitespace) {
             return bad("ipc.service_root", "must be a non-empty name without spaces");

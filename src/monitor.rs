@@ -8,17 +8,95 @@ use crate::geometry::Se2;
 use crate::handeye::drift::{DriftConfig, DriftDetector, DriftTest};
 use crate::handeye::sequential::{ChangeAlarm, SequentialConfig, SequentialTest};
 use crate::handeye::{motion_pairs, HandEyeConfig, PairConfig, PairStats, TrajSample};
-use heapless::HistoryBuf;
+use std::collections::VecDeque;
 
-/// Trajectory samples kept per sensor: 51 s at 10 Hz.
-pub const HISTORY: usize = 512;
+/// The most samples a history holds, whatever its length in seconds: its
+/// memory is reserved once, so a sensor faster than configured shortens
+/// its history (50 s at up to 40 Hz) instead of growing it.
+pub const HISTORY_CAPACITY: usize = 2048;
+
+/// Something kept by its sensor stamp.
+pub trait Stamped {
+    /// The stamp (ns).
+    fn stamp_ns(&self) -> u64;
+}
+
+impl Stamped for TrajSample {
+    fn stamp_ns(&self) -> u64 {
+        self.stamp_ns
+    }
+}
+
+impl<T> Stamped for (u64, T) {
+    fn stamp_ns(&self) -> u64 {
+        self.0
+    }
+}
+
+/// The recent past of one stream in sensor time: what is older than
+/// `span_ns` behind the newest leaves, and at most `HISTORY_CAPACITY` stay.
+#[derive(Debug, Clone)]
+pub struct Recent<T> {
+    items: VecDeque<T>,
+    span_ns: u64,
+}
+
+impl<T: Stamped> Recent<T> {
+    /// An empty history of `span_s` seconds.
+    pub fn new(span_s: f64) -> Self {
+        Recent {
+            items: VecDeque::with_capacity(HISTORY_CAPACITY),
+            span_ns: (span_s.max(0.0) * 1e9) as u64,
+        }
+    }
+
+    /// Adds the newest item and lets the oldest go.
+    pub fn push(&mut self, item: T) {
+        let newest = item.stamp_ns();
+        if self.items.len() == HISTORY_CAPACITY {
+            self.items.pop_front();
+        }
+        self.items.push_back(item);
+        while self.items.front().is_some_and(|f| f.stamp_ns() + self.span_ns < newest) {
+            self.items.pop_front();
+        }
+    }
+
+    /// Oldest first.
+    pub fn iter(&self) -> impl DoubleEndedIterator<Item = &T> + ExactSizeIterator {
+        self.items.iter()
+    }
+
+    /// Oldest first, to change in place (stamps must keep their order).
+    pub fn iter_mut(&mut self) -> impl Iterator<Item = &mut T> {
+        self.items.iter_mut()
+    }
+
+    /// The newest item.
+    pub fn newest(&self) -> Option<&T> {
+        self.items.back()
+    }
+
+    /// The oldest item.
+    pub fn oldest(&self) -> Option<&T> {
+        self.items.front()
+    }
+
+    /// Forgets everything.
+    pub fn clear(&mut self) {
+        self.items.clear();
+    }
+}
 
 /// Monitor settings.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct MonitorConfig {
-    /// Length of the sliding window (s); at most `HISTORY` samples of the faster sensor.
+    /// Length of the sliding window (s); at most `history_s`.
     pub window_s: f64,
+    /// What each pair keeps of each sensor (s): trajectories, ground fits,
+    /// scans; the span a change's refits are followed over.
+    pub history_s: f64,
     /// Time between decisions (s).
     pub decision_period_s: f64,
     /// Motion pairs.
@@ -35,6 +113,7 @@ impl Default for MonitorConfig {
     fn default() -> Self {
         MonitorConfig {
             window_s: 30.0,
+            history_s: 50.0,
             decision_period_s: 1.0,
             pairs: PairConfig::default(),
             // No jackknife in the drift window: it is the one window
@@ -72,8 +151,8 @@ pub struct PairMonitor {
     /// Settings.
     pub cfg: MonitorConfig,
     deployed: Se2,
-    reference: HistoryBuf<TrajSample, HISTORY>,
-    target: HistoryBuf<TrajSample, HISTORY>,
+    reference: Recent<TrajSample>,
+    target: Recent<TrajSample>,
     detector: DriftDetector,
     sequential: SequentialTest,
     next_decision_ns: Option<u64>,
@@ -84,8 +163,8 @@ impl PairMonitor {
     pub fn new(deployed: Se2, cfg: MonitorConfig) -> Self {
         PairMonitor {
             deployed,
-            reference: HistoryBuf::new(),
-            target: HistoryBuf::new(),
+            reference: Recent::new(cfg.history_s),
+            target: Recent::new(cfg.history_s),
             detector: DriftDetector::new(cfg.drift),
             sequential: SequentialTest::new(
                 cfg.sequential,
@@ -141,9 +220,9 @@ impl PairMonitor {
         }
         // Only the tail the test has not consumed, with a sample before it.
         let from = self.sequential.needs_from();
-        let tail = |h: &HistoryBuf<TrajSample, HISTORY>| -> Vec<TrajSample> {
-            let before = h.oldest_ordered().take_while(|s| s.stamp_ns < from).count();
-            h.oldest_ordered().skip(before.saturating_sub(1)).copied().collect()
+        let tail = |h: &Recent<TrajSample>| -> Vec<TrajSample> {
+            let before = h.iter().take_while(|s| s.stamp_ns < from).count();
+            h.iter().skip(before.saturating_sub(1)).copied().collect()
         };
         let (r, t) = (tail(&self.reference), tail(&self.target));
         let alarm = self.sequential.update(&r, &t, &self.deployed, &self.cfg.pairs);
@@ -170,21 +249,13 @@ impl PairMonitor {
 
     /// The bounded trajectories held, oldest first: (reference, target).
     pub fn histories(&self) -> (Vec<TrajSample>, Vec<TrajSample>) {
-        (
-            self.reference.oldest_ordered().copied().collect(),
-            self.target.oldest_ordered().copied().collect(),
-        )
+        (self.reference.iter().copied().collect(), self.target.iter().copied().collect())
     }
 
     /// Moves every target stamp held through `f` (a clock offset resolved
     /// later), keeping the detector's state. `f` must keep the order.
     pub fn restamp_target(&mut self, f: impl Fn(u64) -> u64) {
-        let held: Vec<TrajSample> = self.target.oldest_ordered().copied().collect();
-        self.target.clear();
-        for mut s in held {
-            s.stamp_ns = f(s.stamp_ns);
-            self.target.write(s);
-        }
+        self.target.iter_mut().for_each(|s| s.stamp_ns = f(s.stamp_ns));
         self.sequential.forget_pairs();
     }
 
@@ -210,7 +281,7 @@ impl PairMonitor {
 
     /// Runs a decision when one is due: the window's pairs, the re-fit, the test.
     pub fn poll(&mut self) -> Option<Decision> {
-        let now = self.reference.recent()?.stamp_ns.min(self.target.recent()?.stamp_ns);
+        let now = self.reference.newest()?.stamp_ns.min(self.target.newest()?.stamp_ns);
         let due = *self
             .next_decision_ns
             .get_or_insert(now + (self.cfg.window_s.min(10.0) * 1e9) as u64);
@@ -219,9 +290,7 @@ impl PairMonitor {
         }
         self.next_decision_ns = Some(now + (self.cfg.decision_period_s * 1e9) as u64);
         let from = now.saturating_sub((self.cfg.window_s * 1e9) as u64);
-        let window = |h: &HistoryBuf<TrajSample, HISTORY>| -> Vec<TrajSample> {
-            h.oldest_ordered().filter(|s| s.stamp_ns >= from).copied().collect()
-        };
+        let window = |h: &Recent<TrajSample>| -> Vec<TrajSample> { h.iter().filter(|s| s.stamp_ns >= from).copied().collect() };
         let (pairs, stats) = motion_pairs(
             &window(&self.reference),
             &window(&self.target),
@@ -238,11 +307,11 @@ impl PairMonitor {
     }
 }
 
-fn push(h: &mut HistoryBuf<TrajSample, HISTORY>, s: TrajSample) -> bool {
-    if h.recent().is_some_and(|r| s.stamp_ns <= r.stamp_ns) {
+fn push(h: &mut Recent<TrajSample>, s: TrajSample) -> bool {
+    if h.newest().is_some_and(|r| s.stamp_ns <= r.stamp_ns) {
         return false;
     }
-    h.write(s);
+    h.push(s);
     true
 }
 
@@ -250,6 +319,27 @@ fn push(h: &mut HistoryBuf<TrajSample, HISTORY>, s: TrajSample) -> bool {
 mod tests {
     use super::*;
     use nalgebra::Matrix3;
+
+    #[test]
+    fn a_history_is_seconds_at_any_rate_and_never_more_than_its_capacity() {
+        // 40 s at 20 Hz and at 10 Hz both keep the last 25 s.
+        for hz in [10u64, 20] {
+            let mut h = Recent::new(25.0);
+            for k in 0..40 * hz {
+                h.push((k * 1_000_000_000 / hz, ()));
+            }
+            let span = h.newest().unwrap().0 - h.oldest().unwrap().0;
+            assert_eq!(span, 25_000_000_000, "{hz} Hz");
+            assert_eq!(h.iter().len() as u64, 25 * hz + 1);
+        }
+        // A stream far faster than the capacity allows keeps the newest.
+        let mut h = Recent::new(25.0);
+        for k in 0..3 * HISTORY_CAPACITY as u64 {
+            h.push((k * 1_000_000, ()));
+        }
+        assert_eq!(h.iter().len(), HISTORY_CAPACITY);
+        assert_eq!(h.newest().unwrap().0, (3 * HISTORY_CAPACITY as u64 - 1) * 1_000_000);
+    }
 
     /// Reference on a slalom; target rigidly attached by `x(t)`.
     fn drive(mon: &mut PairMonitor, from_s: f64, to_s: f64, x: Se2, noise: &mut crate::sim::rng::Rng) -> Vec<Decision> {

@@ -113,7 +113,7 @@ type Corners = [(usize, f64); 4];
 /// Grid nodes of the height field: (stretch, i, j) → column.
 type Nodes = FxHashMap<(u32, i64, i64), usize>;
 /// A sparse row (column, coefficient) and its measured height; single
-/// precision (the daemon's window holds up to 512 scans a sensor),
+/// precision (the daemon holds up to 2048 ground fits a sensor),
 /// accumulated in double.
 type Row = (heapless::Vec<(u32, f32), ROW_TERMS>, f32);
 /// Upper triangle of a symmetric sparse matrix, (row ≥ col) → value.

@@ -27,7 +27,7 @@ use crate::handeye::pairs::travelled;
 use crate::handeye::sequential::ChangeAlarm;
 use crate::handeye::TrajSample;
 use crate::ipc::messages as msg;
-use crate::monitor::{Decision, PairMonitor, HISTORY};
+use crate::monitor::{Decision, PairMonitor};
 use crate::store::CalibrationVersion;
 use crate::track::PoseSource;
 use crate::vertical::summarize;
@@ -238,8 +238,8 @@ impl<'a> PairPolicy<'a> {
             deployed_sensors,
             deployed_version,
             monitor,
-            reference_window: Window::default(),
-            target_window: Window::default(),
+            reference_window: Window::new(cfg.monitor.history_s),
+            target_window: Window::new(cfg.monitor.history_s),
             clock_tracks: (VecDeque::with_capacity(CLOCK_TRACK), VecDeque::with_capacity(CLOCK_TRACK)),
             next_clock_ns: 0,
             stepped_ns: 0,
@@ -368,8 +368,8 @@ impl<'a> PairPolicy<'a> {
             "a clock stepped back: the pair's windows start over"
         );
         self.monitor.forget_history();
-        self.reference_window = Window::default();
-        self.target_window = Window::default();
+        self.reference_window = Window::new(self.cfg.monitor.history_s);
+        self.target_window = Window::new(self.cfg.monitor.history_s);
         self.clock_tracks.0.clear();
         self.clock_tracks.1.clear();
         self.next_clock_ns = 0;
@@ -429,9 +429,10 @@ impl<'a> PairPolicy<'a> {
     /// it with the grounds seen so far.
     fn relevel(&mut self) {
         let (hr, ht) = self.monitor.histories();
-        let gr =
-            summarize(&self.reference_window.grounds, travelled(&hr)).unwrap_or_else(|| nominal_ground(&self.info(self.reference).nominal));
-        let gt = summarize(&self.target_window.grounds, travelled(&ht)).unwrap_or_else(|| nominal_ground(&self.info(self.target).nominal));
+        let gr = summarize(&self.reference_window.ground_fits(), travelled(&hr))
+            .unwrap_or_else(|| nominal_ground(&self.info(self.reference).nominal));
+        let gt =
+            summarize(&self.target_window.ground_fits(), travelled(&ht)).unwrap_or_else(|| nominal_ground(&self.info(self.target).nominal));
         self.monitor.set_deployed(planar_of(&self.deployed.to_iso(), &gr, &gt));
     }
 
@@ -695,7 +696,7 @@ impl<'a> PairPolicy<'a> {
         let span = now.saturating_sub(from) as f64 * 1e-9;
         c.partially_applied = true;
         let awaited = c.pending_dofs.iter().any(|p| *p);
-        if !awaited || span > HISTORY as f64 / 10.0 {
+        if !awaited || span > self.cfg.monitor.history_s {
             if awaited {
                 tracing::warn!(pair = %self.name, dofs = ?c.pending_dofs, "awaited since the change and not written (undetermined, or never expected nearer the truth): kept as deployed");
             }
@@ -729,7 +730,7 @@ impl<'a> PairPolicy<'a> {
     }
 
     /// A confirmation is the refinement agreeing with the motion test, or
-    /// every refit that could see it over a whole history (51.2 s) seeing
+    /// every refit that could see it over a whole history (`monitor.history_s`) seeing
     /// a drift on DoF the motion test does not cover (`confirm`). Two
     /// refits in a row were not enough: both held the same 20 s of a rear
     /// track sliding, and the road model read it as 0.19° of roll (a false
@@ -737,7 +738,7 @@ impl<'a> PairPolicy<'a> {
     /// history, a moved mount stays. Only a refit that determined the
     /// planar DoF the motion test suspects can dismiss it.
     fn confirm_or_dismiss(&mut self, r: &Refit, d: &Decision, now: u64) {
-        let history_ns = (HISTORY as f64 / 10.0 * 1e9) as u64;
+        let history_ns = (self.cfg.monitor.history_s * 1e9) as u64;
         let confirmed = r.test.positive && (d.suspect || self.change.refits.held(now).is_some_and(|h| h >= history_ns));
         if confirmed {
             if !self.persists(r)

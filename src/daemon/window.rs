@@ -5,35 +5,44 @@
 use super::TrackMsg;
 use crate::calibrate::SensorData;
 use crate::handeye::TrajSample;
-use crate::monitor::HISTORY;
+use crate::monitor::{Recent, Stamped};
 use crate::preprocess::ground::GroundEstimate;
 use crate::refine::{ScanSample, SurfaceSnapshot};
-use std::collections::VecDeque;
 
-/// The bounded window one pair thread holds of each sensor.
-#[derive(Default)]
+impl Stamped for ScanSample {
+    fn stamp_ns(&self) -> u64 {
+        self.stamp_ns
+    }
+}
+
+/// The bounded window one pair thread holds of each sensor, over the
+/// monitor's history (s).
 pub(super) struct Window {
-    pub(super) grounds: Vec<(u64, GroundEstimate)>,
+    pub(super) grounds: Recent<(u64, GroundEstimate)>,
     /// Ground fits the track rejected: stamp, height, roll, pitch.
-    ground_rejected: Vec<(u64, [f64; 3])>,
+    ground_rejected: Recent<(u64, [f64; 3])>,
     snapshots: Vec<SurfaceSnapshot>,
-    /// Scans for the refinement, over the monitor's history.
-    scans: VecDeque<ScanSample>,
+    /// Scans for the refinement.
+    scans: Recent<ScanSample>,
     pub(super) newest_ns: u64,
 }
 
 impl Window {
+    pub(super) fn new(history_s: f64) -> Self {
+        Window {
+            grounds: Recent::new(history_s),
+            ground_rejected: Recent::new(history_s),
+            snapshots: Vec::new(),
+            scans: Recent::new(history_s),
+            newest_ns: 0,
+        }
+    }
+
     pub(super) fn push(&mut self, m: &TrackMsg, snapshots_kept: usize) {
         if let Some(g) = m.update.ground {
-            if self.grounds.len() >= HISTORY {
-                self.grounds.remove(0);
-            }
             self.grounds.push((m.update.stamp_ns, g));
         }
         if let Some(g) = m.update.ground_rejected {
-            if self.ground_rejected.len() >= HISTORY {
-                self.ground_rejected.remove(0);
-            }
             self.ground_rejected.push((m.update.stamp_ns, g));
         }
         if let Some(s) = &m.snapshot {
@@ -43,13 +52,14 @@ impl Window {
             self.snapshots.push(s.clone());
         }
         if let Some(s) = &m.scan {
-            let horizon = (HISTORY as f64 / 10.0 * 1e9) as u64;
-            while self.scans.front().is_some_and(|f| f.stamp_ns + horizon < s.stamp_ns) {
-                self.scans.pop_front();
-            }
-            self.scans.push_back(s.clone());
+            self.scans.push(s.clone());
         }
         self.newest_ns = self.newest_ns.max(m.update.stamp_ns);
+    }
+
+    /// The ground fits held, oldest first.
+    pub(super) fn ground_fits(&self) -> Vec<(u64, GroundEstimate)> {
+        self.grounds.iter().copied().collect()
     }
 
     /// Moves every stamp held through `f` (a clock offset resolved later).
@@ -63,9 +73,8 @@ impl Window {
 
     /// The window from `from_ns` on, as the pair stage takes it.
     pub(super) fn data(&self, traj: Vec<TrajSample>, from_ns: u64) -> SensorData {
-        // The ground fits are kept by count, not time, and span longer than
-        // the trajectory when some are rejected: the ones before its first
-        // pose describe a stretch (perhaps a mount) the window has no poses for.
+        // Ground fits before the trajectory's first pose describe a stretch
+        // (perhaps a mount) the window has no poses for.
         let from_ns = from_ns.max(traj.first().map_or(0, |s| s.stamp_ns));
         SensorData {
             predicted: traj.iter().filter(|s| !s.ok).count() as u64,
@@ -73,7 +82,7 @@ impl Window {
             grounds: self.grounds.iter().filter(|(t, _)| *t >= from_ns).copied().collect(),
             // Over the span the kept ground fits cover, so the two sets compare.
             ground_rejected: {
-                let since = from_ns.max(self.grounds.first().map_or(0, |(t, _)| *t));
+                let since = from_ns.max(self.grounds.oldest().map_or(0, |(t, _)| *t));
                 self.ground_rejected.iter().filter(|(t, _)| *t >= since).map(|(_, g)| *g).collect()
             },
             snapshots: self.snapshots.iter().filter(|(t, ..)| *t >= from_ns).cloned().collect(),
