@@ -1,14 +1,11 @@
 //! `selfcal monitor REC`: the daemon's decisions over a recording, offline.
 
-use anyhow::Result;
-use clap::Args;
+use super::prelude::*;
 use selfcal::daemon::offline::monitor_recording;
 use selfcal::daemon::policy::{pose_delta, Action};
 use selfcal::daemon::{Mode, SensorConfig};
 use selfcal::geometry::PoseDeg;
 use selfcal::recording::Recording;
-use std::path::PathBuf;
-use std::process::ExitCode;
 
 const DOF_NAMES: [&str; 6] = ["x", "y", "z", "roll", "pitch", "yaw"];
 
@@ -29,7 +26,7 @@ pub struct MonitorArgs {
 /// Prints each alert and apply with its sensor time (s from the first
 /// scan), then a summary; with ground truth, each change's first alert.
 pub fn cmd_monitor(a: MonitorArgs) -> Result<ExitCode> {
-    let mut cfg = crate::load_config(&a.config)?;
+    let mut cfg = load_config(&a.config)?;
     if let Some(m) = a.mode {
         cfg.daemon.mode = m;
     }
