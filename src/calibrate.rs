@@ -30,16 +30,21 @@ pub enum Method {
 }
 
 /// The calibration status of `recording-format.md`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+/// The aliases read the daemon states saved with the names' Rust spelling.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Status {
     /// Every DoF determined, residuals consistent.
+    #[serde(alias = "Converged")]
     Converged,
     /// The motion did not determine some DoF (see `observable`).
+    #[serde(alias = "InsufficientExcitation")]
     InsufficientExcitation,
     /// Odometry or ground could not be established (too little structure).
+    #[serde(alias = "DegenerateScene")]
     DegenerateScene,
     /// The estimate is inconsistent with the data.
+    #[serde(alias = "Diverged")]
     Diverged,
 }
 

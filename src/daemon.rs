@@ -149,16 +149,34 @@ impl Default for DaemonConfig {
     }
 }
 
-/// The sensors the simulator's vehicle carries, as shipped defaults.
+/// The shipped example rig: a front and a rear sensor, the rear's
+/// extrinsic as deployed on the simulator's vehicle (its truth moved by the
+/// simulator's default nominal error), so the demo starts from it.
 pub fn default_sensors() -> Vec<SensorConfig> {
-    crate::sim::SimOptions::default()
-        .sensors
-        .into_iter()
-        .map(|s| SensorConfig {
-            name: s.name,
-            extrinsic: s.nominal,
-        })
-        .collect()
+    vec![
+        SensorConfig {
+            name: "front".into(),
+            extrinsic: PoseDeg {
+                x: 1.6,
+                y: 0.0,
+                z: 1.9,
+                roll_deg: 0.0,
+                pitch_deg: 0.0,
+                yaw_deg: 0.0,
+            },
+        },
+        SensorConfig {
+            name: "rear".into(),
+            extrinsic: PoseDeg {
+                x: -1.447078464240407,
+                y: 0.2536239398853413,
+                z: 1.9098248824670405,
+                roll_deg: 0.49284295166614317,
+                pitch_deg: -0.41034535715139314,
+                yaw_deg: -178.80103615819561,
+            },
+        },
+    ]
 }
 
 /// A track update on its way to the pair threads.
@@ -281,12 +299,21 @@ pub struct PairState {
     pub suspect: bool,
     /// The last confirmed (alerted) estimate of T_ref_target.
     pub last_alert_pose: Option<PoseDeg>,
-    /// The latest estimate and its σ.
-    pub estimate: Option<(PoseDeg, PoseDeg, String)>,
+    /// The latest window estimate.
+    pub estimate: Option<SavedEstimate>,
     /// The target's clock offset as last resolved. Kept across restarts:
     /// what makes a clock run late (a driver stamping the end of the sweep,
     /// a fixed transport delay) is in the setup, not in the drive.
     pub clock: Option<ClockOffset>,
+}
+
+/// A window estimate of T_ref_target as `state.json` keeps it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SavedEstimate {
+    pub pose: PoseDeg,
+    /// 1-σ per DoF.
+    pub std: PoseDeg,
+    pub status: crate::calibrate::Status,
 }
 
 /// `state.json`.
@@ -703,6 +730,37 @@ pub fn read_state(dir: &std::path::Path) -> Result<Option<DaemonState>> {
 #[cfg(test)]
 mod tests {
     use super::StepBack;
+
+    #[test]
+    fn a_saved_estimate_reads_back_typed_and_from_the_older_tuple() {
+        use super::{PairState, SavedEstimate};
+        use crate::calibrate::Status;
+        let pose = crate::geometry::PoseDeg {
+            x: 1.0,
+            y: 2.0,
+            z: 0.1,
+            roll_deg: 0.2,
+            pitch_deg: -0.3,
+            yaw_deg: 179.0,
+        };
+        let st = PairState {
+            estimate: Some(SavedEstimate {
+                pose,
+                std: pose,
+                status: Status::InsufficientExcitation,
+            }),
+            ..PairState::default()
+        };
+        let json = serde_json::to_string(&st).unwrap();
+        assert!(json.contains(r#""status":"insufficient_excitation""#), "{json}");
+        let back: PairState = serde_json::from_str(&json).unwrap();
+        assert_eq!(back.estimate, st.estimate);
+        // Saved before the status was typed: [pose, σ, Debug text].
+        let p = serde_json::to_string(&pose).unwrap();
+        let older = format!(r#"{{"estimate": [{p}, {p}, "Converged"]}}"#);
+        let back: PairState = serde_json::from_str(&older).unwrap();
+        assert_eq!(back.estimate.map(|e| e.status), Some(Status::Converged));
+    }
 
     #[test]
     fn a_run_of_scans_in_order_before_the_last_accepted_is_a_clock_step() {

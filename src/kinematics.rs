@@ -245,7 +245,7 @@ mod tests {
     /// Steps of a vehicle on a road (straights and turns of both signs) as
     /// seen by a sensor at `x` ahead of the rear axle and yaw `psi`, with noise.
     fn drive(model: &mut KinematicModel, x: f64, psi: f64, steps: usize) {
-        let mut rng = crate::sim::rng::Rng::new(5);
+        let mut rng = crate::rng::Rng::new(5);
         for k in 0..steps {
             let speed = 8.0 + 2.0 * (k as f64 * 0.01).sin();
             // Straights, then turns: ω = 0.4·sin, clipped to 0 near its zeros.
@@ -315,7 +315,7 @@ mod tests {
         // error pivots about the scan's structure, 24 m out): regressed
         // over straight steps, that correlation was learned as the lever.
         let mut m = KinematicModel::new(KinematicConfig::default());
-        let mut rng = crate::sim::rng::Rng::new(9);
+        let mut rng = crate::rng::Rng::new(9);
         for _ in 0..600 {
             let e = 0.01 * rng.normal();
             m.learn(&Vector3::new(8.0, -24.0 * e, e), 0.1);

@@ -342,7 +342,7 @@ mod tests {
     }
 
     /// Reference on a slalom; target rigidly attached by `x(t)`.
-    fn drive(mon: &mut PairMonitor, from_s: f64, to_s: f64, x: Se2, noise: &mut crate::sim::rng::Rng) -> Vec<Decision> {
+    fn drive(mon: &mut PairMonitor, from_s: f64, to_s: f64, x: Se2, noise: &mut crate::rng::Rng) -> Vec<Decision> {
         drive_at(mon, from_s, to_s, x, noise, |_| 8.0)
     }
 
@@ -353,7 +353,7 @@ mod tests {
         from_s: f64,
         to_s: f64,
         x: Se2,
-        noise: &mut crate::sim::rng::Rng,
+        noise: &mut crate::rng::Rng,
         speed: impl Fn(f64) -> f64,
     ) -> Vec<Decision> {
         let vehicle = |t: f64| {
@@ -398,7 +398,7 @@ mod tests {
     fn quiet_without_drift_and_alerts_after_a_knock() {
         let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
         let mut mon = PairMonitor::new(x, MonitorConfig::default());
-        let mut rng = crate::sim::rng::Rng::new(3);
+        let mut rng = crate::rng::Rng::new(3);
         let d = drive(&mut mon, 0.0, 60.0, x, &mut rng);
         assert!(d.len() > 40, "{} decisions", d.len());
         assert!(d.iter().all(|d| !d.suspect), "false alarm");
@@ -418,7 +418,7 @@ mod tests {
     fn a_long_stand_neither_raises_nor_clears_a_suspicion() {
         let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
         let stand = |t: f64| if (25.0..95.0).contains(&t) { 0.0 } else { 8.0 };
-        let mut rng = crate::sim::rng::Rng::new(5);
+        let mut rng = crate::rng::Rng::new(5);
         let mut mon = PairMonitor::new(x, MonitorConfig::default());
         let d = drive_at(&mut mon, 0.0, 130.0, x, &mut rng, stand);
         assert!(d.iter().all(|d| !d.suspect), "false alarm");
@@ -446,7 +446,7 @@ mod tests {
         let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
         let wrong = Se2::new(x.x + 0.05, x.y, x.theta - 0.5f64.to_radians());
         let mut mon = PairMonitor::new(wrong, MonitorConfig::default());
-        let mut rng = crate::sim::rng::Rng::new(7);
+        let mut rng = crate::rng::Rng::new(7);
         // `drive` stamps the target 30 ms after the reference.
         let d = drive(&mut mon, 0.0, 30.0, x, &mut rng);
         assert!(d.last().is_some_and(|d| d.suspect), "drift not detected");

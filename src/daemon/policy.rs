@@ -15,7 +15,7 @@
 //! 4. otherwise: confirm the drift (alert), or dismiss the suspicion.
 
 use super::window::Window;
-use super::{Mode, PairState, SensorConfig, TrackMsg, CLOCK_TRACK};
+use super::{Mode, PairState, SavedEstimate, SensorConfig, TrackMsg, CLOCK_TRACK};
 use crate::calibrate::{calibrate_pair, nominal_ground, planar_of, CalibrationConfig, CalibrationResult, Method, SensorInfo, Status};
 use crate::confirm::{RefitRun, RefitTest};
 use crate::daemon::Config;
@@ -461,7 +461,11 @@ impl<'a> PairPolicy<'a> {
             } else {
                 self.confirm_or_dismiss(&r, d, now);
             }
-            self.st.estimate = Some((r.res.extrinsic, r.res.std, format!("{:?}", r.res.status)));
+            self.st.estimate = Some(SavedEstimate {
+                pose: r.res.extrinsic,
+                std: r.res.std,
+                status: r.res.status,
+            });
             self.estimate = Some(Verdict {
                 pose: r.res.extrinsic,
                 std: r.res.std,

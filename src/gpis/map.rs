@@ -689,7 +689,7 @@ mod tests {
     /// along +x, rays every 0.5° with 0.1 m range noise, four returns per
     /// ray (beams at different heights), thinned by the preprocessor's
     /// voxel grid and so handed over in its order (x, then y).
-    fn noisy_corridor(rng: &mut crate::sim::rng::Rng) -> Vec<BevPoint> {
+    fn noisy_corridor(rng: &mut crate::rng::Rng) -> Vec<BevPoint> {
         let mut flat = Vec::new();
         for i in 0..=240 {
             let a = (60.0 - i as f64 * 0.5).to_radians();
@@ -715,7 +715,7 @@ mod tests {
         // sensor, needs a whole simulated drive to show: README,
         // Calibration). The same scans in reverse must give the same map.
         for seed in 0..4 {
-            let mut rng = crate::sim::rng::Rng::new(seed);
+            let mut rng = crate::rng::Rng::new(seed);
             let (mut a, mut b) = (GpisMap::new(MapConfig::default()), GpisMap::new(MapConfig::default()));
             // Moving away from what it sees, as a rear sensor does.
             for k in 0..6 {

@@ -257,7 +257,7 @@ mod tests {
 
     /// The same drive sampled every `period_s`.
     fn track_at(period_s: f64, t0_s: f64, late_s: f64, noise_rad: f64, seed: u64) -> Vec<TrajSample> {
-        let mut rng = crate::sim::rng::Rng::fork(seed, 0);
+        let mut rng = crate::rng::Rng::fork(seed, 0);
         let rate = |t: f64| -> f64 {
             // Turns of 90° every 15 s: 1 s ramp up, 1.4 s at the peak, 1 s down.
             let u = t.rem_euclid(15.0) - 5.0;
@@ -327,7 +327,7 @@ mod tests {
         // Registration noise in yaw, 0.01°: alternating (periodic), or
         // pseudo-random.
         let straight = |late: f64, seed: u64| -> Vec<TrajSample> {
-            let mut rng = crate::sim::rng::Rng::fork(seed, 0);
+            let mut rng = crate::rng::Rng::fork(seed, 0);
             (0..600)
                 .map(|k| TrajSample {
                     stamp_ns: crate::sim::stamp_ns(k as f64 * 0.1 + late),

@@ -284,7 +284,7 @@ impl DriftDetector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::rng::Rng;
+    use crate::rng::Rng;
     use nalgebra::Matrix2;
 
     #[test]

@@ -523,7 +523,7 @@ fn linearised(p: &MotionPair, x0: &Se2) -> (Matrix2x3<f64>, Vector2<f64>, Matrix
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::rng::Rng;
+    use crate::rng::Rng;
 
     /// A drive at `speed` m/s, 10 Hz, the
     /// target rigidly attached by `x(t)`, 3 mm of noise per pose.

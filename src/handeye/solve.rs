@@ -487,7 +487,7 @@ fn rotation_bias(pairs: &[MotionPair], overlap: f64) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sim::rng::Rng;
+    use crate::rng::Rng;
 
     fn synth(x: &Se2, turns: bool, noise: f64, seed: u64) -> Vec<MotionPair> {
         let mut rng = Rng::new(seed);
@@ -628,7 +628,7 @@ mod tests {
         // The same noise plus a 1 cm slip shared by each stretch's pairs
         // (a track drifting for seconds): the fit's own scatter barely
         // sees it, the stretches do.
-        let mut rng = crate::sim::rng::Rng::new(9);
+        let mut rng = crate::rng::Rng::new(9);
         let slips: Vec<f64> = (0..12).map(|_| 0.01 * rng.normal()).collect();
         let mut shared = spaced(synth(&x, true, 0.005, 6));
         for (k, p) in shared.iter_mut().enumerate() {

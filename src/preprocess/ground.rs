@@ -3,7 +3,7 @@
 //! pitch over the ground with their uncertainty.
 
 use crate::geometry::{tilt_from_up, tilt_rotation};
-use crate::sim::rng::Rng;
+use crate::rng::Rng;
 use nalgebra::{Matrix3, Vector3};
 
 /// Ground seen from a sensor: its height over the plane and its tilt.

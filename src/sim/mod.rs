@@ -4,7 +4,8 @@
 
 pub mod body;
 pub mod ground;
-pub mod rng;
+/// The random numbers the simulator draws (core, shared with RANSAC).
+pub use crate::rng;
 pub mod scene;
 pub mod trajectory;
 
@@ -650,6 +651,22 @@ pub fn stamp_ns(t: f64) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The daemon's shipped rig is this simulator's deployed one: the demo
+    /// starts from the shipped config.
+    #[test]
+    fn the_shipped_rig_is_the_simulated_vehicle_as_deployed() {
+        let sim = SimOptions::default().sensors;
+        let shipped = crate::daemon::default_sensors();
+        assert_eq!(sim.len(), shipped.len());
+        for (a, b) in sim.iter().zip(&shipped) {
+            assert_eq!(a.name, b.name);
+            let (p, q) = (a.nominal, b.extrinsic);
+            let d = [p.x - q.x, p.y - q.y, p.z - q.z, p.roll_deg - q.roll_deg, p.pitch_deg - q.pitch_deg];
+            assert!(d.iter().all(|v| v.abs() < 1e-9), "{p:?} {q:?}");
+            assert!(((p.yaw_deg - q.yaw_deg + 540.0) % 360.0 - 180.0).abs() < 1e-9, "{p:?} {q:?}");
+        }
+    }
 
     /// A stop-and-go drive stands still at each stop for `STOP_S`, between
     /// braking and pulling away at `STOP_ACCEL`, and drives at full speed
