@@ -217,6 +217,33 @@ pub fn agrees_with_level(g: &[f64; 3], level: &GroundEstimate) -> bool {
 /// Ground estimates in the levelling median.
 const GROUND_WINDOW: usize = 15;
 
+/// Where one scan was placed, and how.
+#[derive(Debug, Clone, Copy)]
+struct Fix {
+    pose: Se2,
+    cov: Matrix3<f64>,
+    source: PoseSource,
+    /// The registration's inliers and iterations (0 when not registered).
+    inliers: u32,
+    iterations: u32,
+    /// The kinematic prior the registration used.
+    kin: Option<crate::kinematics::StepPrior>,
+}
+
+impl Fix {
+    /// The first scan: the origin of the odometry frame.
+    fn origin() -> Fix {
+        Fix {
+            pose: Se2::IDENTITY,
+            cov: Matrix3::zeros(),
+            source: PoseSource::Origin,
+            inliers: 0,
+            iterations: 0,
+            kin: None,
+        }
+    }
+}
+
 impl SensorTrack {
     /// A track for a sensor mounted at `nominal` (its pose in the vehicle
     /// frame), which says where to search for the ground: the vehicle
@@ -256,22 +283,89 @@ impl SensorTrack {
 
     /// Processes one scan (the slice may be shared memory: it is only read).
     pub fn process(&mut self, stamp_ns: u64, scan: &[Point]) -> Result<TrackUpdate, ScanDropped> {
+        let dt = self.interval_to(stamp_ns)?;
+        let deskew = self.deskew_velocity(dt);
+        let mut pre = self.preprocess(scan, deskew)?;
+        self.counters.scans += 1;
+
+        // 1. Predict with constant velocity; 2. register on the field.
+        // Poses are estimated at each scan's reference time (mid-sweep when
+        // de-skewed), so the step runs between those times.
+        let step = dt + pre.t_ref - self.last_t_ref;
+        let pred = self.scan_pose.compose(&along(&self.vel, step));
+        let recoveries = self.counters.recoveries;
+        let restart = self.restart_on_first_deskewed(&pre);
+        let mut fix = if restart {
+            self.restarted_at(pred)
+        } else if self.map.is_empty() {
+            Fix::origin()
+        } else {
+            self.register(&pre, pred, dt, step)
+        };
+        self.register_again_deskewed(&mut pre, &mut fix, deskew, pred, dt, step, restart);
+        // 3. Motion model, between the scans' reference times.
+        self.learn_motion(&pre, &fix, dt, step, restart, recoveries);
+        let scan_pose = fix.pose;
+        // The pose at the stamp, back along the velocity just measured (not
+        // the de-skew's: that would feed its error back into the track).
+        let pose = scan_pose.compose(&along(&self.vel, -pre.t_ref));
+        self.scan_pose = scan_pose;
+        self.last_t_ref = pre.t_ref;
+        // 4. Ground: the fit accepted or refused by the lock.
+        let (ground, ground_rejected) = self.lock_ground(pre.ground);
+        // 4b. Height and attitude: the accepted fit's samples registered on
+        // the ground seen before (a fit the lock refused is a roof, a wall's
+        // foot or a ring's cone as often as the road). A predicted pose
+        // places nothing.
+        let vertical = self
+            .attitude
+            .update(&pose, ground.as_ref().filter(|_| fix.source != PoseSource::Predicted), &self.level);
+        self.restart_lost_map();
+        // 5. Map update, amortised.
+        self.update_map(&pre, &scan_pose, stamp_ns, &fix);
+        self.last_stamp = Some(stamp_ns);
+        let upd = TrackUpdate {
+            stamp_ns,
+            pose,
+            scan_pose,
+            cov: fix.cov,
+            ground,
+            ground_rejected,
+            level: self.level,
+            vertical,
+            source: fix.source,
+            bev_points: pre.bev.len() as u32,
+            inliers: fix.inliers,
+            iterations: fix.iterations,
+        };
+        self.scratch = pre;
+        Ok(upd)
+    }
+
+    /// The time since the last scan (s); a scan not after it is dropped.
+    fn interval_to(&mut self, stamp_ns: u64) -> Result<f64, ScanDropped> {
         if let Some(last) = self.last_stamp {
             if stamp_ns <= last {
                 self.counters.dropped_scans += 1;
                 return Err(ScanDropped::OutOfOrder { stamp_ns, last_ns: last });
             }
         }
-        let dt = self.last_stamp.map_or(0.0, |l| (stamp_ns - l) as f64 * 1e-9);
+        Ok(self.last_stamp.map_or(0.0, |l| (stamp_ns - l) as f64 * 1e-9))
+    }
+
+    /// The velocity a scan is de-skewed with, if any.
+    fn deskew_velocity(&self, dt: f64) -> Option<Vector3<f64>> {
         // No velocity before the second scan is registered: "de-skewing" the
         // second scan with zero motion would let the map restart below from
         // a skewed scan, which every later, de-skewed scan then disagrees with.
         // The raw last velocity, not a low-passed one: with scans de-skewed
         // to mid-sweep (see `Preprocessor::run`) its error no longer feeds
-        // back into the pose it is measured from. Measured on four timed
-        // drives: half the drift of a 0.3 low-pass, whose lag in turns was
-        // the error (the same gain at the sweep's start diverged).
-        let deskew = (dt > 0.0 && dt < 0.5 && self.counters.scans >= 2).then_some(self.vel);
+        // back into the pose it is measured from; a low-pass lagged in turns.
+        (dt > 0.0 && dt < 0.5 && self.counters.scans >= 2).then_some(self.vel)
+    }
+
+    /// The scan preprocessed into the reused scratch buffers.
+    fn preprocess(&mut self, scan: &[Point], deskew: Option<Vector3<f64>>) -> Result<Preprocessed, ScanDropped> {
         let mut pre = std::mem::take(&mut self.scratch);
         let res = self.pre.run(scan, &self.prior, &self.level, deskew, &mut pre);
         self.counters.invalid_points.merge(&pre.drops);
@@ -280,16 +374,11 @@ impl SensorTrack {
             self.counters.dropped_scans += 1;
             return Err(e.into());
         }
-        self.counters.scans += 1;
+        Ok(pre)
+    }
 
-        // 1. Predict with constant velocity; 2. register on the field.
-        let mut reg_info = (0, 0);
-        let mut kin = None;
-        let recoveries = self.counters.recoveries;
-        // Poses are estimated at each scan's reference time (mid-sweep when
-        // de-skewed), so the step runs between those times.
-        let step = dt + pre.t_ref - self.last_t_ref;
-        let pred = self.scan_pose.compose(&along(&self.vel, step));
+    /// Restarts the map at the first de-skewed scan (true).
+    fn restart_on_first_deskewed(&mut self, pre: &Preprocessed) -> bool {
         // The first map of a sensor with per-point times was built before
         // any velocity was known, i.e. from skewed scans (0.8 m across the
         // cut at 8 m/s); a de-skewed scan registered on it lands off by up
@@ -306,151 +395,186 @@ impl SensorTrack {
         if pre.deskewed {
             self.map_deskewed = true;
         }
-        let (pose, cov, source) = if restart {
-            let o = &self.cfg.odometry;
-            let (sm, sr) = (o.prior_sigma_m, o.prior_sigma_deg.to_radians());
-            // Not a failed registration: a deliberate step of the motion
-            // model, with its uncertainty (pairs across it weigh little).
-            (
-                pred,
-                Matrix3::from_diagonal(&Vector3::new(sm * sm, sm * sm, sr * sr)),
-                PoseSource::Registered,
-            )
-        } else if self.map.is_empty() {
-            (Se2::IDENTITY, Matrix3::zeros(), PoseSource::Origin)
-        } else {
-            // No velocity yet (the second scan, or after a gap): no prior.
-            let pw = if self.counters.scans <= 2 || dt >= 1.0 { 0.0 } else { 1.0 };
-            // The prior holds a step from a pose the scans placed: after a
-            // predicted one, the pose to recover to is off by what the
-            // prediction missed, sideways too, and the prior would hold
-            // the recovery back (measured: a sparse front blind for a
-            // second in a turn lost its map, 4.6 → 28 % drift).
-            kin = (pw > 0.0 && self.last_registered)
-                .then(|| self.kinematic.prior(self.scan_pose, step, &self.vel))
-                .flatten();
-            let mut reg = register(
-                &self.map,
-                &pre.bev,
-                pred,
-                pred,
-                pw,
-                kin.as_ref(),
-                &self.cfg.odometry,
-                &mut self.qbuf,
-            );
-            let frac = |r: &Option<crate::odometry::Registration>| r.map_or(0.0, |r| r.inliers as f64 / pre.bev.len().max(1) as f64);
-            // Before the first velocity estimate the prediction is a guess: use the wide basin too.
-            // A registration that failed outright needs it most (after a map
-            // restart the quality is 0, and "below 0.6 of it" never held).
-            if reg.is_none() || frac(&reg) < 0.6 * self.quality || self.counters.scans <= 2 {
-                // Lost the field's basin (a sharp change of yaw rate, a gap):
-                // a wide-basin ICP on the map's surface points, then the field again.
-                self.counters.recoveries += 1;
-                let src: Vec<nalgebra::Vector2<f64>> = pre.bev.iter().step_by((pre.bev.len() / 600).max(1)).map(|b| b.p).collect();
-                if let Some(c) = self.surface.align(&src, None, pred, &[3.0, 2.0, 1.2, 0.7, 0.4], 4, 0.2) {
-                    // Without the kinematic prior: a recovery is a jump the
-                    // steps before it did not make.
-                    let again = register(&self.map, &pre.bev, c.pose, pred, pw, None, &self.cfg.odometry, &mut self.qbuf);
-                    // A few more inliers are not enough far from the motion
-                    // prediction: where new structure enters a sparse view, a
-                    // pose a metre off can explain a little more of the scan
-                    // than the right one (measured: a rear track jumped from
-                    // −8 to +2.8 m/s in one scan on 0.34 against 0.29 of its
-                    // points, and oscillated for a second). Within what a
-                    // hard manoeuvre explains (1 g over the interval, plus
-                    // the prediction's slack) more is enough; beyond it the
-                    // recovery must explain twice as much (a track whose
-                    // field registration failed outright recovers on 0.4–1.0
-                    // against 0–0.2).
-                    let near = |r: &crate::odometry::Registration| {
-                        let d = pred.inverse().compose(&r.pose);
-                        pw == 0.0 || d.x.hypot(d.y) <= RECOVERY_SLACK_M + 0.5 * MAX_ACCEL * dt * dt
-                    };
-                    let (fa, fr) = (frac(&again), frac(&reg));
-                    if fa > fr && again.as_ref().is_some_and(|a| near(a) || fa >= 2.0 * fr) {
-                        reg = again;
-                    }
-                }
-            }
-            let f = frac(&reg);
-            self.quality = if self.quality == 0.0 { f } else { 0.9 * self.quality + 0.1 * f };
-            reg_info = reg.map_or((0, 0), |r| (r.inliers as u32, r.iterations));
-            match reg {
-                Some(r) => {
-                    self.lost = 0;
-                    (r.pose, r.cov, PoseSource::Registered)
-                }
-                None => {
-                    self.counters.predicted += 1;
-                    // A scan with too few points to register says nothing
-                    // about the map (open land, a blocked view): only a
-                    // scan that could have registered and did not counts
-                    // toward restarting the map.
-                    if pre.bev.len() >= 2 * self.cfg.odometry.min_points {
-                        self.lost += 1;
-                    }
-                    (pred, Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.01)), PoseSource::Predicted)
-                }
-            }
-        };
-        // 2b. Second pass for swept scans: the de-skew used the last
-        // velocity, which lags this sweep by a scan and a half; in a turn's
-        // entry that bends the scan, and the bend becomes odometry error
-        // (a rear track turned 0.4 % short, and the hand-eye read it as
-        // lever arm). The pose just found gives this scan's own velocity
-        // (half a scan of lag): de-skew again with it and register from
-        // there. Measured on four swept drives, with the chord velocity of
-        // the time (see `velocity`): rear drift 0.13–0.24 % → 0.07–0.19 %,
-        // front 0.07–0.09 % → 0.04–0.06 %. A third pass did not help (two
-        // of the four drifted more), and each costs a registration (about
-        // 1 ms on a 32-beam scan).
-        let (mut pose, mut cov) = (pose, cov);
-        if let (Some(v0), PoseSource::Registered, false) = (deskew, source, restart) {
-            if pre.deskewed && step > 0.0 {
-                let v = velocity(&self.scan_pose, &pose, step);
-                // What the new velocity moves a point at the sweep's end
-                // (half a period away, 50 m out): below a few millimetres,
-                // the registration's own precision, a second pass cannot
-                // change the pose.
-                let dv = v - v0;
-                let shift = 0.5 * dt * (dv.x.hypot(dv.y) + 50.0 * dv.z.abs());
-                if shift > 0.003 {
-                    self.pre.redeskew(v, &mut pre);
-                    let again = register(
-                        &self.map,
-                        &pre.bev,
-                        pose,
-                        pred,
-                        1.0,
-                        kin.as_ref(),
-                        &self.cfg.odometry,
-                        &mut self.qbuf,
-                    );
-                    if let Some(r) = again.filter(|r| r.inliers as f64 >= 0.9 * reg_info.0 as f64) {
-                        reg_info = (r.inliers as u32, r.iterations);
-                        (pose, cov) = (r.pose, r.cov);
-                    } else {
-                        // The map must get the points the pose was found with.
-                        self.pre.redeskew(v0, &mut pre);
-                    }
+        restart
+    }
+
+    /// The pose of a scan the map restarted from: the prediction.
+    fn restarted_at(&self, pred: Se2) -> Fix {
+        let o = &self.cfg.odometry;
+        let (sm, sr) = (o.prior_sigma_m, o.prior_sigma_deg.to_radians());
+        // Not a failed registration: a deliberate step of the motion
+        // model, with its uncertainty (pairs across it weigh little).
+        Fix {
+            pose: pred,
+            cov: Matrix3::from_diagonal(&Vector3::new(sm * sm, sm * sm, sr * sr)),
+            source: PoseSource::Registered,
+            ..Fix::origin()
+        }
+    }
+
+    /// Registers the scan on the field from the prediction, with the
+    /// wide-basin recovery when the field's basin was lost; the prediction
+    /// when nothing registered.
+    fn register(&mut self, pre: &Preprocessed, pred: Se2, dt: f64, step: f64) -> Fix {
+        // No velocity yet (the second scan, or after a gap): no prior.
+        let pw = if self.counters.scans <= 2 || dt >= 1.0 { 0.0 } else { 1.0 };
+        // The prior holds a step from a pose the scans placed: after a
+        // predicted one, the pose to recover to is off by what the
+        // prediction missed, sideways too, and the prior would hold
+        // the recovery back (a sparse front blind for a second in a turn
+        // lost its map).
+        let kin = (pw > 0.0 && self.last_registered)
+            .then(|| self.kinematic.prior(self.scan_pose, step, &self.vel))
+            .flatten();
+        let mut reg = register(
+            &self.map,
+            &pre.bev,
+            pred,
+            pred,
+            pw,
+            kin.as_ref(),
+            &self.cfg.odometry,
+            &mut self.qbuf,
+        );
+        let frac = |r: &Option<crate::odometry::Registration>| r.map_or(0.0, |r| r.inliers as f64 / pre.bev.len().max(1) as f64);
+        // Before the first velocity estimate the prediction is a guess: use the wide basin too.
+        // A registration that failed outright needs it most (after a map
+        // restart the quality is 0, and "below 0.6 of it" never held).
+        if reg.is_none() || frac(&reg) < 0.6 * self.quality || self.counters.scans <= 2 {
+            // Lost the field's basin (a sharp change of yaw rate, a gap):
+            // a wide-basin ICP on the map's surface points, then the field again.
+            self.counters.recoveries += 1;
+            let src: Vec<nalgebra::Vector2<f64>> = pre.bev.iter().step_by((pre.bev.len() / 600).max(1)).map(|b| b.p).collect();
+            if let Some(c) = self.surface.align(&src, None, pred, &[3.0, 2.0, 1.2, 0.7, 0.4], 4, 0.2) {
+                // Without the kinematic prior: a recovery is a jump the
+                // steps before it did not make.
+                let again = register(&self.map, &pre.bev, c.pose, pred, pw, None, &self.cfg.odometry, &mut self.qbuf);
+                // A few more inliers are not enough far from the motion
+                // prediction: where new structure enters a sparse view, a
+                // pose a metre off can explain a little more of the scan
+                // than the right one. Within what a hard manoeuvre explains
+                // (1 g over the interval, plus the prediction's slack) more
+                // is enough; beyond it the recovery must explain twice as
+                // much (a track whose field registration failed outright
+                // recovers on 0.4–1.0 against 0–0.2).
+                let near = |r: &crate::odometry::Registration| {
+                    let d = pred.inverse().compose(&r.pose);
+                    pw == 0.0 || d.x.hypot(d.y) <= RECOVERY_SLACK_M + 0.5 * MAX_ACCEL * dt * dt
+                };
+                let (fa, fr) = (frac(&again), frac(&reg));
+                if fa > fr && again.as_ref().is_some_and(|a| near(a) || fa >= 2.0 * fr) {
+                    reg = again;
                 }
             }
         }
-        // 3. Motion model, between the scans' reference times.
+        let f = frac(&reg);
+        self.quality = if self.quality == 0.0 { f } else { 0.9 * self.quality + 0.1 * f };
+        match reg {
+            Some(r) => {
+                self.lost = 0;
+                Fix {
+                    pose: r.pose,
+                    cov: r.cov,
+                    source: PoseSource::Registered,
+                    inliers: r.inliers as u32,
+                    iterations: r.iterations,
+                    kin,
+                }
+            }
+            None => {
+                self.counters.predicted += 1;
+                // A scan with too few points to register says nothing
+                // about the map (open land, a blocked view): only a
+                // scan that could have registered and did not counts
+                // toward restarting the map.
+                if pre.bev.len() >= 2 * self.cfg.odometry.min_points {
+                    self.lost += 1;
+                }
+                Fix {
+                    pose: pred,
+                    cov: Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 0.01)),
+                    source: PoseSource::Predicted,
+                    kin,
+                    ..Fix::origin()
+                }
+            }
+        }
+    }
+
+    /// Second pass for swept scans: de-skewed again with this scan's own
+    /// velocity, and registered from the pose just found.
+    #[allow(clippy::too_many_arguments)]
+    fn register_again_deskewed(
+        &mut self,
+        pre: &mut Preprocessed,
+        fix: &mut Fix,
+        deskew: Option<Vector3<f64>>,
+        pred: Se2,
+        dt: f64,
+        step: f64,
+        restart: bool,
+    ) {
+        // The de-skew used the last velocity, which lags this sweep by a
+        // scan and a half; in a turn's entry that bends the scan, and the
+        // bend becomes odometry error (the hand-eye reads it as lever arm).
+        // The pose just found gives this scan's own velocity (half a scan of
+        // lag). A third pass did not help, and each costs a registration.
+        let (Some(v0), PoseSource::Registered, false) = (deskew, fix.source, restart) else {
+            return;
+        };
+        if !pre.deskewed || step <= 0.0 {
+            return;
+        }
+        let v = velocity(&self.scan_pose, &fix.pose, step);
+        // What the new velocity moves a point at the sweep's end (half a
+        // period away, 50 m out): below a few millimetres, the
+        // registration's own precision, a second pass cannot change the pose.
+        let dv = v - v0;
+        let shift = 0.5 * dt * (dv.x.hypot(dv.y) + 50.0 * dv.z.abs());
+        if shift <= 0.003 {
+            return;
+        }
+        self.pre.redeskew(v, pre);
+        let again = register(
+            &self.map,
+            &pre.bev,
+            fix.pose,
+            pred,
+            1.0,
+            fix.kin.as_ref(),
+            &self.cfg.odometry,
+            &mut self.qbuf,
+        );
+        if let Some(r) = again.filter(|r| r.inliers as f64 >= 0.9 * fix.inliers as f64) {
+            fix.inliers = r.inliers as u32;
+            fix.iterations = r.iterations;
+            (fix.pose, fix.cov) = (r.pose, r.cov);
+        } else {
+            // The map must get the points the pose was found with.
+            self.pre.redeskew(v0, pre);
+        }
+    }
+
+    /// The constant velocity for the next prediction, and what the
+    /// kinematic model learns from a step the scan pinned down.
+    fn learn_motion(&mut self, pre: &Preprocessed, fix: &Fix, dt: f64, step: f64, restart: bool, recoveries: u64) {
         if dt > 0.0 && dt < 1.0 && step > 0.0 {
-            self.vel = velocity(&self.scan_pose, &pose, step);
+            self.vel = velocity(&self.scan_pose, &fix.pose, step);
             // Only a step the scan pinned down teaches how the sensor moves
             // with the vehicle: not the wide-basin recovery's, not a
             // predicted or restarted one, not one that explains less than
-            // half of its scan (a sparse front's registration that put
-            // 34 of 155 points on the field turned at −25°/s for a step,
-            // and taught the lever that).
-            let explained = reg_info.0 as usize >= (pre.bev.len() / 2).max(3 * self.cfg.odometry.min_points);
-            if source == PoseSource::Registered && !restart && self.counters.recoveries == recoveries && explained && self.last_registered {
+            // half of its scan (a sparse front's step on a fifth of its
+            // points turned at −25°/s, and taught the lever that).
+            let explained = fix.inliers as usize >= (pre.bev.len() / 2).max(3 * self.cfg.odometry.min_points);
+            if fix.source == PoseSource::Registered
+                && !restart
+                && self.counters.recoveries == recoveries
+                && explained
+                && self.last_registered
+            {
                 let (from, span) = self.learn_from.map_or((self.scan_pose, step), |(p, s)| (p, s + step));
                 if span >= LEARN_SPAN_S {
-                    self.kinematic.learn(&velocity(&from, &pose, span), span);
+                    self.kinematic.learn(&velocity(&from, &fix.pose, span), span);
                     self.learn_from = None;
                 } else {
                     self.learn_from = Some((from, span));
@@ -462,25 +586,20 @@ impl SensorTrack {
             self.vel = Vector3::zeros();
             self.learn_from = None;
         }
-        self.last_registered = source == PoseSource::Registered && !restart && reg_info.0 > 0;
-        let scan_pose = pose;
-        // The pose at the stamp, back along the velocity just measured (not
-        // the de-skew's: that would feed its error back into the track).
-        let pose = scan_pose.compose(&along(&self.vel, -pre.t_ref));
-        self.scan_pose = scan_pose;
-        self.last_t_ref = pre.t_ref;
-        // 4. Ground: a rigid mount moves slowly, so the levelling attitude
-        // is the median of the recent estimates; once it is established, an
+        self.last_registered = fix.source == PoseSource::Registered && !restart && fix.inliers > 0;
+    }
+
+    /// The scan's ground fit through the lock: (accepted, refused as
+    /// height, roll, pitch).
+    fn lock_ground(&mut self, fit: Option<GroundEstimate>) -> (Option<GroundEstimate>, Option<[f64; 3]>) {
+        // A rigid mount moves slowly, so the levelling attitude is the
+        // median of the recent estimates; once it is established, an
         // estimate far from it (a roof, a ramp, a single ring) is rejected.
         // The search itself (candidate and RANSAC gates) stays centred on
-        // the nominal mounting. Centred on the lock, it let the lock walk:
-        // a sensor that sees the ground only from 27 m out fits planes
-        // that scatter by ±0.3 m / ±1.5°, each lower fit moved the gates
-        // down, and the lock ended on the bottom ring's cone through the
-        // sensor (measured: 1.9 m → 0.3 m and −3.3° over 60 s, most fits
-        // "agreeing"). Fits from a fixed search are independent of the lock.
-        let mut ground = pre.ground;
-        if ground.is_none() && self.ground_window.is_empty() {
+        // the nominal mounting: centred on the lock, it let the lock walk
+        // down a far-seen ground's scatter onto the bottom ring's cone.
+        // Fits from a fixed search are independent of the lock.
+        if fit.is_none() && self.ground_window.is_empty() {
             // Still no ground after a while: the nominal height may not be
             // the height over the ground. Widen the search, slowly.
             self.no_ground += 1;
@@ -488,57 +607,49 @@ impl SensorTrack {
                 self.prior.std_height = (self.prior.std_height * 1.1).min(0.5);
             }
         }
-        let mut ground_rejected = None;
-        if let Some(g) = ground {
-            // Acquire on a full window (its median outvotes 7 bad fits);
-            // a long run of rejections means the median locked onto the
-            // wrong plane: start over rather than refuse the ground forever.
-            if self.ground_rejections > 3 * GROUND_WINDOW as u32 {
-                self.ground_window.clear();
-                self.ground_rejections = 0;
-            }
-            let established = self.ground_window.len() >= GROUND_WINDOW;
-            let consistent = agrees_with_level(&[g.height, g.roll, g.pitch], &self.level);
-            if !established || consistent {
-                self.ground_window.write(g);
-                let med = |f: fn(&GroundEstimate) -> f64| {
-                    let mut v: heapless::Vec<f64, GROUND_WINDOW> = self.ground_window.iter().map(f).collect();
-                    v.sort_unstable_by(f64::total_cmp);
-                    v[v.len() / 2]
-                };
-                self.level = GroundEstimate {
-                    height: med(|g| g.height),
-                    roll: med(|g| g.roll),
-                    pitch: med(|g| g.pitch),
-                    ..g
-                };
-                if self.level0.is_none() && self.ground_window.len() >= GROUND_WINDOW {
-                    self.level0 = Some(self.level);
-                    // A search that had to widen to find any ground (the
-                    // nominal z is not the height over it) recentres, once,
-                    // on what it found.
-                    if self.no_ground > 20 {
-                        self.prior.height = self.level.height;
-                        self.prior.std_height = GroundEstimate::prior(0.0, 0.0, 0.0).std_height;
-                    }
-                }
-                self.ground_rejections = 0;
-            } else {
-                self.counters.ground_outliers += 1;
-                ground_rejected = Some([g.height, g.roll, g.pitch]);
-                self.ground_rejections += 1;
-                ground = None;
+        let Some(g) = fit else { return (None, None) };
+        // Acquire on a full window (its median outvotes 7 bad fits);
+        // a long run of rejections means the median locked onto the
+        // wrong plane: start over rather than refuse the ground forever.
+        if self.ground_rejections > 3 * GROUND_WINDOW as u32 {
+            self.ground_window.clear();
+            self.ground_rejections = 0;
+        }
+        let established = self.ground_window.len() >= GROUND_WINDOW;
+        let consistent = agrees_with_level(&[g.height, g.roll, g.pitch], &self.level);
+        if established && !consistent {
+            self.counters.ground_outliers += 1;
+            self.ground_rejections += 1;
+            return (None, Some([g.height, g.roll, g.pitch]));
+        }
+        self.ground_window.write(g);
+        let med = |f: fn(&GroundEstimate) -> f64| {
+            let mut v: heapless::Vec<f64, GROUND_WINDOW> = self.ground_window.iter().map(f).collect();
+            v.sort_unstable_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        self.level = GroundEstimate {
+            height: med(|g| g.height),
+            roll: med(|g| g.roll),
+            pitch: med(|g| g.pitch),
+            ..g
+        };
+        if self.level0.is_none() && self.ground_window.len() >= GROUND_WINDOW {
+            self.level0 = Some(self.level);
+            // A search that had to widen to find any ground (the nominal z
+            // is not the height over it) recentres, once, on what it found.
+            if self.no_ground > 20 {
+                self.prior.height = self.level.height;
+                self.prior.std_height = GroundEstimate::prior(0.0, 0.0, 0.0).std_height;
             }
         }
-        // 4b. Height and attitude: the accepted fit's samples registered on
-        // the ground seen before (a fit the lock refused is a roof, a wall's
-        // foot or a ring's cone as often as the road). A predicted pose
-        // places nothing.
-        let vertical = self
-            .attitude
-            .update(&pose, ground.as_ref().filter(|_| source != PoseSource::Predicted), &self.level);
-        // A map that no scan registers on any more (a long gap, a scene
-        // change) is restarted from here rather than followed blindly.
+        self.ground_rejections = 0;
+        (Some(g), None)
+    }
+
+    /// A map that no scan registers on any more (a long gap, a scene
+    /// change) is restarted from here rather than followed blindly.
+    fn restart_lost_map(&mut self) {
         if self.lost >= LOST_RESET_SCANS {
             self.map.clear();
             self.surface = Target::new(Vec::new(), Vec::new());
@@ -548,37 +659,22 @@ impl SensorTrack {
             self.counters.map_resets += 1;
             self.attitude.reset();
         }
-        // 5. Map update, amortised.
-        // Amortised at the configured rate; sooner when the field covers too
-        // little of the scan (a sparse scene, new structure entering at the
-        // sides): waiting a second there is how a track gets lost.
+    }
+
+    /// The scan into the map at the configured rate; sooner when the field
+    /// covers too little of the scan (a sparse scene, new structure
+    /// entering at the sides): waiting a second there is how a track gets lost.
+    fn update_map(&mut self, pre: &Preprocessed, scan_pose: &Se2, stamp_ns: u64, fix: &Fix) {
         let since = self.last_map_stamp.map_or(f64::INFINITY, |l| (stamp_ns - l) as f64 * 1e-9);
-        let starved = (reg_info.0 as usize) < self.cfg.min_map_inliers && since >= self.cfg.map_update_min_interval_s;
+        let starved = (fix.inliers as usize) < self.cfg.min_map_inliers && since >= self.cfg.map_update_min_interval_s;
         let due = since >= self.cfg.map_update_interval_s - 1e-6 || starved;
-        if due && (source != PoseSource::Predicted || self.map.is_empty()) {
-            self.map.integrate(&pre.bev, &scan_pose);
+        if due && (fix.source != PoseSource::Predicted || self.map.is_empty()) {
+            self.map.integrate(&pre.bev, scan_pose);
             let sp = self.map.surface_points(0.1, 1);
             self.surface = Target::new(sp.iter().map(|s| s.p).collect(), sp.iter().map(|s| s.n).collect());
             self.last_map_stamp = Some(stamp_ns);
             self.counters.map_updates += 1;
         }
-        self.last_stamp = Some(stamp_ns);
-        let upd = TrackUpdate {
-            stamp_ns,
-            pose,
-            scan_pose,
-            cov,
-            ground,
-            ground_rejected,
-            level: self.level,
-            vertical,
-            source,
-            bev_points: pre.bev.len() as u32,
-            inliers: reg_info.0,
-            iterations: reg_info.1,
-        };
-        self.scratch = pre;
-        Ok(upd)
     }
 
     /// The 6-DoF sensor pose of an update in the odometry frame: planar

@@ -64,16 +64,19 @@ fn last_version(r: &MonitorReport) -> &CalibrationVersion {
 const OBS_X: u32 = 1;
 const OBS_Y: u32 = 2;
 
+/// The false-alarm rate itself is measured over hours by
+/// `benches/drift.sh none`; here, a drive long enough for the noise scale
+/// to settle and the refits to run.
 #[test]
-fn ten_minutes_without_drift_give_no_alert() {
+fn five_minutes_without_drift_give_no_alert() {
     let o = SimOptions {
-        duration_s: 600.0,
+        duration_s: 300.0,
         seed: 11,
         ..SimOptions::default()
     };
     let (alerts, r) = monitor("tenmin", &o, truth(&o), Mode::Shadow);
     let p = &r.pairs["front-rear"];
-    assert!(p.decisions >= 500, "{p:?}");
+    assert!(p.decisions >= 250 && p.refinements > 0, "{p:?}");
     assert!(alerts.is_empty(), "{alerts:?}");
 }
 

@@ -57,41 +57,10 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
     let dir = work.path.clone();
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-    let drive = dir.join("drive");
-    let change_at = 45.0;
-    let knock = selfcal::geometry::PoseDeg {
-        x: 0.05,
-        y: 0.0,
-        z: 0.0,
-        roll_deg: 0.0,
-        pitch_deg: 0.0,
-        yaw_deg: 0.5,
-    };
-    let o = selfcal::sim::SimOptions {
-        duration_s: 90.0,
-        change: Some((change_at, knock)),
-        ..selfcal::sim::SimOptions::default()
-    };
-    println!("demo: simulating a 90 s urban loop with two 32-beam LiDARs (rear knocked 5 cm / 0.5° at {change_at} s) ...");
-    selfcal::sim::simulate(&o, &drive)?;
-    let rec = Recording::open(&drive)?;
-    let gt = rec.ground_truth()?.context("the simulated drive has no ground truth")?;
-
-    let mut cfg = Config::default();
-    cfg.daemon.mode = Mode::Active;
-    cfg.daemon.store_dir = dir.join("store");
-    cfg.ipc.iceoryx_prefix = format!("selfcal_demo_{}_", std::process::id());
+    let rec = simulate_drive(&dir.join("drive"))?;
+    let cfg = demo_config(&dir, &rec);
     // Declared before every node of the demo, so dropped after all of them.
     let _domain = PrivateDomain(cfg.ipc.clone());
-    cfg.sensors = rec
-        .meta
-        .sensors
-        .iter()
-        .map(|s| daemon::SensorConfig {
-            name: s.name.clone(),
-            extrinsic: s.nominal,
-        })
-        .collect();
     let cfg_path = dir.join("demo.toml");
     std::fs::write(&cfg_path, toml::to_string(&cfg)?).context("writing the demo config")?;
     let exe = std::env::current_exe()?;
@@ -109,15 +78,118 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
         .context("starting the daemon")?;
     wait_ready(&mut daemon)?;
     let w = Watcher::new(&cfg)?;
-    let subs = w.subscribers()?;
     println!("demo: replaying the drive over iceoryx2 at {}× sensor rate", a.speed);
     let mut player = std::process::Command::new(&exe)
         .args(["replay", "--speed", &a.speed.to_string(), "--config"])
         .arg(&cfg_path)
-        .arg(&drive)
+        .arg(&rec.dir)
         .spawn()
         .context("starting the replay")?;
+    let seen = watch_until_replayed(&w, &rec, &mut daemon, &mut player, &dir)?;
+    drop(w);
+    let t_term = Instant::now();
+    terminate(&daemon);
+    let st = daemon.wait()?;
+    println!("demo: daemon stopped in {:.2} s ({st})", t_term.elapsed().as_secs_f64());
+    print_versions(&cfg, &rec.meta.sensors[1].name)?;
+    if !st.success() || !seen.report() {
+        eprintln!("demo: FAILED (expected the knock alerted within 20 s, and the final estimate and deployed version within 3 cm / 0.1°)");
+        return Ok(ExitCode::from(1));
+    }
+    println!("demo: OK");
+    work.passed = true;
+    Ok(ExitCode::SUCCESS)
+}
 
+/// When the rear is knocked (s from the start).
+const CHANGE_AT_S: f64 = 45.0;
+
+/// The 90 s loop, the rear knocked by 5 cm / 0.5° at `CHANGE_AT_S`.
+fn simulate_drive(drive: &std::path::Path) -> Result<Recording> {
+    let knock = selfcal::geometry::PoseDeg {
+        x: 0.05,
+        y: 0.0,
+        z: 0.0,
+        roll_deg: 0.0,
+        pitch_deg: 0.0,
+        yaw_deg: 0.5,
+    };
+    let o = selfcal::sim::SimOptions {
+        duration_s: 90.0,
+        change: Some((CHANGE_AT_S, knock)),
+        ..selfcal::sim::SimOptions::default()
+    };
+    println!("demo: simulating a 90 s urban loop with two 32-beam LiDARs (rear knocked 5 cm / 0.5° at {CHANGE_AT_S} s) ...");
+    selfcal::sim::simulate(&o, drive)?;
+    Ok(Recording::open(drive)?)
+}
+
+/// Active mode on a private store and iceoryx2 prefix, the recording's
+/// nominal extrinsics deployed.
+fn demo_config(dir: &std::path::Path, rec: &Recording) -> Config {
+    let mut cfg = Config::default();
+    cfg.daemon.mode = Mode::Active;
+    cfg.daemon.store_dir = dir.join("store");
+    cfg.ipc.iceoryx_prefix = format!("selfcal_demo_{}_", std::process::id());
+    cfg.sensors = rec
+        .meta
+        .sensors
+        .iter()
+        .map(|s| daemon::SensorConfig {
+            name: s.name.clone(),
+            extrinsic: s.nominal,
+        })
+        .collect();
+    cfg
+}
+
+/// What the demo saw of the daemon, against the truth.
+#[derive(Default)]
+struct Seen {
+    /// Alerts at or after the knock (s from the start).
+    alerts_after_knock: Vec<f64>,
+    /// The last estimate's planar (m) and yaw (deg) error, and when.
+    last_err: Option<(f64, f64, f64)>,
+    /// The deployed version's planar and yaw error at the end, and its number.
+    last_deployed: Option<(f64, f64, u32)>,
+}
+
+impl Seen {
+    /// Prints the outcome; true when the knock was alerted within 20 s and
+    /// both the estimate and the deployed version end within 3 cm / 0.1°.
+    fn report(&self) -> bool {
+        let ok_alert = self.alerts_after_knock.iter().any(|t| *t <= CHANGE_AT_S + 20.0);
+        match self.last_err {
+            Some((planar, yaw, t)) => println!(
+                "demo: final estimate (t = {t:.1} s) off truth by {:.2} cm / {yaw:.3}°; knock alerted: {}",
+                planar * 100.0,
+                self.alerts_after_knock
+                    .first()
+                    .map_or("no".to_string(), |t| format!("yes, {:.1} s after it", t - CHANGE_AT_S))
+            ),
+            None => println!("demo: no estimate was made"),
+        }
+        if let Some((p, y, v)) = self.last_deployed {
+            println!("demo: deployed v{v} at the end off truth by {:.2} cm / {y:.3}°", p * 100.0);
+        }
+        // Active mode: what perception uses is the deployed version, so the
+        // knock must have been written to it, not only estimated.
+        let off = |e: Option<(f64, f64)>| e.is_none_or(|(p, y)| p > 0.03 || y > 0.1);
+        ok_alert && !off(self.last_err.map(|(p, y, _)| (p, y))) && !off(self.last_deployed.map(|(p, y, _)| (p, y)))
+    }
+}
+
+/// Prints the daemon's alerts and, every 2 s, its estimate against the
+/// truth, until 3 s after the replay ended.
+fn watch_until_replayed(
+    w: &Watcher,
+    rec: &Recording,
+    daemon: &mut std::process::Child,
+    player: &mut std::process::Child,
+    dir: &std::path::Path,
+) -> Result<Seen> {
+    let subs = w.subscribers()?;
+    let gt = rec.ground_truth()?.context("the simulated drive has no ground truth")?;
     let (rs, ts) = (&rec.meta.sensors[0].name, &rec.meta.sensors[1].name);
     let t_start = rec.scans[0].first().map_or(0, |s| s.stamp_ns);
     let truth_at = |stamp: u64| -> Option<selfcal::geometry::PoseDeg> {
@@ -125,16 +197,14 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
         let t = gt.extrinsic_at(ts, stamp)?;
         Some(selfcal::geometry::PoseDeg::from_iso(&(r.to_iso().inverse() * t.to_iso())))
     };
-    let mut alerts_after_knock = Vec::new();
-    let mut last_err = None;
-    let mut last_deployed: Option<(f64, f64, u32)> = None;
+    let mut seen = Seen::default();
     let mut last_print = Instant::now() - Duration::from_secs(10);
     let mut finished_at: Option<Instant> = None;
     loop {
         if finished_at.is_none() {
             if let Some(st) = player.try_wait()? {
                 if !st.success() {
-                    terminate(&daemon);
+                    terminate(daemon);
                     let _ = daemon.wait();
                     bail!("the replay failed ({st})");
                 }
@@ -142,7 +212,7 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
             }
         }
         if finished_at.is_some_and(|t| t.elapsed() > Duration::from_secs(3)) {
-            break;
+            return Ok(seen);
         }
         if let Some(st) = daemon.try_wait()? {
             let _ = player.kill();
@@ -153,8 +223,8 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
             while let Ok(Some(s)) = al.receive() {
                 let t = (s.stamp_ns.saturating_sub(t_start)) as f64 * 1e-9;
                 println!("demo: t = {t:5.1} s  {}", alert_line(&s));
-                if t >= change_at {
-                    alerts_after_knock.push(t);
+                if t >= CHANGE_AT_S {
+                    seen.alerts_after_knock.push(t);
                 }
             }
             while let Ok(Some(s)) = es.receive() {
@@ -164,12 +234,12 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
                 let planar = (p.x - truth.x).hypot(p.y - truth.y);
                 let yaw = (p.yaw_deg - truth.yaw_deg + 540.0).rem_euclid(360.0) - 180.0;
                 if s.source != msg::SOURCE_DEPLOYED {
-                    last_err = Some((planar, yaw.abs(), t));
+                    seen.last_err = Some((planar, yaw.abs(), t));
                 }
                 let d = msg::array_pose(&s.deployed);
                 let dep = (d.x - truth.x).hypot(d.y - truth.y);
                 let dep_yaw = (d.yaw_deg - truth.yaw_deg + 540.0).rem_euclid(360.0) - 180.0;
-                last_deployed = Some((dep, dep_yaw.abs(), s.deployed_version));
+                seen.last_deployed = Some((dep, dep_yaw.abs(), s.deployed_version));
                 if last_print.elapsed() >= Duration::from_secs(2) {
                     last_print = Instant::now();
                     println!(
@@ -187,47 +257,22 @@ pub fn cmd_demo(a: DemoArgs) -> Result<ExitCode> {
             }
         }
     }
-    drop(subs);
-    drop(w);
-    let t_term = Instant::now();
-    terminate(&daemon);
-    let st = daemon.wait()?;
-    println!("demo: daemon stopped in {:.2} s ({st})", t_term.elapsed().as_secs_f64());
+}
+
+/// The store's versions, with the target's planar extrinsic in each.
+fn print_versions(cfg: &Config, target: &str) -> Result<()> {
     let store = Store::open(&cfg.daemon.store_dir)?;
     let versions = store.list()?;
     println!("demo: calibration store holds {} versions:", versions.len());
     for v in &versions {
-        if let Some(p) = v.sensors.get(ts) {
+        if let Some(p) = v.sensors.get(target) {
             println!(
-                "  v{}  {:<32} {ts}: x {:.4} y {:.4} yaw {:.4}°",
+                "  v{}  {:<32} {target}: x {:.4} y {:.4} yaw {:.4}°",
                 v.version, v.reason, p.x, p.y, p.yaw_deg
             );
         }
     }
-    let ok_alert = alerts_after_knock.iter().any(|t| *t <= change_at + 20.0);
-    match last_err {
-        Some((planar, yaw, t)) => println!(
-            "demo: final estimate (t = {t:.1} s) off truth by {:.2} cm / {yaw:.3}°; knock alerted: {}",
-            planar * 100.0,
-            alerts_after_knock
-                .first()
-                .map_or("no".to_string(), |t| format!("yes, {:.1} s after it", t - change_at))
-        ),
-        None => println!("demo: no estimate was made"),
-    }
-    if let Some((p, y, v)) = last_deployed {
-        println!("demo: deployed v{v} at the end off truth by {:.2} cm / {y:.3}°", p * 100.0);
-    }
-    // Active mode: what perception uses is the deployed version, so the
-    // knock must have been written to it, not only estimated.
-    let off = |e: Option<(f64, f64)>| e.is_none_or(|(p, y)| p > 0.03 || y > 0.1);
-    if !st.success() || !ok_alert || off(last_err.map(|(p, y, _)| (p, y))) || off(last_deployed.map(|(p, y, _)| (p, y))) {
-        eprintln!("demo: FAILED (expected the knock alerted within 20 s, and the final estimate and deployed version within 3 cm / 0.1°)");
-        return Ok(ExitCode::from(1));
-    }
-    println!("demo: OK");
-    work.passed = true;
-    Ok(ExitCode::SUCCESS)
+    Ok(())
 }
 
 /// The demo's working directory. One the demo made itself is removed when
