@@ -6,18 +6,13 @@
 //!
 //! Why "could have seen it": a refit determines a changing set of DoF (the
 //! road model flags pitch when the recent road is short or bumpy, x and y
-//! wait for a turn). Measured on a 180 s drive with the rear pitched 0.5°
-//! at 30 s: the 3 refits of 10 that determined every DoF saw it at d²
-//! 234–500 (threshold 28.4); 5 had pitch flagged and 2 determined it at
-//! σ ≈ 0.2°, all 7 passed the deployed value, and each of those restarted
-//! the run, so the knock was never confirmed. A refit
-//! that did not determine the suspected change's DoF, or determined them
-//! too loosely for the change to be significant, is no evidence either
-//! way: it neither counts nor breaks the run (as `DriftTest::conclusive`
-//! in the motion test). (Most of those 7 were a bug since fixed, empty
-//! jackknife blocks in `road::solve`: now every refit of that drive
-//! determines pitch. The rule stands for the stretches whose road does
-//! not pin the vertical, and for x and y between turns.)
+//! wait for a turn), and a refit that flagged or loosely determined a
+//! pitch change passes the deployed value: counted against the change, such
+//! refits would restart the run each time and a knock would never be
+//! confirmed. So a refit that did not determine the suspected change's
+//! DoF, or determined them too loosely for the change to be significant,
+//! is no evidence either way: it neither counts nor breaks the run (as
+//! `DriftTest::conclusive` in the motion test).
 //!
 //! Once a change is confirmed, active mode writes the epoch's estimate
 //! only on the DoF where it is expected nearer the truth than the

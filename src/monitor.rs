@@ -118,9 +118,8 @@ impl Default for MonitorConfig {
             pairs: PairConfig::default(),
             // No jackknife in the drift window: it is the one window
             // meant to hold a change, and blocks before and after a knock
-            // disagree by the knock. Widening the σ by that measured the
-            // change as noise (the demo's knock was alerted 40 s after it
-            // instead of 16 s). The daemon's window estimates leave it
+            // disagree by the knock; widening the σ by that would count the
+            // change as noise. The daemon's window estimates leave it
             // out for the same reason; the offline `calibrate` keeps it.
             handeye: HandEyeConfig {
                 jackknife_blocks: 0,

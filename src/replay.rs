@@ -135,10 +135,8 @@ pub fn replay(
                 // This process stalled (a disk busy with the recording's
                 // own pages, the scheduler): resume the pace from here,
                 // as a driver would, instead of publishing the backlog at
-                // once. A burst overflows the daemon's few-scan buffers
-                // (measured: `selfcal demo` with its replay stopped for
-                // 1.2 s lost 30 scans per sensor and alerted the knock
-                // 28.7 s after it instead of 13 s). Restamped scans keep
+                // once. A burst overflows the daemon's few-scan buffers,
+                // and the scans it drops delay every decision. Restamped scans keep
                 // the wall clock: the stall shows as a gap in the stamps.
                 let late = el - due;
                 wall0 += late;

@@ -186,6 +186,30 @@ pub struct SimulateArgs {
 
 /// `selfcal simulate`: a procedural drive written as a v1 recording.
 pub fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
+    let o = options(&a)?;
+    if a.force {
+        selfcal::recording::format::remove_recording(&a.out)?;
+    }
+    let t0 = std::time::Instant::now();
+    let rep = sim::simulate(&o, &a.out)?;
+    let scans: Vec<String> = if rep.scans.windows(2).all(|w| w[0] == w[1]) {
+        rep.scans.iter().take(1).map(|n| n.to_string()).collect()
+    } else {
+        rep.scans.iter().map(|n| n.to_string()).collect()
+    };
+    out!(
+        "wrote {} ({} scans per sensor, {} points, {:.0} m path) in {:.1} s",
+        a.out.display(),
+        scans.join("/"),
+        rep.points,
+        rep.path_length,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The drive the arguments describe, checked.
+fn options(a: &SimulateArgs) -> Result<SimOptions> {
     let mut o = SimOptions {
         seed: a.seed,
         duration_s: a.duration,
@@ -219,6 +243,36 @@ pub fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         track_m: a.track,
         ..o.body
     };
+    let sensors = rig(a)?;
+    o = o.with_sensors(sensors, &a.nominal_error.unwrap_or(sim::DEFAULT_NOMINAL_ERROR));
+    if let (Some(at), Some(d)) = (a.change_at, a.change) {
+        o.change = Some((at, d));
+    }
+    // The ceilings keep a mistyped exponent from sizing the path, and the
+    // scene along it, past memory (--speed 1e6 aborted in an allocation).
+    if !(a.duration > 0.0
+        && a.duration <= 3600.0
+        && a.speed >= 0.0
+        && a.speed <= 70.0
+        && a.noise >= 0.0
+        && (0.0..1.0).contains(&a.dropout)
+        && o.drive_model().is_valid()
+        && o.body.is_valid()
+        && a.crossfall.abs() <= 0.1
+        && (0.0..=5.0).contains(&a.undulation)
+        && (0.0..=10.0).contains(&a.max_lateral_accel))
+    {
+        bail!(selfcal::error::Error::Input(format!(
+            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, |crossfall| ≤ 0.1, 0 ≤ undulation ≤ 5, 0 ≤ max lateral accel ≤ 10, {}, {}",
+            sim::SensorModel::BOUNDS,
+            sim::body::BodyParams::BOUNDS
+        )));
+    }
+    Ok(o)
+}
+
+/// The rig's sensors with the mounts, models and clock errors given.
+fn rig(a: &SimulateArgs) -> Result<Vec<sim::SimSensor>> {
     let mut sensors = a.rig.sensors();
     for (name, pose) in &a.mounts {
         let Some(s) = sensors.iter_mut().find(|s| &s.name == name) else {
@@ -252,47 +306,5 @@ pub fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         }
         s.clock_error_s = *e;
     }
-    o = o.with_sensors(sensors, &a.nominal_error.unwrap_or(sim::DEFAULT_NOMINAL_ERROR));
-    if let (Some(at), Some(d)) = (a.change_at, a.change) {
-        o.change = Some((at, d));
-    }
-    // The ceilings keep a mistyped exponent from sizing the path, and the
-    // scene along it, past memory (--speed 1e6 aborted in an allocation).
-    if !(a.duration > 0.0
-        && a.duration <= 3600.0
-        && a.speed >= 0.0
-        && a.speed <= 70.0
-        && a.noise >= 0.0
-        && (0.0..1.0).contains(&a.dropout)
-        && o.drive_model().is_valid()
-        && o.body.is_valid()
-        && a.crossfall.abs() <= 0.1
-        && (0.0..=5.0).contains(&a.undulation)
-        && (0.0..=10.0).contains(&a.max_lateral_accel))
-    {
-        bail!(selfcal::error::Error::Input(format!(
-            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, |crossfall| ≤ 0.1, 0 ≤ undulation ≤ 5, 0 ≤ max lateral accel ≤ 10, {}, {}",
-            sim::SensorModel::BOUNDS,
-            sim::body::BodyParams::BOUNDS
-        )));
-    }
-    if a.force {
-        selfcal::recording::format::remove_recording(&a.out)?;
-    }
-    let t0 = std::time::Instant::now();
-    let rep = sim::simulate(&o, &a.out)?;
-    let scans: Vec<String> = if rep.scans.windows(2).all(|w| w[0] == w[1]) {
-        rep.scans.iter().take(1).map(|n| n.to_string()).collect()
-    } else {
-        rep.scans.iter().map(|n| n.to_string()).collect()
-    };
-    out!(
-        "wrote {} ({} scans per sensor, {} points, {:.0} m path) in {:.1} s",
-        a.out.display(),
-        scans.join("/"),
-        rep.points,
-        rep.path_length,
-        t0.elapsed().as_secs_f64()
-    );
-    Ok(ExitCode::SUCCESS)
+    Ok(sensors)
 }

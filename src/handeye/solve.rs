@@ -213,10 +213,8 @@ fn block_jackknife(pairs: &[MotionPair], sol: &HandEyeSolution, cfg: &HandEyeCon
 /// definite), and re-judges what the data determined with the widened σ.
 /// Never narrows: on a well-modelled drive the information (inflated for
 /// the pairs' overlap) is the larger, and the jackknife of ten blocks is
-/// itself uncertain by about a quarter. Measured: on the clean loop the
-/// jackknife is 0.1–0.2 of the reported σ; on a sparse suburb whose front
-/// track slips for seconds (8.6 % drift) it is 1.5× in yaw, where the yaw
-/// was 3.2σ off.
+/// itself uncertain by about a quarter. It widens where a track slips for
+/// seconds, an error the pairs' own σ cannot show.
 fn widen_by_jackknife(sol: &mut HandEyeSolution, jk: &Matrix3<f64>, cfg: &HandEyeConfig) {
     let f = Vector3::from_fn(|i, _| {
         let (c, j) = (sol.cov[(i, i)], jk[(i, i)]);
@@ -452,15 +450,12 @@ const TURN_RAD: f64 = 10.0 * std::f64::consts::PI / 180.0;
 /// as lever arm and the residuals cannot show (the fit absorbs it). A
 /// track whose turns of mean angle θ̄ over mean chords L̄ err by δθ̄ bends
 /// its arcs by about L̄·δθ̄, which (R_A − I) t_X, of size ≈ θ̄, turns into
-/// L̄·δθ̄/θ̄ of x, y. Measured on eight drives: it tracks the error of the
-/// swept-scan drives (50–73 mm against 43–111 mm) and stays at 0–16 mm
-/// on the others.
+/// L̄·δθ̄/θ̄ of x, y.
 /// Counted only when the mean is two of its standard errors from zero, and
 /// then its square less its variance estimates the bias's square: a short
 /// window's few turns disagree by chance, and that part is noise, already
-/// in the residuals (overlapping pairs count `overlap` times). Without the
-/// significance test the daemon's 30–50 s windows picked up 1–2 cm of it,
-/// and the demo's knock alert slid from 16 s to 23 s.
+/// in the residuals (overlapping pairs count `overlap` times); counted as
+/// bias it would loosen every short window's x and y.
 fn rotation_bias(pairs: &[MotionPair], overlap: f64) -> f64 {
     let (mut n, mut d, mut d2, mut l, mut th) = (0usize, 0.0, 0.0, 0.0, 0.0);
     for p in pairs.iter().filter(|p| p.a.theta.abs() > TURN_RAD) {

@@ -80,118 +80,12 @@ impl PcdType {
 /// records are read: files may carry trailing padding.
 pub fn read_pcd(bytes: &[u8], path: &Path, out: &mut Vec<Point>) -> Result<()> {
     let err = |m: String| Error::format(path, m);
-    let mut pos = 0usize;
-    let mut names: Vec<String> = Vec::new();
-    let mut sizes: Vec<usize> = Vec::new();
-    let mut types: Vec<char> = Vec::new();
-    let mut counts: Vec<usize> = Vec::new();
-    let mut points: Option<usize> = None;
-    let mut width_height = (None::<usize>, None::<usize>);
-    let data_kind;
-    loop {
-        let end = bytes[pos..]
-            .iter()
-            .position(|&c| c == b'\n')
-            .ok_or_else(|| err("PCD header ends before DATA".into()))?;
-        let line = std::str::from_utf8(&bytes[pos..pos + end]).map_err(|_| err("PCD header is not text".into()))?;
-        pos += end + 1;
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let mut it = line.split_whitespace();
-        let key = it.next().unwrap_or("");
-        let rest: Vec<&str> = it.collect();
-        let nums = |rest: &[&str]| -> Result<Vec<usize>> {
-            rest.iter()
-                .map(|t| t.parse::<usize>().map_err(|_| err(format!("PCD {key}: bad number {t:?}"))))
-                .collect()
-        };
-        match key {
-            "VERSION" | "VIEWPOINT" => {}
-            "FIELDS" => names = rest.iter().map(|s| s.to_string()).collect(),
-            "SIZE" => sizes = nums(&rest)?,
-            "TYPE" => types = rest.iter().map(|s| s.chars().next().unwrap_or('?')).collect(),
-            "COUNT" => counts = nums(&rest)?,
-            "WIDTH" => width_height.0 = nums(&rest)?.first().copied(),
-            "HEIGHT" => width_height.1 = nums(&rest)?.first().copied(),
-            "POINTS" => points = nums(&rest)?.first().copied(),
-            "DATA" => {
-                data_kind = rest.first().map(|s| s.to_string()).unwrap_or_default();
-                break;
-            }
-            other => return Err(err(format!("PCD header: unknown line {other:?}"))),
-        }
-    }
-    let n = names.len();
-    if n == 0 || sizes.len() != n || types.len() != n {
-        return Err(err("PCD header: FIELDS, SIZE and TYPE disagree".into()));
-    }
-    if counts.is_empty() {
-        counts = vec![1; n];
-    }
-    if counts.len() != n {
-        return Err(err("PCD header: COUNT disagrees with FIELDS".into()));
-    }
-    let npts = match (points, width_height) {
-        (Some(p), _) => p,
-        (None, (Some(w), Some(h))) => w * h,
-        _ => return Err(err("PCD header: no POINTS".into())),
-    };
-    let mut ty = Vec::with_capacity(n);
-    for k in 0..n {
-        let t = match (types[k], sizes[k]) {
-            ('F', 4) => PcdType::F32,
-            ('F', 8) => PcdType::F64,
-            ('U', 1) => PcdType::U8,
-            ('U', 2) => PcdType::U16,
-            ('U', 4) => PcdType::U32,
-            ('I', 1) => PcdType::I8,
-            ('I', 2) => PcdType::I16,
-            ('I', 4) => PcdType::I32,
-            (t, s) => return Err(err(format!("PCD field {}: unsupported TYPE {t} SIZE {s}", names[k]))),
-        };
-        ty.push(t);
-    }
-    // Column of each element in a record, and which Point member it fills.
-    let slot = |name: &str| -> Option<usize> {
-        match name {
-            "x" => Some(0),
-            "y" => Some(1),
-            "z" => Some(2),
-            "intensity" | "i" => Some(3),
-            "ring" => Some(4),
-            "t" | "time" | "timestamp" => Some(5),
-            _ => None,
-        }
-    };
-    for need in ["x", "y", "z"] {
-        if !names.iter().any(|f| f == need) {
-            return Err(err(format!("PCD has no field {need:?}")));
-        }
-    }
-    let mut cols: Vec<(usize, PcdType, Option<usize>)> = Vec::new(); // (byte offset, type, slot)
-    let mut off = 0;
-    for k in 0..n {
-        for c in 0..counts[k] {
-            cols.push((off, ty[k], if c == 0 { slot(&names[k]) } else { None }));
-            off += sizes[k];
-        }
-    }
-    let rec = off;
-    let fill = |p: &mut Point, s: usize, v: f64| match s {
-        0 => p.x = v as f32,
-        1 => p.y = v as f32,
-        2 => p.z = v as f32,
-        3 => p.intensity = v as f32,
-        4 => p.ring = v as u16,
-        _ => {
-            p.t = v as f32;
-            p.flags |= crate::scan::FLAG_HAS_T;
-        }
-    };
+    let h = read_pcd_header(bytes, &err)?;
+    let (cols, rec) = pcd_columns(&h, &err)?;
+    let (pos, npts) = (h.data_at, h.points);
+    let fill = pcd_fill;
     out.clear();
-    match data_kind.as_str() {
+    match h.data_kind.as_str() {
         "binary" => {
             let body = &bytes[pos..];
             let need = npts.checked_mul(rec).ok_or_else(|| err("PCD: POINTS too large".into()))?;
@@ -243,6 +137,149 @@ pub fn read_pcd(bytes: &[u8], path: &Path, out: &mut Vec<Point>) -> Result<()> {
         other => return Err(err(format!("PCD DATA {other:?} is not supported (ascii, binary)"))),
     }
     Ok(())
+}
+
+/// A PCD header: the fields, the point count, the data's kind and offset.
+struct PcdHeader {
+    names: Vec<String>,
+    sizes: Vec<usize>,
+    types: Vec<char>,
+    counts: Vec<usize>,
+    points: usize,
+    data_kind: String,
+    data_at: usize,
+}
+
+fn read_pcd_header(bytes: &[u8], err: &dyn Fn(String) -> Error) -> Result<PcdHeader> {
+    let mut pos = 0usize;
+    let mut names: Vec<String> = Vec::new();
+    let mut sizes: Vec<usize> = Vec::new();
+    let mut types: Vec<char> = Vec::new();
+    let mut counts: Vec<usize> = Vec::new();
+    let mut points: Option<usize> = None;
+    let mut width_height = (None::<usize>, None::<usize>);
+    let (data_kind, data_at) = loop {
+        let end = bytes[pos..]
+            .iter()
+            .position(|&c| c == b'\n')
+            .ok_or_else(|| err("PCD header ends before DATA".into()))?;
+        let line = std::str::from_utf8(&bytes[pos..pos + end]).map_err(|_| err("PCD header is not text".into()))?;
+        pos += end + 1;
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let mut it = line.split_whitespace();
+        let key = it.next().unwrap_or("");
+        let rest: Vec<&str> = it.collect();
+        let nums = |rest: &[&str]| -> Result<Vec<usize>> {
+            rest.iter()
+                .map(|t| t.parse::<usize>().map_err(|_| err(format!("PCD {key}: bad number {t:?}"))))
+                .collect()
+        };
+        match key {
+            "VERSION" | "VIEWPOINT" => {}
+            "FIELDS" => names = rest.iter().map(|s| s.to_string()).collect(),
+            "SIZE" => sizes = nums(&rest)?,
+            "TYPE" => types = rest.iter().map(|s| s.chars().next().unwrap_or('?')).collect(),
+            "COUNT" => counts = nums(&rest)?,
+            "WIDTH" => width_height.0 = nums(&rest)?.first().copied(),
+            "HEIGHT" => width_height.1 = nums(&rest)?.first().copied(),
+            "POINTS" => points = nums(&rest)?.first().copied(),
+            "DATA" => break (rest.first().map(|s| s.to_string()).unwrap_or_default(), pos),
+            other => return Err(err(format!("PCD header: unknown line {other:?}"))),
+        }
+    };
+    let n = names.len();
+    if n == 0 || sizes.len() != n || types.len() != n {
+        return Err(err("PCD header: FIELDS, SIZE and TYPE disagree".into()));
+    }
+    if counts.is_empty() {
+        counts = vec![1; n];
+    }
+    if counts.len() != n {
+        return Err(err("PCD header: COUNT disagrees with FIELDS".into()));
+    }
+    let points = match (points, width_height) {
+        (Some(p), _) => p,
+        (None, (Some(w), Some(h))) => w.checked_mul(h).ok_or_else(|| err("PCD: WIDTH × HEIGHT too large".into()))?,
+        _ => return Err(err("PCD header: no POINTS".into())),
+    };
+    Ok(PcdHeader {
+        names,
+        sizes,
+        types,
+        counts,
+        points,
+        data_kind,
+        data_at,
+    })
+}
+
+/// Each element of a record: its byte offset, type, and the `Point`
+/// member it fills (x, y, z, intensity, ring, t); and the record's length.
+fn pcd_columns(h: &PcdHeader, err: &dyn Fn(String) -> Error) -> Result<(Vec<PcdColumn>, usize)> {
+    let (names, sizes, types, counts) = (&h.names, &h.sizes, &h.types, &h.counts);
+    let n = names.len();
+    let mut ty = Vec::with_capacity(n);
+    for k in 0..n {
+        let t = match (types[k], sizes[k]) {
+            ('F', 4) => PcdType::F32,
+            ('F', 8) => PcdType::F64,
+            ('U', 1) => PcdType::U8,
+            ('U', 2) => PcdType::U16,
+            ('U', 4) => PcdType::U32,
+            ('I', 1) => PcdType::I8,
+            ('I', 2) => PcdType::I16,
+            ('I', 4) => PcdType::I32,
+            (t, s) => return Err(err(format!("PCD field {}: unsupported TYPE {t} SIZE {s}", names[k]))),
+        };
+        ty.push(t);
+    }
+    // Column of each element in a record, and which Point member it fills.
+    let slot = |name: &str| -> Option<usize> {
+        match name {
+            "x" => Some(0),
+            "y" => Some(1),
+            "z" => Some(2),
+            "intensity" | "i" => Some(3),
+            "ring" => Some(4),
+            "t" | "time" | "timestamp" => Some(5),
+            _ => None,
+        }
+    };
+    for need in ["x", "y", "z"] {
+        if !names.iter().any(|f| f == need) {
+            return Err(err(format!("PCD has no field {need:?}")));
+        }
+    }
+    let mut cols: Vec<PcdColumn> = Vec::new();
+    let mut off = 0;
+    for k in 0..n {
+        for c in 0..counts[k] {
+            cols.push((off, ty[k], if c == 0 { slot(&names[k]) } else { None }));
+            off += sizes[k];
+        }
+    }
+    Ok((cols, off))
+}
+
+/// (byte offset, type, the `Point` member it fills).
+type PcdColumn = (usize, PcdType, Option<usize>);
+
+/// Sets a `Point` member (`pcd_columns`' numbering) from a value.
+fn pcd_fill(p: &mut Point, s: usize, v: f64) {
+    match s {
+        0 => p.x = v as f32,
+        1 => p.y = v as f32,
+        2 => p.z = v as f32,
+        3 => p.intensity = v as f32,
+        4 => p.ring = v as u16,
+        _ => {
+            p.t = v as f32;
+            p.flags |= crate::scan::FLAG_HAS_T;
+        }
+    }
 }
 
 /// How to turn one 360° sensor into a dual recording.

@@ -209,13 +209,10 @@ impl<'a> PairPolicy<'a> {
         // The window's estimates without the hand-eye's block jackknife: until
         // a change is confirmed, a window straddles it, and blocks before and
         // after a knock disagree by the knock. The jackknife would report that
-        // as noise and leave the knocked DoF undetermined (measured: the demo's
-        // knock alerted 40 s after it instead of 16 s, and not applied); the
-        // drift test and the epochs are what handle a change here. For the
-        // same reason a refinement refused by the hand-eye does not widen its
-        // σ here: the maps and the pairs of a straddling window disagree by the
-        // knock (with the widening the demo's knock was alerted 31 s after it,
-        // not 17 s).
+        // as noise and leave the knocked DoF undetermined; the drift test and
+        // the epochs are what handle a change here. For the same reason a
+        // refinement refused by the hand-eye does not widen its σ here: the
+        // maps and the pairs of a straddling window disagree by the knock.
         let window_cal = CalibrationConfig {
             handeye: crate::handeye::HandEyeConfig {
                 jackknife_blocks: 0,

@@ -134,10 +134,9 @@ impl PairPolicy<'_> {
 
     /// Where a refit's data begin. Estimates use the current epoch only. A
     /// suspected change is tested on what followed its change point: a
-    /// window straddling it blends the two mounts and is no test of either.
-    /// (Measured on the demo: the first refit after the knock was
-    /// suspected, 12 s after it, held 18 s of the old mount, found d² 0.4
-    /// and dismissed it; the alert came 5 s later.) A short segment
+    /// window straddling it blends the two mounts and is no test of either
+    /// (one holding mostly the old mount passes it, and would dismiss the
+    /// suspicion). A short segment
     /// determines yaw at once and x, y once it holds a turn; what it did
     /// not determine neither confirms nor dismisses.
     pub(super) fn estimate_from(&self, suspect: bool) -> u64 {
