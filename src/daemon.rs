@@ -243,24 +243,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
     std::thread::scope(|sc| -> Result<RunReport> {
         let mut handles = Vec::new();
         for (si, s) in sensors.iter().enumerate() {
-            // Sensor si feeds pair p's channel 0 (reference) or 1 (target).
-            let outs: Vec<DropOldest> = pairs
-                .iter()
-                .enumerate()
-                .filter_map(|(p, &ti)| {
-                    let k = if si == 0 {
-                        2 * p
-                    } else if si == ti {
-                        2 * p + 1
-                    } else {
-                        return None;
-                    };
-                    Some(DropOldest {
-                        tx: chans[k].0.clone(),
-                        rx: chans[k].1.clone(),
-                    })
-                })
-                .collect();
+            let outs = sensor_outputs(si, &pairs, &chans);
             let (stop, ready_tx) = (stop.clone(), ready_tx.clone());
             let nominal = deployed.get(&s.name).copied().unwrap_or(s.extrinsic);
             handles.push(
@@ -288,16 +271,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
         }
         drop(ready_tx);
         // Ready once every thread has its ports; any failure stops them all.
-        let want = handles.len() + pair_handles.len();
-        let mut got = 0;
-        let mut failure = None;
-        while got < want && failure.is_none() {
-            match ready_rx.recv_timeout(Duration::from_secs(10)) {
-                Ok(Ok(())) => got += 1,
-                Ok(Err(e)) => failure = Some(e),
-                Err(_) => failure = Some(Error::Ipc("threads did not become ready within 10 s".into())),
-            }
-        }
+        let failure = all_ready(&ready_rx, handles.len() + pair_handles.len());
         if failure.is_none() {
             tracing::info!(sensors = sensors.len(), mode = ?cfg.daemon.mode, "selfcal daemon ready");
             ready();
@@ -318,16 +292,8 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
                 Ok(Ok(())) => {}
             }
         }
-        let mut report = RunReport::default();
-        for (h, name) in pair_handles {
-            match h.join() {
-                Ok(Ok(st)) => {
-                    report.state.pairs.insert(name, st);
-                }
-                Ok(Err(e)) => first_err = first_err.or(Some(e)),
-                Err(_) => first_err = first_err.or(Some(Error::Internal("a pair thread panicked".into()))),
-            }
-        }
+        let (report, pair_err) = join_pairs(pair_handles);
+        first_err = first_err.or(pair_err);
         state.pairs.extend(report.state.pairs.clone());
         if let Ok(s) = shared_store.lock() {
             if let Err(e) = s.write_json(STATE_FILE, &state) {
@@ -339,6 +305,55 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
             None => Ok(report),
         }
     })
+}
+
+/// Sensor `si`'s channels: pair p's 0 (it is the reference) or 1 (the target).
+fn sensor_outputs(si: usize, pairs: &[usize], chans: &[(Sender<TrackMsg>, Receiver<TrackMsg>)]) -> Vec<DropOldest> {
+    pairs
+        .iter()
+        .enumerate()
+        .filter_map(|(p, &ti)| {
+            let k = if si == 0 {
+                2 * p
+            } else if si == ti {
+                2 * p + 1
+            } else {
+                return None;
+            };
+            Some(DropOldest {
+                tx: chans[k].0.clone(),
+                rx: chans[k].1.clone(),
+            })
+        })
+        .collect()
+}
+
+/// Waits for `want` threads to report their ports open; the first failure.
+fn all_ready(ready_rx: &Receiver<Result<()>>, want: usize) -> Option<Error> {
+    for _ in 0..want {
+        match ready_rx.recv_timeout(Duration::from_secs(10)) {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => return Some(e),
+            Err(_) => return Some(Error::Ipc("threads did not become ready within 10 s".into())),
+        }
+    }
+    None
+}
+
+/// Each pair thread's state at exit, and the first error among them.
+fn join_pairs(pair_handles: Vec<(std::thread::ScopedJoinHandle<'_, Result<PairState>>, String)>) -> (RunReport, Option<Error>) {
+    let mut report = RunReport::default();
+    let mut first_err = None;
+    for (h, name) in pair_handles {
+        match h.join() {
+            Ok(Ok(st)) => {
+                report.state.pairs.insert(name, st);
+            }
+            Ok(Err(e)) => first_err = first_err.or(Some(e)),
+            Err(_) => first_err = first_err.or(Some(Error::Internal("a pair thread panicked".into()))),
+        }
+    }
+    (report, first_err)
 }
 
 /// The deployed vehicle-frame extrinsics: the store's current version, or

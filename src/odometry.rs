@@ -161,41 +161,7 @@ pub fn register(
             conf = confidence(&pose, scratch);
             conf_at = pose;
         }
-        let (r, t) = (pose.r(), pose.t());
-        let mut h = Matrix3::zeros();
-        let mut g = Vector3::zeros();
-        let (mut cost, mut wsum, mut n, mut inl) = (0.0, 0.0, 0usize, 0usize);
-        for (b, &c) in scan.iter().zip(&conf) {
-            if c <= 0.0 {
-                continue;
-            }
-            let rp = r * b.p;
-            let q = rp + t;
-            let Some((f, grad)) = map.mean_grad(&q) else { continue };
-            let gn = grad.norm();
-            if gn < 0.2 {
-                continue;
-            }
-            let res = f / gn;
-            if res.abs() > cfg.max_residual_m {
-                continue;
-            }
-            let nh = grad / gn;
-            let j = Vector3::new(nh.x, nh.y, nh.x * -rp.y + nh.y * rp.x);
-            let u = res / scale;
-            let w = c as f64 / (1.0 + u * u).powi(2);
-            h += j * j.transpose() * w;
-            g += j * (w * res);
-            cost += w * res * res;
-            wsum += w;
-            n += 1;
-            if res.abs() < 3.0 * floor {
-                inl += 1;
-            }
-            if res.abs() < 3.0 * scale {
-                absres.push(res.abs());
-            }
-        }
+        let Normal { h, g, cost, wsum, n, inl } = normal_equations(map, scan, &conf, &pose, scale, floor, cfg, &mut absres);
         if n < cfg.min_points {
             return None;
         }
@@ -211,17 +177,7 @@ pub fn register(
         let measured = h / s2 + prior;
         let (mut a, mut b) = (measured, g / s2 + prior * dp);
         if let Some(k) = kinematic {
-            // One scalar residual, its gradient by central differences of
-            // the exact step twist (cheap against the scan's hundreds).
-            let r0 = k.residual(&pose);
-            let e = 1e-6;
-            let d = |dx: f64, dy: f64, dt: f64| {
-                (k.residual(&Se2::new(pose.x + dx, pose.y + dy, pose.theta + dt))
-                    - k.residual(&Se2::new(pose.x - dx, pose.y - dy, pose.theta - dt)))
-                    / (2.0 * e)
-            };
-            let j = Vector3::new(d(e, 0.0, 0.0), d(0.0, e, 0.0), d(0.0, 0.0, e));
-            let iv = k.sigma_m.powi(-2);
+            let (j, r0, iv) = kinematic_row(k, &pose);
             a += j * j.transpose() * iv;
             b += j * (r0 * iv);
         }
@@ -256,6 +212,82 @@ pub fn register(
         }
     }
     last
+}
+
+/// The Gauss–Newton system of one iteration: each point's field residual
+/// (distance along the gradient), Geman–McClure weighted at `scale`.
+struct Normal {
+    h: Matrix3<f64>,
+    g: Vector3<f64>,
+    cost: f64,
+    wsum: f64,
+    /// Points used, and those within 3 `floor` (the inliers).
+    n: usize,
+    inl: usize,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn normal_equations(
+    map: &GpisMap,
+    scan: &[BevPoint],
+    conf: &[f32],
+    pose: &Se2,
+    scale: f64,
+    floor: f64,
+    cfg: &OdometryConfig,
+    absres: &mut Vec<f64>,
+) -> Normal {
+    let (r, t) = (pose.r(), pose.t());
+    let mut h = Matrix3::zeros();
+    let mut g = Vector3::zeros();
+    let (mut cost, mut wsum, mut n, mut inl) = (0.0, 0.0, 0usize, 0usize);
+    for (b, &c) in scan.iter().zip(conf) {
+        if c <= 0.0 {
+            continue;
+        }
+        let rp = r * b.p;
+        let q = rp + t;
+        let Some((f, grad)) = map.mean_grad(&q) else { continue };
+        let gn = grad.norm();
+        if gn < 0.2 {
+            continue;
+        }
+        let res = f / gn;
+        if res.abs() > cfg.max_residual_m {
+            continue;
+        }
+        let nh = grad / gn;
+        let j = Vector3::new(nh.x, nh.y, nh.x * -rp.y + nh.y * rp.x);
+        let u = res / scale;
+        let w = c as f64 / (1.0 + u * u).powi(2);
+        h += j * j.transpose() * w;
+        g += j * (w * res);
+        cost += w * res * res;
+        wsum += w;
+        n += 1;
+        if res.abs() < 3.0 * floor {
+            inl += 1;
+        }
+        if res.abs() < 3.0 * scale {
+            absres.push(res.abs());
+        }
+    }
+    Normal { h, g, cost, wsum, n, inl }
+}
+
+/// The kinematic prior's one scalar residual at `pose`, its gradient by
+/// central differences of the exact step twist (cheap against the scan's
+/// hundreds), and its information.
+fn kinematic_row(k: &StepPrior, pose: &Se2) -> (Vector3<f64>, f64, f64) {
+    let r0 = k.residual(pose);
+    let e = 1e-6;
+    let d = |dx: f64, dy: f64, dt: f64| {
+        (k.residual(&Se2::new(pose.x + dx, pose.y + dy, pose.theta + dt))
+            - k.residual(&Se2::new(pose.x - dx, pose.y - dy, pose.theta - dt)))
+            / (2.0 * e)
+    };
+    let j = Vector3::new(d(e, 0.0, 0.0), d(0.0, e, 0.0), d(0.0, 0.0, e));
+    (j, r0, k.sigma_m.powi(-2))
 }
 
 #[cfg(test)]

@@ -73,32 +73,9 @@ pub fn replay(
     progress: &mut dyn FnMut(f64),
 ) -> Result<ReplayStats> {
     let node = ipc::node(ipc_cfg, &format!("selfcal-replay-{}", std::process::id()))?;
-    let mut ports = Vec::new();
-    for s in &rec.meta.sensors {
-        let svc = ipc::scan_service(&node, ipc_cfg, &s.name)?;
-        let ev = ipc::event_service(&node, &ipc::scan_service_name(ipc_cfg, &s.name))?;
-        let publisher = ipc::scan_publisher(&svc, ipc_cfg)?;
-        let notifier = ev
-            .notifier_builder()
-            .create()
-            .map_err(|e| Error::Ipc(format!("scan notifier {}: {e:?}", s.name)))?;
-        let name: [u8; msg::SENSOR_NAME_LEN] =
-            msg::encode_name(&s.name).ok_or_else(|| Error::Input(format!("sensor name {:?} is longer than 32 bytes", s.name)))?;
-        ports.push((svc, publisher, notifier, name));
-    }
-    // Handshake: every scan service has a subscriber before the first scan.
-    let t0 = Instant::now();
-    while ports.iter().any(|(svc, ..)| ipc::scan_subscribers(svc) == 0) {
-        if stop.load(Ordering::Relaxed) {
-            return Ok(ReplayStats::default());
-        }
-        if t0.elapsed().as_secs_f64() > opts.wait_for_subscriber_s {
-            return Err(Error::Ipc(format!(
-                "no subscriber on the scan services after {:.0} s (is `selfcal run` up with the same ipc settings?)",
-                opts.wait_for_subscriber_s
-            )));
-        }
-        std::thread::sleep(Duration::from_millis(20));
+    let ports = open_ports(&node, rec, ipc_cfg)?;
+    if !await_subscribers(&ports, opts, stop)? {
+        return Ok(ReplayStats::default());
     }
     // All scans in stamp order.
     let mut order: Vec<(u64, usize, usize)> = rec
@@ -129,27 +106,7 @@ pub fn replay(
         }
         let rel = (stamp - start_ns) as f64 * 1e-9;
         if let Some(speed) = opts.speed {
-            let due = Duration::from_secs_f64(rel / speed.max(1e-3));
-            let el = wall0.elapsed();
-            if el > due + STALL {
-                // This process stalled (a disk busy with the recording's
-                // own pages, the scheduler): resume the pace from here,
-                // as a driver would, instead of publishing the backlog at
-                // once. A burst overflows the daemon's few-scan buffers,
-                // and the scans it drops delay every decision. Restamped scans keep
-                // the wall clock: the stall shows as a gap in the stamps.
-                let late = el - due;
-                wall0 += late;
-                unix0 += (late.as_secs_f64() * speed.max(1e-3) * 1e9) as u64;
-            } else if due > el {
-                // Sleep in short steps so a stop request is honoured promptly.
-                let mut left = due - el;
-                while left > Duration::ZERO && !stop.load(Ordering::Relaxed) {
-                    let step = left.min(Duration::from_millis(50));
-                    std::thread::sleep(step);
-                    left = left.saturating_sub(step);
-                }
-            }
+            keep_pace(rel, speed, &mut wall0, &mut unix0, stop);
         }
         if let Err(e) = rec.read_scan_into(si, &rec.scans[si][k], &mut pts) {
             tracing::warn!("skipping a scan: {e}");
@@ -180,4 +137,73 @@ pub fn replay(
     drop(ports);
     drop(node);
     Ok(stats)
+}
+
+/// One sensor's publishing side: service, publisher, notifier, name.
+type ScanPort = (
+    ipc::ScanService,
+    ipc::ScanPublisher,
+    ipc::EventNotifier<ipc::Ipc>,
+    [u8; msg::SENSOR_NAME_LEN],
+);
+
+fn open_ports(node: &iceoryx2::node::Node<ipc::Ipc>, rec: &Recording, ipc_cfg: &IpcConfig) -> Result<Vec<ScanPort>> {
+    let mut ports = Vec::new();
+    for s in &rec.meta.sensors {
+        let svc = ipc::scan_service(node, ipc_cfg, &s.name)?;
+        let ev = ipc::event_service(node, &ipc::scan_service_name(ipc_cfg, &s.name))?;
+        let publisher = ipc::scan_publisher(&svc, ipc_cfg)?;
+        let notifier = ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| Error::Ipc(format!("scan notifier {}: {e:?}", s.name)))?;
+        let name: [u8; msg::SENSOR_NAME_LEN] =
+            msg::encode_name(&s.name).ok_or_else(|| Error::Input(format!("sensor name {:?} is longer than 32 bytes", s.name)))?;
+        ports.push((svc, publisher, notifier, name));
+    }
+    Ok(ports)
+}
+
+/// Handshake: every scan service has a subscriber before the first scan
+/// (false: stopped while waiting).
+fn await_subscribers(ports: &[ScanPort], opts: &ReplayOptions, stop: &AtomicBool) -> Result<bool> {
+    let t0 = Instant::now();
+    while ports.iter().any(|(svc, ..)| ipc::scan_subscribers(svc) == 0) {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(false);
+        }
+        if t0.elapsed().as_secs_f64() > opts.wait_for_subscriber_s {
+            return Err(Error::Ipc(format!(
+                "no subscriber on the scan services after {:.0} s (is `selfcal run` up with the same ipc settings?)",
+                opts.wait_for_subscriber_s
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(true)
+}
+
+/// Waits until a scan `rel` seconds into the drive is due at `speed`.
+fn keep_pace(rel: f64, speed: f64, wall0: &mut Instant, unix0: &mut u64, stop: &AtomicBool) {
+    let due = Duration::from_secs_f64(rel / speed.max(1e-3));
+    let el = wall0.elapsed();
+    if el > due + STALL {
+        // This process stalled (a disk busy with the recording's
+        // own pages, the scheduler): resume the pace from here,
+        // as a driver would, instead of publishing the backlog at
+        // once. A burst overflows the daemon's few-scan buffers,
+        // and the scans it drops delay every decision. Restamped scans keep
+        // the wall clock: the stall shows as a gap in the stamps.
+        let late = el - due;
+        *wall0 += late;
+        *unix0 += (late.as_secs_f64() * speed.max(1e-3) * 1e9) as u64;
+    } else if due > el {
+        // Sleep in short steps so a stop request is honoured promptly.
+        let mut left = due - el;
+        while left > Duration::ZERO && !stop.load(Ordering::Relaxed) {
+            let step = left.min(Duration::from_millis(50));
+            std::thread::sleep(step);
+            left = left.saturating_sub(step);
+        }
+    }
 }

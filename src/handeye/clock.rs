@@ -127,8 +127,45 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
     let (t0, t1) = (target.first()?.stamp_ns as i128, target.last()?.stamp_ns as i128);
     let max = (cfg.max_offset_s * 1e9) as i128;
     let lag = (cfg.interval_s * 1e9) as i128;
-    // Reference increments over [t, t + lag] between two registered poses,
-    // wherever the target covers them at every offset searched.
+    let keys = reference_increments(reference, (t0, t1), max, lag);
+    if keys.len() < 20 {
+        return None;
+    }
+    let step = (STEP_S * 1e9) as i128;
+    let n = (max / step) as i64;
+    let costs = offset_costs(&keys, target, max, lag, step, n);
+    let (kbest, _) = costs.cost.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+    // The parabola through the best grid point and its neighbours.
+    let frac = if kbest > 0 && kbest + 1 < costs.cost.len() {
+        let (cm, c0, cp) = (costs.cost[kbest - 1], costs.cost[kbest], costs.cost[kbest + 1]);
+        let den = cm - 2.0 * c0 + cp;
+        if den > 0.0 {
+            (0.5 * (cm - cp) / den).clamp(-0.5, 0.5)
+        } else {
+            0.0
+        }
+    } else {
+        0.0
+    };
+    let offset_s = ((kbest as i64 - n) as f64 + frac) * STEP_S;
+    let m = costs.inside[kbest];
+    if m < 20 {
+        return None;
+    }
+    let half = indistinct_half_width(&costs, kbest, offset_s, n);
+    let std_s = (0.5 * half).max(STEP_S / 2.0);
+    let applied = cfg.enabled && offset_s.abs() > (cfg.significance * std_s).max(cfg.min_offset_s);
+    Some(ClockOffset {
+        offset_s,
+        std_s,
+        samples: m,
+        applied,
+    })
+}
+
+/// Reference yaw increments over [t, t + lag] between two registered
+/// poses, wherever the target (`span`) covers them at every offset searched.
+fn reference_increments(reference: &[TrajSample], (t0, t1): (i128, i128), max: i128, lag: i128) -> Vec<(i128, f64)> {
     let mut keys: Vec<(i128, f64)> = Vec::new();
     let mut ends = YawCursor { tr: reference, i: 0 };
     for (i, a) in reference.iter().enumerate() {
@@ -146,19 +183,25 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
         };
         keys.push((t, wrap_angle(end - a.pose.theta)));
     }
-    if keys.len() < 20 {
-        return None;
-    }
+    keys
+}
+
+/// Per offset on the grid (2n + 1 steps): the truncated cost, the
+/// residuals inside the truncation, and the cost per 1 s block.
+struct OffsetCosts {
+    cost: Vec<f64>,
+    inside: Vec<usize>,
+    blocks: Vec<f64>,
+    nblocks: usize,
+}
+
+fn offset_costs(keys: &[(i128, f64)], target: &[TrajSample], max: i128, lag: i128, step: i128, n: i64) -> OffsetCosts {
     let period = (keys[keys.len() - 1].0 - keys[0].0) as f64 / (keys.len() - 1) as f64;
     // 1 s blocks of increments: they overlap and share drift.
     let block = ((1e9 / period).round() as usize).max(1);
     let nblocks = keys.len().div_ceil(block);
-    let step = (STEP_S * 1e9) as i128;
-    let n = (max / step) as i64;
     let grid = (2 * n + 1) as usize;
-    // Per offset on the grid: the truncated cost, the residuals inside the
-    // truncation, and the cost per block. Each key walks the grid once
-    // with two cursors into the target.
+    // Each key walks the grid once with two cursors into the target.
     let mut cost = vec![0.0; grid];
     let mut inside = vec![0usize; grid];
     let mut blocks = vec![0.0; grid * nblocks];
@@ -178,24 +221,17 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
             blocks[g * nblocks + k / block] += c;
         }
     }
-    let (kbest, _) = cost.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
-    // The parabola through the best grid point and its neighbours.
-    let frac = if kbest > 0 && kbest + 1 < grid {
-        let (cm, c0, cp) = (cost[kbest - 1], cost[kbest], cost[kbest + 1]);
-        let den = cm - 2.0 * c0 + cp;
-        if den > 0.0 {
-            (0.5 * (cm - cp) / den).clamp(-0.5, 0.5)
-        } else {
-            0.0
-        }
-    } else {
-        0.0
-    };
-    let offset_s = ((kbest as i64 - n) as f64 + frac) * STEP_S;
-    let m = inside[kbest];
-    if m < 20 {
-        return None;
+    OffsetCosts {
+        cost,
+        inside,
+        blocks,
+        nblocks,
     }
+}
+
+/// The half-width (s) of the offsets the data cannot tell from the best.
+fn indistinct_half_width(c: &OffsetCosts, kbest: usize, offset_s: f64, n: i64) -> f64 {
+    let (blocks, nblocks, grid) = (&c.blocks, c.nblocks, c.cost.len());
     // σ from the offsets the data cannot tell from the best one. Moving δ
     // slides the target's registration noise under the interpolation, so
     // the cost wanders even where the motion carries no timing: a
@@ -223,14 +259,7 @@ pub fn clock_offset(reference: &[TrajSample], target: &[TrajSample], cfg: &Clock
             half = dk.abs();
         }
     }
-    let std_s = (0.5 * half).max(STEP_S / 2.0);
-    let applied = cfg.enabled && offset_s.abs() > (cfg.significance * std_s).max(cfg.min_offset_s);
-    Some(ClockOffset {
-        offset_s,
-        std_s,
-        samples: m,
-        applied,
-    })
+    half
 }
 
 /// A target stamp moved back by `offset_s` onto the reference's clock.

@@ -274,31 +274,73 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
     if pairs.len() < cfg.min_pairs {
         return None;
     }
-    let mut x = closed_form(pairs, nominal).unwrap_or(*nominal);
+    let start = closed_form(pairs, nominal).unwrap_or(*nominal);
     let prior = Matrix3::from_diagonal(&Vector3::new(
         cfg.prior_sigma_m.powi(-2),
         cfg.prior_sigma_m.powi(-2),
         cfg.prior_sigma_deg.to_radians().powi(-2),
     ));
-    let eval = |x: &Se2, c: f64| -> (Matrix3<f64>, Vector3<f64>, f64, f64, usize) {
-        let (mut h, mut g, mut cost, mut chi2, mut inl) = (Matrix3::zeros(), Vector3::zeros(), 0.0, 0.0, 0usize);
-        for p in pairs {
-            let (r, j, cov) = pair_terms(p, x);
-            let Some((w, d2)) = whitened(&r, &cov) else { continue };
-            let d = d2.sqrt();
-            let hw = if d <= c {
-                inl += 1;
-                1.0
-            } else {
-                c / d
-            };
-            h += j.transpose() * w * j * hw;
-            g += j.transpose() * w * r * hw;
-            cost += if d <= c { d2 } else { 2.0 * c * d - c * c };
-            chi2 += hw * d2;
-        }
-        (h, g, cost, chi2, inl)
-    };
+    let (x, c) = robust_fit(pairs, start, nominal, &prior, cfg)?;
+    let (h, _, _, chi2, inl) = huber_terms(pairs, &x, c);
+    let cov_cluster = cluster_covariance(pairs, &x, c, &(h + prior));
+    let dof = (2 * pairs.len()) as f64 - 3.0;
+    let chi2_dof = chi2 / dof.max(1.0);
+    // Inflate by the residual scale when the odometry covariances were
+    // optimistic (never deflate: a good fit does not make the data better).
+    let scale = chi2_dof.max(1.0) * cfg.variance_inflation.max(1.0);
+    let unscaled = (h + prior).try_inverse()?;
+    let bias = rotation_bias(pairs, cfg.variance_inflation);
+    let mut cov = unscaled * scale;
+    cov[(0, 0)] += bias * bias;
+    cov[(1, 1)] += bias * bias;
+    // A floor keeps a near-perfect fit of a few pairs from claiming all weight.
+    let cov_fit = unscaled * chi2_dof.max(1e-3);
+    let hd = h + Matrix3::identity() * 1e-12;
+    let sig_data = hd
+        .try_inverse()
+        .map(|c| c.diagonal().map(|v| (v.max(0.0) * scale).sqrt()))
+        .unwrap_or(Vector3::repeat(f64::INFINITY));
+    let sigma = [sig_data.x.hypot(bias), sig_data.y.hypot(bias), sig_data.z.to_degrees()];
+    let excitation = excitation(pairs, &h, sigma, bias, cfg);
+    Some(HandEyeSolution {
+        x,
+        cov,
+        cov_fit,
+        cov_cluster,
+        excitation,
+        chi2_dof,
+        pairs: pairs.len(),
+        inliers: inl,
+    })
+}
+
+/// The Huber-weighted normal equations at X (threshold `c` in whitened
+/// units): (H, g, robust cost, weighted χ², inliers).
+fn huber_terms(pairs: &[MotionPair], x: &Se2, c: f64) -> (Matrix3<f64>, Vector3<f64>, f64, f64, usize) {
+    let (mut h, mut g, mut cost, mut chi2, mut inl) = (Matrix3::zeros(), Vector3::zeros(), 0.0, 0.0, 0usize);
+    for p in pairs {
+        let (r, j, cov) = pair_terms(p, x);
+        let Some((w, d2)) = whitened(&r, &cov) else { continue };
+        let d = d2.sqrt();
+        let hw = if d <= c {
+            inl += 1;
+            1.0
+        } else {
+            c / d
+        };
+        h += j.transpose() * w * j * hw;
+        g += j.transpose() * w * r * hw;
+        cost += if d <= c { d2 } else { 2.0 * c * d - c * c };
+        chi2 += hw * d2;
+    }
+    (h, g, cost, chi2, inl)
+}
+
+/// Iteratively reweighted Gauss–Newton from `start` under the prior about
+/// `nominal`: the estimate and the Huber threshold it settled on.
+fn robust_fit(pairs: &[MotionPair], start: Se2, nominal: &Se2, prior: &Matrix3<f64>, cfg: &HandEyeConfig) -> Option<(Se2, f64)> {
+    let mut x = start;
+    let eval = |x: &Se2, c: f64| huber_terms(pairs, x, c);
     let dp = |x: &Se2| Vector3::new(x.x - nominal.x, x.y - nominal.y, wrap_angle(x.theta - nominal.theta));
     let total = |x: &Se2, c: f64| {
         let e = dp(x);
@@ -345,25 +387,13 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
             }
         }
     }
-    let (h, _, _, chi2, inl) = eval(&x, c);
-    let cov_cluster = cluster_covariance(pairs, &x, c, &(h + prior));
-    let dof = (2 * pairs.len()) as f64 - 3.0;
-    let chi2_dof = chi2 / dof.max(1.0);
-    // Inflate by the residual scale when the odometry covariances were
-    // optimistic (never deflate: a good fit does not make the data better).
-    let scale = chi2_dof.max(1.0) * cfg.variance_inflation.max(1.0);
-    let unscaled = (h + prior).try_inverse()?;
-    let bias = rotation_bias(pairs, cfg.variance_inflation);
-    let mut cov = unscaled * scale;
-    cov[(0, 0)] += bias * bias;
-    cov[(1, 1)] += bias * bias;
-    // A floor keeps a near-perfect fit of a few pairs from claiming all weight.
-    let cov_fit = unscaled * chi2_dof.max(1e-3);
-    let hd = h + Matrix3::identity() * 1e-12;
-    let sig_data = hd
-        .try_inverse()
-        .map(|c| c.diagonal().map(|v| (v.max(0.0) * scale).sqrt()))
-        .unwrap_or(Vector3::repeat(f64::INFINITY));
+    Some((x, c))
+}
+
+/// How much the pairs excite each DoF: their yaw spread and turns, the
+/// information's conditioning (yaw scaled by the lever), and what the
+/// σ determined.
+fn excitation(pairs: &[MotionPair], h: &Matrix3<f64>, sigma: [f64; 3], bias: f64, cfg: &HandEyeConfig) -> Excitation {
     let l = cfg.lever_m;
     let d = Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, 1.0 / l));
     let eig = (d * h * d).symmetric_eigen();
@@ -371,8 +401,7 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
     let thetas: Vec<f64> = pairs.iter().map(|p| p.a.theta.to_degrees()).collect();
     let mean = thetas.iter().sum::<f64>() / thetas.len() as f64;
     let spread = (thetas.iter().map(|t| (t - mean).powi(2)).sum::<f64>() / thetas.len() as f64).sqrt();
-    let sigma = [sig_data.x.hypot(bias), sig_data.y.hypot(bias), sig_data.z.to_degrees()];
-    let excitation = Excitation {
+    Excitation {
         yaw_spread_deg: spread,
         left_turns: thetas.iter().filter(|t| **t > 2.0).count(),
         right_turns: thetas.iter().filter(|t| **t < -2.0).count(),
@@ -381,17 +410,7 @@ fn fit(pairs: &[MotionPair], nominal: &Se2, cfg: &HandEyeConfig) -> Option<HandE
         sigma,
         observable: determined(&sigma, cfg),
         rotation_bias_m: bias,
-    };
-    Some(HandEyeSolution {
-        x,
-        cov,
-        cov_fit,
-        cov_cluster,
-        excitation,
-        chi2_dof,
-        pairs: pairs.len(),
-        inliers: inl,
-    })
+    }
 }
 
 /// Length of the stretches whose pairs `cluster_covariance` takes as one

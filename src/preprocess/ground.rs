@@ -145,7 +145,61 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
     }
     let level = tilt_rotation(prior.roll, prior.pitch);
     let pts: Vec<Vector3<f64>> = cands.iter().map(|p| level * p).collect();
-    // RANSAC for a plane; minimal samples of 3.
+    let (nrm, d, inliers) = ransac_plane(&pts, prior, cfg, seed)?;
+    if inliers < cfg.min_inliers as i64 {
+        return None;
+    }
+    let Refit {
+        model,
+        cov,
+        used,
+        centroid,
+    } = refit_surface(&pts, &nrm, d, cfg)?;
+    let predict = surface_height;
+    let v = Vector3::new(-model[0], -model[1], 1.0);
+    let nl = v.norm();
+    let nrm = v / nl;
+    let c = model[2];
+    // The same test on the inliers: a surface explained by one ring is not ground.
+    let mut els: Vec<f64> = pts
+        .iter()
+        .filter(|p| (p.z - predict(&model, p)).abs() < cfg.ransac_threshold_m * 0.6)
+        .map(elevation)
+        .collect();
+    els.sort_unstable_by(f64::total_cmp);
+    if els.len() < 10 || els[els.len() * 9 / 10] - els[els.len() / 10] < MIN_ELEVATION_SPREAD {
+        return None;
+    }
+    let inl: Vec<(Vector3<f64>, f64)> = pts
+        .iter()
+        .map(|p| (*p, p.z - predict(&model, p)))
+        .filter(|(_, r)| r.abs() < cfg.ransac_threshold_m * 0.6)
+        .collect();
+    let (samples, n_samples) = bin_samples(&inl, &level);
+    let up_level = nrm;
+    let up_sensor = level.transpose() * up_level;
+    let (roll, pitch) = tilt_from_up(&up_sensor);
+    let height = -c / nl;
+    if !(height.is_finite() && roll.is_finite() && pitch.is_finite()) {
+        return None;
+    }
+    Some(GroundEstimate {
+        height,
+        roll,
+        pitch,
+        std_height: cov[(2, 2)].sqrt(),
+        std_roll: cov[(1, 1)].sqrt(),
+        std_pitch: cov[(0, 0)].sqrt(),
+        inliers: used as u32,
+        centroid: centroid.map(|c| c / used as f64),
+        samples,
+        n_samples,
+    })
+}
+
+/// RANSAC for the ground plane in the levelled frame, minimal samples of 3,
+/// scored by inliers less twice what lies below: (normal, offset, inliers).
+fn ransac_plane(pts: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, seed: u64) -> Option<(Vector3<f64>, f64, i64)> {
     let mut rng = Rng::new(seed ^ 0x6A09_E667);
     let mut best: Option<(Vector3<f64>, f64, i64, i64)> = None; // normal, offset, score, inliers
     let n = pts.len();
@@ -185,7 +239,7 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         // evidence against it (car roofs, kerbs and bonnets are planes too).
         // The score ranks hypotheses; the inlier count decides acceptance.
         let (mut inl, mut below) = (0i64, 0i64);
-        for p in &pts {
+        for p in pts {
             let e = nrm.dot(p) + d;
             if e.abs() < cfg.ransac_threshold_m {
                 inl += 1;
@@ -198,10 +252,27 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
             best = Some((nrm, d, score, inl));
         }
     }
-    let (mut nrm, d, _, inliers) = best?;
-    if inliers < cfg.min_inliers as i64 {
-        return None;
-    }
+    best.map(|(nrm, d, _, inl)| (nrm, d, inl))
+}
+
+/// The surface z = a x + b y + c + ½ (κx x² + κy y²) (levelled frame).
+type V5 = nalgebra::SVector<f64, 5>;
+
+fn surface_height(m: &V5, p: &Vector3<f64>) -> f64 {
+    m[0] * p.x + m[1] * p.y + m[2] + 0.5 * (m[3] * p.x * p.x + m[4] * p.y * p.y)
+}
+
+/// The least-squares surface about a RANSAC plane.
+struct Refit {
+    model: V5,
+    /// Covariance of (a, b, c).
+    cov: Matrix3<f64>,
+    /// Points within the final gate, and their mean (x, y).
+    used: usize,
+    centroid: [f64; 2],
+}
+
+fn refit_surface(pts: &[Vector3<f64>], nrm: &Vector3<f64>, d: f64, cfg: &GroundConfig) -> Option<Refit> {
     // Least-squares refit, twice, tightening the gate, of
     //   z = a x + b y + c + ½ (κx x² + κy y²):
     // a sensor that sees the ground only far away (27–60 m for a CH32) sees
@@ -212,9 +283,8 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
     // Curvature along and across the sensor's axis separately: a road
     // bends along its length far more than across it.
     let np = if cfg.curvature { 5 } else { 3 };
-    type V5 = nalgebra::SVector<f64, 5>;
     let mut model = V5::from([-nrm.x / nrm.z, -nrm.y / nrm.z, -d / nrm.z, 0.0, 0.0]);
-    let predict = |m: &V5, p: &Vector3<f64>| m[0] * p.x + m[1] * p.y + m[2] + 0.5 * (m[3] * p.x * p.x + m[4] * p.y * p.y);
+    let predict = surface_height;
     let mut cov = Matrix3::zeros();
     let mut used = 0usize;
     let mut centroid = [0.0; 2];
@@ -223,7 +293,7 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         let mut atb = V5::zeros();
         used = 0;
         centroid = [0.0; 2];
-        for p in &pts {
+        for p in pts {
             if (p.z - predict(&model, p)).abs() < gate {
                 centroid[0] += p.x;
                 centroid[1] += p.y;
@@ -249,7 +319,7 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         let inv = ata.try_inverse()?;
         let m = inv * atb;
         let mut ss = 0.0;
-        for p in &pts {
+        for p in pts {
             if (p.z - predict(&model, p)).abs() < gate {
                 ss += (p.z - predict(&m, p)).powi(2);
             }
@@ -258,44 +328,11 @@ pub fn fit(cands: &[Vector3<f64>], prior: &GroundEstimate, cfg: &GroundConfig, s
         model = m;
         cov = inv.fixed_view::<3, 3>(0, 0) * sigma2;
     }
-    let v = Vector3::new(-model[0], -model[1], 1.0);
-    let nl = v.norm();
-    nrm = v / nl;
-    let c = model[2];
-    // The same test on the inliers: a surface explained by one ring is not ground.
-    let mut els: Vec<f64> = pts
-        .iter()
-        .filter(|p| (p.z - predict(&model, p)).abs() < cfg.ransac_threshold_m * 0.6)
-        .map(elevation)
-        .collect();
-    els.sort_unstable_by(f64::total_cmp);
-    if els.len() < 10 || els[els.len() * 9 / 10] - els[els.len() / 10] < MIN_ELEVATION_SPREAD {
-        return None;
-    }
-    let inl: Vec<(Vector3<f64>, f64)> = pts
-        .iter()
-        .map(|p| (*p, p.z - predict(&model, p)))
-        .filter(|(_, r)| r.abs() < cfg.ransac_threshold_m * 0.6)
-        .collect();
-    let (samples, n_samples) = bin_samples(&inl, &level);
-    let up_level = nrm;
-    let up_sensor = level.transpose() * up_level;
-    let (roll, pitch) = tilt_from_up(&up_sensor);
-    let height = -c / nl;
-    if !(height.is_finite() && roll.is_finite() && pitch.is_finite()) {
-        return None;
-    }
-    Some(GroundEstimate {
-        height,
-        roll,
-        pitch,
-        std_height: cov[(2, 2)].sqrt(),
-        std_roll: cov[(1, 1)].sqrt(),
-        std_pitch: cov[(0, 0)].sqrt(),
-        inliers: used as u32,
-        centroid: centroid.map(|c| c / used as f64),
-        samples,
-        n_samples,
+    Some(Refit {
+        model,
+        cov,
+        used,
+        centroid,
     })
 }
 

@@ -155,6 +155,39 @@ impl Preprocessor {
         if scan.len() > self.cfg.max_points {
             return Err(ScanRejected::Oversized(scan.len()));
         }
+        self.sort_points(scan, prior, level, out);
+        // De-skew to the middle of the sweep, not to its start: an error of
+        // the de-skew velocity then bends the scan symmetrically about the
+        // time its pose is estimated at, and registration cannot turn that
+        // error into a pose error (at the start, a yaw-rate error rotated
+        // the whole scan by half of it, the next velocity took that up, and
+        // the de-skew fed on itself).
+        let (t0, t1) = self
+            .band
+            .iter()
+            .filter(|b| !b.t.is_nan())
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| (a.min(p.t), b.max(p.t)));
+        let t_ref = if motion.is_some() && t0 <= t1 {
+            0.5 * (t0 as f64 + t1 as f64)
+        } else {
+            0.0
+        };
+        self.flatten(motion, t_ref, out);
+        if out.valid == 0 {
+            return Err(ScanRejected::Empty);
+        }
+        self.seq += 1;
+        self.thin_candidates();
+        out.ground = ground::fit(&self.cands, prior, &self.cfg.ground, self.seq);
+        Ok(())
+    }
+
+    /// Pass 1 over the scan: validity, ground candidates, the band of
+    /// levelled points the BEV is made of, and the lowest point of each
+    /// local-ground cell. A single plane cannot follow a road that bends
+    /// over 80 m; ground points above it would enter the BEV band as arcs
+    /// that move with the sensor and drag the odometry.
+    fn sort_points(&mut self, scan: &[Point], prior: &GroundEstimate, level: &GroundEstimate, out: &mut Preprocessed) {
         let gate = RangeGate {
             min: self.cfg.min_range_m,
             max: self.cfg.max_range_m,
@@ -168,10 +201,6 @@ impl Preprocessor {
         self.flat.clear();
         let bev_r2 = self.cfg.bev_max_range_m * self.cfg.bev_max_range_m;
         let ground_r2 = gc.max_range_m * gc.max_range_m;
-        // Pass 1: validity, ground candidates, and the lowest point of each
-        // local-ground cell. A single plane cannot follow a road that bends
-        // over 80 m; ground points above it would enter the BEV band as arcs
-        // that move with the sensor and drag the odometry.
         let cell = self.cfg.local_ground_cell_m;
         let half = (self.cfg.bev_max_range_m / cell).ceil() as usize + 1;
         let side = 2 * half;
@@ -220,29 +249,11 @@ impl Preprocessor {
                 }
             }
         }
-        // De-skew to the middle of the sweep, not to its start: an error of
-        // the de-skew velocity then bends the scan symmetrically about the
-        // time its pose is estimated at, and registration cannot turn that
-        // error into a pose error (at the start, a yaw-rate error rotated
-        // the whole scan by half of it, the next velocity took that up, and
-        // the de-skew fed on itself).
-        let (t0, t1) = self
-            .band
-            .iter()
-            .filter(|b| !b.t.is_nan())
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), p| (a.min(p.t), b.max(p.t)));
-        let t_ref = if motion.is_some() && t0 <= t1 {
-            0.5 * (t0 as f64 + t1 as f64)
-        } else {
-            0.0
-        };
-        self.flatten(motion, t_ref, out);
-        if out.valid == 0 {
-            return Err(ScanRejected::Empty);
-        }
-        self.seq += 1;
-        // Deterministic thinning keeps RANSAC bounded on dense sensors.
-        let cap = gc.max_candidates.max(1) as usize;
+    }
+
+    /// Deterministic thinning keeps RANSAC bounded on dense sensors.
+    fn thin_candidates(&mut self) {
+        let cap = self.cfg.ground.max_candidates.max(1) as usize;
         if self.cands.len() > cap {
             let stride = self.cands.len().div_ceil(cap);
             let mut k = 0;
@@ -251,8 +262,6 @@ impl Preprocessor {
                 (k - 1) % stride == 0
             });
         }
-        out.ground = ground::fit(&self.cands, prior, &gc, self.seq);
-        Ok(())
     }
 
     /// De-skews the last scan's BEV points again, with another velocity:
