@@ -25,12 +25,14 @@ impl Config {
 
     /// Range checks, naming the key.
     pub fn validate(&self) -> Result<()> {
-        let bad = |key: &str, msg: &str| {
-            Err(Error::Config {
-                key: key.into(),
-                msg: msg.into(),
-            })
-        };
+        self.ranges()?.check()?;
+        self.check_calibration()?;
+        self.check_monitor()?;
+        self.check_service()
+    }
+
+    /// Every numeric key with its kind of range: a table.
+    fn ranges(&self) -> Result<Ranges> {
         let t = &self.calibration.track;
         let (p, g, m, o, k) = (&t.preprocess, &t.preprocess.ground, &t.map, &t.odometry, &t.kinematic);
         let (c, r, dm) = (&self.calibration, &self.calibration.refine, &self.daemon);
@@ -239,32 +241,18 @@ impl Config {
             }
             order.push((key("pairs.step_s"), pc.step_s, pc.interval_s, "must not exceed interval_s"));
         }
-        for (k, v) in pos {
-            if !(v > 0.0 && v <= 1e6) {
-                return bad(&k, "must be a positive number (at most 1e6)");
-            }
-        }
-        for (k, v) in non_neg {
-            if !(0.0..=1e6).contains(&v) {
-                return bad(&k, "must be zero or a positive number (at most 1e6)");
-            }
-        }
-        for (k, v, lo, hi) in counts {
-            if v < lo || v > hi {
-                let msg = if hi == usize::MAX {
-                    format!("must be at least {lo}")
-                } else {
-                    format!("must be in {lo}..={hi}")
-                };
-                return bad(&k, &msg);
-            }
-        }
-        // (Each bound is range-checked above, so none is NaN here.)
-        for (k, lo, hi, msg) in order {
-            if lo > hi {
-                return bad(&k, msg);
-            }
-        }
+        Ok(Ranges {
+            pos,
+            non_neg,
+            counts,
+            order,
+        })
+    }
+
+    /// What the ranges cannot say of the calibration's settings.
+    fn check_calibration(&self) -> Result<()> {
+        let t = &self.calibration.track;
+        let (p, g) = (&t.preprocess, &t.preprocess.ground);
         if g.max_tilt_deg >= 90.0 {
             return bad("calibration.track.preprocess.ground.max_tilt_deg", "must be below 90");
         }
@@ -292,6 +280,19 @@ impl Config {
         if !(-1.0..1.0).contains(&fc) {
             return bad("calibration.refine.facing_cos", "must be a cosine in [-1, 1)");
         }
+        let sag = t.preprocess.sag_radius_m;
+        if !(sag >= 0.0 && sag.is_finite()) {
+            return bad("calibration.track.preprocess.sag_radius_m", "must be 0 (off) or a positive radius");
+        }
+        if t.preprocess.band_min_m >= t.preprocess.band_max_m {
+            return bad("calibration.track.preprocess.band_min_m", "must be below band_max_m");
+        }
+        Ok(())
+    }
+
+    /// The monitor's spans and tests.
+    fn check_monitor(&self) -> Result<()> {
+        let sq = &self.monitor.sequential;
         if self.monitor.drift.false_alarm_rate >= 0.5 {
             return bad("monitor.drift.false_alarm_rate", "must be below 0.5");
         }
@@ -324,6 +325,11 @@ impl Config {
         if !(self.monitor.window_s > 0.0 && self.monitor.window_s <= self.monitor.history_s) {
             return bad("monitor.window_s", "must be positive and at most monitor.history_s");
         }
+        Ok(())
+    }
+
+    /// The IPC names and the sensors.
+    fn check_service(&self) -> Result<()> {
         if self.ipc.service_root.is_empty() || self.ipc.service_root.contains(char::is_whitespace) {
             return bad("ipc.service_root", "must be a non-empty name without spaces");
         }
@@ -347,15 +353,66 @@ impl Config {
                 );
             }
         }
-        let sag = t.preprocess.sag_radius_m;
-        if !(sag >= 0.0 && sag.is_finite()) {
-            return bad("calibration.track.preprocess.sag_radius_m", "must be 0 (off) or a positive radius");
+        Ok(())
+    }
+}
+
+/// The numeric keys by kind of range (`Config::ranges`).
+struct Ranges {
+    /// Lengths, times, angles and scales: positive, at most 1e6.
+    pos: Vec<(String, f64)>,
+    /// The same, zero allowed.
+    non_neg: Vec<(String, f64)>,
+    /// Iteration counts and sizes: (key, value, least, most).
+    counts: Vec<(String, usize, usize, usize)>,
+    /// (key, lower bound, upper bound, what to say when they cross).
+    order: Vec<(String, f64, f64, &'static str)>,
+}
+
+impl Ranges {
+    fn check(self) -> Result<()> {
+        let Ranges {
+            pos,
+            non_neg,
+            counts,
+            order,
+        } = self;
+        for (k, v) in pos {
+            if !(v > 0.0 && v <= 1e6) {
+                return bad(&k, "must be a positive number (at most 1e6)");
+            }
         }
-        if t.preprocess.band_min_m >= t.preprocess.band_max_m {
-            return bad("calibration.track.preprocess.band_min_m", "must be below band_max_m");
+        for (k, v) in non_neg {
+            if !(0.0..=1e6).contains(&v) {
+                return bad(&k, "must be zero or a positive number (at most 1e6)");
+            }
+        }
+        for (k, v, lo, hi) in counts {
+            if v < lo || v > hi {
+                let msg = if hi == usize::MAX {
+                    format!("must be at least {lo}")
+                } else {
+                    format!("must be in {lo}..={hi}")
+                };
+                return bad(&k, &msg);
+            }
+        }
+        // (Each bound is range-checked above, so none is NaN here.)
+        for (k, lo, hi, msg) in order {
+            if lo > hi {
+                return bad(&k, msg);
+            }
         }
         Ok(())
     }
+}
+
+/// A config error naming its key.
+fn bad<T>(key: &str, msg: &str) -> Result<T> {
+    Err(Error::Config {
+        key: key.into(),
+        msg: msg.into(),
+    })
 }
 
 #[cfg(test)]
