@@ -220,13 +220,7 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
     }
     let store = Store::open(&cfg.daemon.store_dir)?;
     let deployed = deployed_sensors(cfg, &store)?;
-    let mut state: DaemonState = store
-        .read_json(STATE_FILE)
-        .unwrap_or_else(|e| {
-            tracing::warn!("ignoring unreadable daemon state: {e}");
-            None
-        })
-        .unwrap_or_default();
+    let mut state = load_state(&store);
 
     // One channel per pair; the reference's thread feeds all of them.
     let pairs: Vec<usize> = (1..sensors.len()).collect();
@@ -276,35 +270,52 @@ pub fn run(cfg: &Config, stop: Arc<AtomicBool>, ready: &mut dyn FnMut(), alive: 
             tracing::info!(sensors = sensors.len(), mode = ?cfg.daemon.mode, "selfcal daemon ready");
             ready();
         }
-        while failure.is_none() && !stop.load(Ordering::Relaxed) {
-            std::thread::sleep(POLL);
-            if handles.iter().any(|h| h.is_finished()) || pair_handles.iter().any(|(h, _)| h.is_finished()) {
-                break;
-            }
-            alive();
+        if failure.is_none() {
+            let finished = || handles.iter().any(|h| h.is_finished()) || pair_handles.iter().any(|(h, _)| h.is_finished());
+            supervise(&stop, &finished, alive);
         }
         stop.store(true, Ordering::Relaxed);
-        let mut first_err = failure;
-        for h in handles {
-            match h.join() {
-                Ok(Err(e)) => first_err = first_err.or(Some(e)),
-                Err(_) => first_err = first_err.or(Some(Error::Internal("a sensor thread panicked".into()))),
-                Ok(Ok(())) => {}
-            }
-        }
+        let sensor_err = join_sensors(handles);
         let (report, pair_err) = join_pairs(pair_handles);
-        first_err = first_err.or(pair_err);
+        let first_err = failure.or(sensor_err).or(pair_err);
         state.pairs.extend(report.state.pairs.clone());
-        if let Ok(s) = shared_store.lock() {
-            if let Err(e) = s.write_json(STATE_FILE, &state) {
-                tracing::warn!("could not save the daemon state: {e}");
-            }
-        }
+        save_state(&shared_store, &state);
         match first_err {
             Some(e) => Err(e),
             None => Ok(report),
         }
     })
+}
+
+/// Until stopped or a thread ends: `alive` every `POLL` (the watchdog).
+fn supervise(stop: &AtomicBool, finished: &dyn Fn() -> bool, alive: &mut dyn FnMut()) {
+    while !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(POLL);
+        if finished() {
+            break;
+        }
+        alive();
+    }
+}
+
+/// The state saved at the last exit; none when unreadable (a restart
+/// then starts the monitor over, which costs a warm-up, not a wrong answer).
+fn load_state(store: &Store) -> DaemonState {
+    store
+        .read_json(STATE_FILE)
+        .unwrap_or_else(|e| {
+            tracing::warn!("ignoring unreadable daemon state: {e}");
+            None
+        })
+        .unwrap_or_default()
+}
+
+fn save_state(store: &std::sync::Mutex<Store>, state: &DaemonState) {
+    if let Ok(s) = store.lock() {
+        if let Err(e) = s.write_json(STATE_FILE, state) {
+            tracing::warn!("could not save the daemon state: {e}");
+        }
+    }
 }
 
 /// Sensor `si`'s channels: pair p's 0 (it is the reference) or 1 (the target).
@@ -338,6 +349,19 @@ fn all_ready(ready_rx: &Receiver<Result<()>>, want: usize) -> Option<Error> {
         }
     }
     None
+}
+
+/// The first error among the sensor threads.
+fn join_sensors(handles: Vec<std::thread::ScopedJoinHandle<'_, Result<()>>>) -> Option<Error> {
+    let mut first_err = None;
+    for h in handles {
+        match h.join() {
+            Ok(Err(e)) => first_err = first_err.or(Some(e)),
+            Err(_) => first_err = first_err.or(Some(Error::Internal("a sensor thread panicked".into()))),
+            Ok(Ok(())) => {}
+        }
+    }
+    first_err
 }
 
 /// Each pair thread's state at exit, and the first error among them.

@@ -121,22 +121,13 @@ pub fn register(
     } else {
         scan
     };
-    // Confidence weights from the GP variance at where each point lands.
     // The variance is the costly part of a query and changes slowly, so it
     // is re-evaluated only once the pose has moved some point by more than
     // `regate_m`: evaluated once at the prediction, a turn's onset (the
     // constant-velocity prediction lags the yaw rate) gated the points by
-    // where they were not, and at 0.1 m range noise the registration
-    // settled short of the turn, lagged more at the next scan and lost the
-    // track (2 of 12 tracks over six scenes, 2–3 % drift; none now).
-    let confidence = |at: &Se2, scratch: &mut Vec<f64>| -> Vec<f32> {
-        scan.iter()
-            .map(|b| match map.query(&at.apply(&b.p), scratch) {
-                Some(s) if s.var <= cfg.max_var => (1.0 / (1.0 + s.var / cfg.var_half_weight)) as f32,
-                _ => 0.0,
-            })
-            .collect()
-    };
+    // where they were not, and with range noise the registration settled
+    // short of the turn and lost the track.
+    let confidence = |at: &Se2, scratch: &mut Vec<f64>| confidence(map, scan, at, cfg, scratch);
     let mut conf = confidence(&init, scratch);
     let mut conf_at = init;
     let reach = scan.iter().map(|b| b.p.norm()).fold(0.0, f64::max);
@@ -165,26 +156,7 @@ pub fn register(
         if n < cfg.min_points {
             return None;
         }
-        // MAP step with the constant-velocity prediction as a weak prior: the
-        // scan decides wherever it has information, the motion model keeps a
-        // degenerate direction (a corridor, a sparse scene) from wandering.
-        let s2 = (cost / wsum).max(1e-5);
-        let dp = Vector3::new(
-            pose.x - prior_at.x,
-            pose.y - prior_at.y,
-            crate::geometry::wrap_angle(pose.theta - prior_at.theta),
-        );
-        let measured = h / s2 + prior;
-        let (mut a, mut b) = (measured, g / s2 + prior * dp);
-        if let Some(k) = kinematic {
-            let (j, r0, iv) = kinematic_row(k, &pose);
-            a += j * j.transpose() * iv;
-            b += j * (r0 * iv);
-        }
-        // Without a kinematic prior the step's matrix is the measured one:
-        // one inversion serves both the step and the covariance.
-        let cov = measured.try_inverse()?;
-        let delta = -(if kinematic.is_some() { a.try_inverse()? } else { cov } * b);
+        let (delta, cov) = map_step(&Normal { h, g, cost, wsum, n, inl }, &pose, &prior_at, &prior, kinematic)?;
         pose = Se2::new(pose.x + delta.x, pose.y + delta.y, pose.theta + delta.z);
         let step = Vector3::new(delta.x, delta.y, 10.0 * delta.z).norm();
         let reg = Registration {
@@ -200,11 +172,7 @@ pub fn register(
         // The floor follows the residual noise down but never back up: a
         // misaligned start must not freeze a wide kernel, and weights that
         // can only tighten let Gauss–Newton settle.
-        if absres.len() >= cfg.min_points {
-            let mid = absres.len() / 2;
-            let (_, med, _) = absres.select_nth_unstable_by(mid, f64::total_cmp);
-            floor = floor.min((2.0 * 1.4826 * *med).clamp(cfg.robust_m, cfg.robust_start_m));
-        }
+        floor = tightened_floor(floor, &mut absres, cfg);
         let annealed = scale <= floor;
         scale = (scale * 0.5).max(floor);
         if reg.converged && annealed {
@@ -212,6 +180,59 @@ pub fn register(
         }
     }
     last
+}
+
+/// The kernel's floor after an iteration: down to twice the inlier
+/// residuals' robust σ (1.4826·MAD), within the configured scales.
+fn tightened_floor(floor: f64, absres: &mut [f64], cfg: &OdometryConfig) -> f64 {
+    if absres.len() < cfg.min_points {
+        return floor;
+    }
+    let mid = absres.len() / 2;
+    let (_, med, _) = absres.select_nth_unstable_by(mid, f64::total_cmp);
+    floor.min((2.0 * 1.4826 * *med).clamp(cfg.robust_m, cfg.robust_start_m))
+}
+
+/// Confidence weights from the GP variance at where each point lands.
+fn confidence(map: &GpisMap, scan: &[BevPoint], at: &Se2, cfg: &OdometryConfig, scratch: &mut Vec<f64>) -> Vec<f32> {
+    scan.iter()
+        .map(|b| match map.query(&at.apply(&b.p), scratch) {
+            Some(s) if s.var <= cfg.max_var => (1.0 / (1.0 + s.var / cfg.var_half_weight)) as f32,
+            _ => 0.0,
+        })
+        .collect()
+}
+
+/// One Gauss–Newton step from `pose` and the scan's covariance there.
+fn map_step(
+    ne: &Normal,
+    pose: &Se2,
+    prior_at: &Se2,
+    prior: &Matrix3<f64>,
+    kinematic: Option<&StepPrior>,
+) -> Option<(Vector3<f64>, Matrix3<f64>)> {
+    let (h, g, cost, wsum) = (ne.h, ne.g, ne.cost, ne.wsum);
+    // MAP step with the constant-velocity prediction as a weak prior: the
+    // scan decides wherever it has information, the motion model keeps a
+    // degenerate direction (a corridor, a sparse scene) from wandering.
+    let s2 = (cost / wsum).max(1e-5);
+    let dp = Vector3::new(
+        pose.x - prior_at.x,
+        pose.y - prior_at.y,
+        crate::geometry::wrap_angle(pose.theta - prior_at.theta),
+    );
+    let measured = h / s2 + prior;
+    let (mut a, mut b) = (measured, g / s2 + prior * dp);
+    if let Some(k) = kinematic {
+        let (j, r0, iv) = kinematic_row(k, pose);
+        a += j * j.transpose() * iv;
+        b += j * (r0 * iv);
+    }
+    // Without a kinematic prior the step's matrix is the measured one:
+    // one inversion serves both the step and the covariance.
+    let cov = measured.try_inverse()?;
+    let delta = -(if kinematic.is_some() { a.try_inverse()? } else { cov } * b);
+    Some((delta, cov))
 }
 
 /// The Gauss–Newton system of one iteration: each point's field residual

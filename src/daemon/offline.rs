@@ -34,15 +34,7 @@ pub fn monitor_recording(cfg: &Config, rec: &Recording, on: &mut dyn FnMut(&str,
             msg: "monitor needs at least two sensors".into(),
         });
     }
-    let index: Vec<usize> = cfg
-        .sensors
-        .iter()
-        .map(|s| {
-            rec.meta
-                .sensor_index(&s.name)
-                .ok_or_else(|| Error::Input(format!("sensor {:?} of the config is not in the recording", s.name)))
-        })
-        .collect::<Result<_>>()?;
+    let index = recording_indices(cfg, rec)?;
     let mut sensors: BTreeMap<String, PoseDeg> = cfg.sensors.iter().map(|s| (s.name.clone(), s.extrinsic)).collect();
     let mut fronts: Vec<SensorFrontEnd> = cfg.sensors.iter().map(|s| SensorFrontEnd::new(cfg, &s.name, s.extrinsic)).collect();
     let mut policies: Vec<PairPolicy> = (1..cfg.sensors.len())
@@ -82,21 +74,7 @@ pub fn monitor_recording(cfg: &Config, rec: &Recording, on: &mut dyn FnMut(&str,
         for policy in &mut policies {
             for action in policy.step() {
                 on(policy.name(), stamp, &action);
-                if let Action::Apply {
-                    reference,
-                    target,
-                    pose,
-                    reason,
-                } = &action
-                {
-                    sensors.insert(target.clone(), *pose);
-                    let v = CalibrationVersion {
-                        version: versions.len() as u32 + 1,
-                        created_unix_s: 0,
-                        reason: reason.clone(),
-                        reference: reference.clone(),
-                        sensors: sensors.clone(),
-                    };
+                if let Some(v) = committed(&action, &mut sensors, versions.len() as u32 + 1) {
                     policy.committed(&v);
                     versions.push(v);
                 }
@@ -113,5 +91,39 @@ pub fn monitor_recording(cfg: &Config, rec: &Recording, on: &mut dyn FnMut(&str,
         dropped,
         pairs: policies.iter().map(|p| (p.name().to_string(), p.state().clone())).collect(),
         versions,
+    })
+}
+
+/// Each config sensor's index in the recording.
+fn recording_indices(cfg: &Config, rec: &Recording) -> Result<Vec<usize>> {
+    cfg.sensors
+        .iter()
+        .map(|s| {
+            rec.meta
+                .sensor_index(&s.name)
+                .ok_or_else(|| Error::Input(format!("sensor {:?} of the config is not in the recording", s.name)))
+        })
+        .collect()
+}
+
+/// The version an apply writes (the store, in memory): `sensors` with the
+/// target moved, numbered `version`.
+fn committed(action: &Action, sensors: &mut BTreeMap<String, PoseDeg>, version: u32) -> Option<CalibrationVersion> {
+    let Action::Apply {
+        reference,
+        target,
+        pose,
+        reason,
+    } = action
+    else {
+        return None;
+    };
+    sensors.insert(target.clone(), *pose);
+    Some(CalibrationVersion {
+        version,
+        created_unix_s: 0,
+        reason: reason.clone(),
+        reference: reference.clone(),
+        sensors: sensors.clone(),
     })
 }

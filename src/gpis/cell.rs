@@ -142,20 +142,7 @@ impl LocalGp {
         }
         // α = L⁻ᵀ L⁻¹ y, in f64 on faer's factor.
         let y = &mut y[..n];
-        for i in 0..n {
-            let mut s = y[i];
-            for j in 0..i {
-                s -= lm[(i, j)] * y[j];
-            }
-            y[i] = s / lm[(i, i)];
-        }
-        for i in (0..n).rev() {
-            let mut s = y[i];
-            for j in i + 1..n {
-                s -= lm[(j, i)] * y[j];
-            }
-            y[i] = s / lm[(i, i)];
-        }
+        solve_llt(lm, y);
         if y.iter().any(|a| !a.is_finite()) {
             self.xs.clear();
             self.l.clear();
@@ -226,6 +213,25 @@ impl LocalGp {
         let prior = self.kern.prior_value_var();
         let var = ((prior - scratch.iter().map(|v| v * v).sum::<f64>()) / prior).clamp(0.0, 1.0);
         FieldSample { f, grad, var }
+    }
+}
+
+/// y ← L⁻ᵀ L⁻¹ y for a lower-triangular L: forward, then back substitution.
+fn solve_llt(lm: faer::MatRef<'_, f64>, y: &mut [f64]) {
+    let n = y.len();
+    for i in 0..n {
+        let mut s = y[i];
+        for j in 0..i {
+            s -= lm[(i, j)] * y[j];
+        }
+        y[i] = s / lm[(i, i)];
+    }
+    for i in (0..n).rev() {
+        let mut s = y[i];
+        for j in i + 1..n {
+            s -= lm[(j, i)] * y[j];
+        }
+        y[i] = s / lm[(i, i)];
     }
 }
 

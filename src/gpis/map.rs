@@ -301,66 +301,37 @@ impl GpisMap {
             let close = cand.iter().take_while(|c| c.0 <= rad * rad).count();
             let take = close.max(4.min(cand.len()));
             let nb = &cand[..take];
-            let cnt = nb.len() as f64;
-            let mut mean = Vector2::zeros();
-            for q in nb {
-                mean += q.1;
-            }
-            let range = b.p.norm();
-            if nb.len() < 2 {
-                // An isolated return (a pole, a post) has no local geometry:
-                // its surface faces the sensor, as the occupancy gradient of
-                // GPisMap's observation model would say. A weak normal.
-                let n = -b.p / range;
-                out.push(Obs {
-                    p: b.p,
-                    n,
-                    var_pos: 4e-4 + (2e-4 * range).powi(2),
-                    var_grad: 0.08,
-                });
-                continue;
-            }
-            mean /= cnt;
-            let mut c = Matrix2::zeros();
-            for (_, q) in nb {
-                let d = q - mean;
-                c += d * d.transpose();
-            }
-            c /= cnt;
-            let eig = c.symmetric_eigen();
-            let (imin, imax) = if eig.eigenvalues[0] < eig.eigenvalues[1] { (0, 1) } else { (1, 0) };
-            let (lmin, lmax) = (eig.eigenvalues[imin].max(0.0), eig.eigenvalues[imax]);
-            if lmax < 1e-6 {
-                continue;
-            }
-            let mut n: Vector2<f64> = eig.eigenvectors.column(imin).into_owned();
-            if n.dot(&b.p) > 0.0 {
-                n = -n; // toward the sensor: free space
-            }
-            let cos_inc = (n.dot(&(-b.p)) / range).clamp(0.0, 1.0);
-            // Planarity: 0 on a clean line, 0.5 for an isotropic blob.
-            let curv = lmin / (lmin + lmax);
-            // Few neighbours: a line through 2–3 points is a weak normal.
-            let var_grad = (4.0 * curv).powi(2) + 0.01 / cos_inc.max(0.2) + if nb.len() < 4 { 0.1 } else { 0.0 };
-            let var_pos = (lmin + 2.5e-5 + (2e-4 * range).powi(2)) / cos_inc.max(0.3).powi(2);
-            // The point itself, not its projection on the fitted line: on a
-            // curved surface (a pole, a tree) the projection is biased
-            // inward; noise is averaged by fusion over scans instead.
-            out.push(Obs {
-                p: b.p,
-                n,
-                var_pos,
-                var_grad,
-            });
+            out.extend(observation(b, nb));
         }
         out
     }
 
     fn fuse(&mut self, o: Obs) {
+        let min_var = self.cfg.min_sigma_m * self.cfg.min_sigma_m;
+        let upd = self.updates;
+        if let Some((ci, k)) = self.nearest_compatible(&o) {
+            let sp = &mut self.cells[ci as usize].pts[k];
+            if merge(sp, &o, min_var, upd) {
+                self.mark_dirty(cell_key(&self.cells[ci as usize]));
+            }
+            return;
+        }
+        let sp = SurfacePoint {
+            p: o.p,
+            n: o.n,
+            var_pos: o.var_pos.max(min_var),
+            var_grad: o.var_grad,
+            hits: 1,
+            last_seen: upd,
+        };
+        self.insert(sp);
+    }
+
+    /// The nearest stored point within the spacing with a compatible
+    /// normal, in the observation's cell or a neighbour: (cell, index).
+    fn nearest_compatible(&self, o: &Obs) -> Option<(u32, usize)> {
         let key = self.key(&o.p);
         let s2 = self.cfg.min_spacing_m * self.cfg.min_spacing_m;
-        let min_var = self.cfg.min_sigma_m * self.cfg.min_sigma_m;
-        // Nearest stored point with a compatible normal, in this cell or a neighbour.
         let mut best: Option<(u32, usize, f64)> = None;
         for dx in -1..=1 {
             for dy in -1..=1 {
@@ -374,59 +345,16 @@ impl GpisMap {
                 }
             }
         }
-        let upd = self.updates;
-        if let Some((ci, k, _)) = best {
-            let cell = &mut self.cells[ci as usize];
-            let sp = &mut cell.pts[k];
-            let e = (o.p - sp.p).dot(&sp.n);
-            let gate = 3.0 * (sp.var_pos + o.var_pos).sqrt() + 0.05;
-            let moved;
-            if e.abs() > gate {
-                // Contradicting evidence (a moved object, a bad pose):
-                // a young point is replaced, an established one loses confidence.
-                if sp.hits < 3 {
-                    *sp = SurfacePoint {
-                        p: o.p,
-                        n: o.n,
-                        var_pos: o.var_pos,
-                        var_grad: o.var_grad,
-                        hits: 1,
-                        last_seen: upd,
-                    };
-                } else {
-                    sp.var_pos *= 2.0;
-                }
-                moved = true;
-            } else {
-                // 1-D Kalman update along the stored normal (the position
-                // along the surface is arbitrary); inverse-variance normals.
-                let kg = sp.var_pos / (sp.var_pos + o.var_pos);
-                sp.p += sp.n * (kg * e);
-                sp.var_pos = (sp.var_pos * o.var_pos / (sp.var_pos + o.var_pos)).max(min_var);
-                let n = (sp.n / sp.var_grad + o.n / o.var_grad).normalize();
-                let dn = (n - sp.n).norm();
-                sp.n = n;
-                sp.var_grad = (sp.var_grad * o.var_grad / (sp.var_grad + o.var_grad)).max(1e-4);
-                sp.hits = sp.hits.saturating_add(1);
-                sp.last_seen = upd;
-                moved = (kg * e).abs() > 0.002 || dn > 0.01 || sp.hits <= 3;
-            }
-            if moved {
-                self.mark_dirty(cell_key(&self.cells[ci as usize]));
-            }
-            return;
-        }
-        let sp = SurfacePoint {
-            p: o.p,
-            n: o.n,
-            var_pos: o.var_pos.max(min_var),
-            var_grad: o.var_grad,
-            hits: 1,
-            last_seen: upd,
-        };
+        best.map(|(ci, k, _)| (ci, k))
+    }
+
+    /// A new point into its cell (allocated if need be); a full cell keeps
+    /// the better of it and its least certain point.
+    fn insert(&mut self, sp: SurfacePoint) {
+        let key = self.key(&sp.p);
         let ci = match self.index.get(&key) {
             Some(&ci) => ci,
-            None => match self.alloc(key, &o.p) {
+            None => match self.alloc(key, &sp.p) {
                 Some(ci) => ci,
                 None => {
                     self.stats.rejected += 1;
@@ -436,7 +364,6 @@ impl GpisMap {
         };
         let cell = &mut self.cells[ci as usize];
         if cell.pts.push(sp).is_err() {
-            // Full cell: the new point replaces the least certain one if it is better.
             let (wk, wv) = cell
                 .pts
                 .iter()
@@ -646,6 +573,98 @@ impl GpisMap {
 
 fn cell_key(c: &Cell) -> Key {
     c.key
+}
+
+/// A scan point's surface observation from its neighbours `nb` (squared
+/// distance, point): the normal of their local line toward the sensor,
+/// with variances from the line's planarity, the incidence and the range.
+fn observation(b: &BevPoint, nb: &[(f64, Vector2<f64>)]) -> Option<Obs> {
+    let cnt = nb.len() as f64;
+    let mut mean = Vector2::zeros();
+    for q in nb {
+        mean += q.1;
+    }
+    let range = b.p.norm();
+    if nb.len() < 2 {
+        // An isolated return (a pole, a post) has no local geometry:
+        // its surface faces the sensor, as the occupancy gradient of
+        // GPisMap's observation model would say. A weak normal.
+        let n = -b.p / range;
+        return Some(Obs {
+            p: b.p,
+            n,
+            var_pos: 4e-4 + (2e-4 * range).powi(2),
+            var_grad: 0.08,
+        });
+    }
+    mean /= cnt;
+    let mut c = Matrix2::zeros();
+    for (_, q) in nb {
+        let d = q - mean;
+        c += d * d.transpose();
+    }
+    c /= cnt;
+    let eig = c.symmetric_eigen();
+    let (imin, imax) = if eig.eigenvalues[0] < eig.eigenvalues[1] { (0, 1) } else { (1, 0) };
+    let (lmin, lmax) = (eig.eigenvalues[imin].max(0.0), eig.eigenvalues[imax]);
+    if lmax < 1e-6 {
+        return None;
+    }
+    let mut n: Vector2<f64> = eig.eigenvectors.column(imin).into_owned();
+    if n.dot(&b.p) > 0.0 {
+        n = -n; // toward the sensor: free space
+    }
+    let cos_inc = (n.dot(&(-b.p)) / range).clamp(0.0, 1.0);
+    // Planarity: 0 on a clean line, 0.5 for an isotropic blob.
+    let curv = lmin / (lmin + lmax);
+    // Few neighbours: a line through 2–3 points is a weak normal.
+    let var_grad = (4.0 * curv).powi(2) + 0.01 / cos_inc.max(0.2) + if nb.len() < 4 { 0.1 } else { 0.0 };
+    let var_pos = (lmin + 2.5e-5 + (2e-4 * range).powi(2)) / cos_inc.max(0.3).powi(2);
+    // The point itself, not its projection on the fitted line: on a
+    // curved surface (a pole, a tree) the projection is biased
+    // inward; noise is averaged by fusion over scans instead.
+    Some(Obs {
+        p: b.p,
+        n,
+        var_pos,
+        var_grad,
+    })
+}
+
+/// An observation of a stored point merged into it; true when the point
+/// moved enough for its cells' GPs to be refit.
+fn merge(sp: &mut SurfacePoint, o: &Obs, min_var: f64, upd: u32) -> bool {
+    let e = (o.p - sp.p).dot(&sp.n);
+    let gate = 3.0 * (sp.var_pos + o.var_pos).sqrt() + 0.05;
+    if e.abs() > gate {
+        // Contradicting evidence (a moved object, a bad pose):
+        // a young point is replaced, an established one loses confidence.
+        if sp.hits < 3 {
+            *sp = SurfacePoint {
+                p: o.p,
+                n: o.n,
+                var_pos: o.var_pos,
+                var_grad: o.var_grad,
+                hits: 1,
+                last_seen: upd,
+            };
+        } else {
+            sp.var_pos *= 2.0;
+        }
+        return true;
+    }
+    // 1-D Kalman update along the stored normal (the position along the
+    // surface is arbitrary); inverse-variance normals.
+    let kg = sp.var_pos / (sp.var_pos + o.var_pos);
+    sp.p += sp.n * (kg * e);
+    sp.var_pos = (sp.var_pos * o.var_pos / (sp.var_pos + o.var_pos)).max(min_var);
+    let n = (sp.n / sp.var_grad + o.n / o.var_grad).normalize();
+    let dn = (n - sp.n).norm();
+    sp.n = n;
+    sp.var_grad = (sp.var_grad * o.var_grad / (sp.var_grad + o.var_grad)).max(1e-4);
+    sp.hits = sp.hits.saturating_add(1);
+    sp.last_seen = upd;
+    (kg * e).abs() > 0.002 || dn > 0.01 || sp.hits <= 3
 }
 
 #[cfg(test)]

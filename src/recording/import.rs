@@ -382,50 +382,66 @@ pub fn import(
                 rep.points += pts.len() as u64;
             }
         }
-        Some(o) => {
-            let v_front = o.sensor_pose.to_iso();
-            let f_rear = o.front_rear.to_iso();
-            let v_rear = v_front * f_rear;
-            let rear_truth = PoseDeg::from_iso(&v_rear);
-            let rear_nominal = PoseDeg::from_iso(&(v_rear * o.nominal_perturbation.to_iso()));
-            let meta = RecordingMeta {
-                format: 1,
-                reference: "front".into(),
-                sensors: vec![
-                    SensorMeta {
-                        name: "front".into(),
-                        fields: fields.clone(),
-                        nominal: o.sensor_pose,
-                    },
-                    SensorMeta {
-                        name: "rear".into(),
-                        fields,
-                        nominal: rear_nominal,
-                    },
-                ],
-            };
-            let mut w = RecordingWriter::create(out, meta)?;
-            let mut gt = GroundTruth::default();
-            gt.extrinsic.insert("front".into(), o.sensor_pose);
-            gt.extrinsic.insert("rear".into(), rear_truth);
-            w.write_ground_truth(&gt)?;
-            let rear_front: Isometry3<f64> = f_rear.inverse();
-            let half = o.fov_deg.to_radians() / 2.0;
-            let (mut front, mut rear) = (Vec::new(), Vec::new());
-            for (i, f) in files.iter().enumerate() {
-                read_source_file(kind, f, &mut pts)?;
-                // Times from the source sensor's azimuth, before the split.
-                time_by_azimuth(&mut pts, spin, period_s);
-                split_scan(&pts, half, &rear_front, &mut front, &mut rear);
-                let stamp = o.start_ns + i as u64 * o.period_ns;
-                w.write_scan(0, stamp, &front)?;
-                w.write_scan(1, stamp, &rear)?;
-                rep.scans += 1;
-                rep.points += (front.len() + rear.len()) as u64;
-            }
-        }
+        Some(o) => import_split(kind, &files, out, &o, fields, period_s, spin, &mut rep)?,
     }
     Ok(rep)
+}
+
+/// One 360° sensor's scans as a front/rear pair with the split's
+/// transform as ground truth.
+#[allow(clippy::too_many_arguments)]
+fn import_split(
+    kind: SourceKind,
+    files: &[std::path::PathBuf],
+    out: &Path,
+    o: &SplitOptions,
+    fields: Vec<Field>,
+    period_s: f64,
+    spin: Spin,
+    rep: &mut ImportReport,
+) -> Result<()> {
+    let mut pts = Vec::new();
+    let v_front = o.sensor_pose.to_iso();
+    let f_rear = o.front_rear.to_iso();
+    let v_rear = v_front * f_rear;
+    let rear_truth = PoseDeg::from_iso(&v_rear);
+    let rear_nominal = PoseDeg::from_iso(&(v_rear * o.nominal_perturbation.to_iso()));
+    let meta = RecordingMeta {
+        format: 1,
+        reference: "front".into(),
+        sensors: vec![
+            SensorMeta {
+                name: "front".into(),
+                fields: fields.clone(),
+                nominal: o.sensor_pose,
+            },
+            SensorMeta {
+                name: "rear".into(),
+                fields,
+                nominal: rear_nominal,
+            },
+        ],
+    };
+    let mut w = RecordingWriter::create(out, meta)?;
+    let mut gt = GroundTruth::default();
+    gt.extrinsic.insert("front".into(), o.sensor_pose);
+    gt.extrinsic.insert("rear".into(), rear_truth);
+    w.write_ground_truth(&gt)?;
+    let rear_front: Isometry3<f64> = f_rear.inverse();
+    let half = o.fov_deg.to_radians() / 2.0;
+    let (mut front, mut rear) = (Vec::new(), Vec::new());
+    for (i, f) in files.iter().enumerate() {
+        read_source_file(kind, f, &mut pts)?;
+        // Times from the source sensor's azimuth, before the split.
+        time_by_azimuth(&mut pts, spin, period_s);
+        split_scan(&pts, half, &rear_front, &mut front, &mut rear);
+        let stamp = o.start_ns + i as u64 * o.period_ns;
+        w.write_scan(0, stamp, &front)?;
+        w.write_scan(1, stamp, &rear)?;
+        rep.scans += 1;
+        rep.points += (front.len() + rear.len()) as u64;
+    }
+    Ok(())
 }
 
 /// Splits a 360° scan by azimuth into a front and a rear half; the rear half

@@ -206,142 +206,16 @@ impl Scene {
     /// Places objects along both sides of `path`, never on the road.
     pub fn generate(path: &Path, p: &SceneParams) -> Scene {
         let mut rng = Rng::new(p.seed);
-        let mut shapes: Vec<Shape> = Vec::new();
-        // Road samples for the clearance test.
-        let road: Vec<(f64, f64)> = (0..=(path.length() / 2.0) as usize)
-            .map(|i| {
-                let q = path.at(i as f64 * 2.0).0;
-                (q.x, q.y)
-            })
-            .collect();
-        let clear = |sh: &Shape, need: f64| -> bool {
-            let (x0, y0, x1, y1) = sh.bounds();
-            road.iter().all(|&(x, y)| {
-                let dx = (x0 - x).max(0.0).max(x - x1);
-                let dy = (y0 - y).max(0.0).max(y - y1);
-                dx * dx + dy * dy > need * need
-            })
-        };
-        let push = |sh: Shape, need: f64, shapes: &mut Vec<Shape>| {
-            if clear(&sh, need) {
-                shapes.push(sh);
-            }
-        };
+        let mut pl = Placer::new(path);
         for side in [1.0f64, -1.0] {
-            // Buildings: a row of blocks with gaps, facade 9–14 m from the road.
-            let mut s = rng.range(0.0, 10.0);
-            while s < path.length() {
-                let w = rng.range(8.0, 25.0);
-                if rng.uniform() < p.density {
-                    let (q, _) = path.at(s + w / 2.0);
-                    let depth = rng.range(8.0, 15.0);
-                    let off = rng.range(9.0, 14.0) + depth / 2.0;
-                    let (sn, cs) = q.theta.sin_cos();
-                    let (cx, cy) = (q.x - side * off * sn, q.y + side * off * cs);
-                    let tilt = rng.range(-0.15, 0.15);
-                    push(
-                        Shape::oriented_box(cx, cy, q.theta + tilt, w / 2.0, depth / 2.0, -5.0, rng.range(6.0, 20.0)),
-                        7.0,
-                        &mut shapes,
-                    );
-                }
-                s += w + rng.range(2.0, 12.0) / p.density.max(0.1);
-            }
-            // Suburbs: where buildings are sparse, property lines carry fences
-            // and hedges (low, long, with gaps for driveways).
+            buildings(&mut pl, path, p, side, &mut rng);
             if p.density < 1.0 {
-                let mut s = rng.range(0.0, 10.0);
-                while s < path.length() {
-                    let w = rng.range(6.0, 20.0);
-                    if rng.uniform() < 0.6 {
-                        let (q, _) = path.at(s + w / 2.0);
-                        let off = rng.range(6.5, 9.0);
-                        let (sn, cs) = q.theta.sin_cos();
-                        let thick = if rng.uniform() < 0.5 { 0.08 } else { 0.6 }; // fence or hedge
-                        push(
-                            Shape::oriented_box(
-                                q.x - side * off * sn,
-                                q.y + side * off * cs,
-                                q.theta + rng.range(-0.05, 0.05),
-                                w / 2.0,
-                                thick / 2.0,
-                                -1.0,
-                                rng.range(1.0, 1.8),
-                            ),
-                            5.0,
-                            &mut shapes,
-                        );
-                    }
-                    s += w + rng.range(2.0, 8.0);
-                }
+                fences(&mut pl, path, side, &mut rng);
             }
-            // Parked cars, poles, trees: the street furniture.
-            let mut s = rng.range(0.0, 8.0);
-            while s < path.length() {
-                let (q, _) = path.at(s);
-                let (sn, cs) = q.theta.sin_cos();
-                let at = |off: f64| (q.x - side * off * sn, q.y + side * off * cs);
-                let u = rng.uniform();
-                if u < 0.45 * p.density {
-                    let (cx, cy) = at(rng.range(3.6, 4.4));
-                    push(
-                        Shape::oriented_box(cx, cy, q.theta + rng.range(-0.05, 0.05), 2.3, 0.9, -1.0, rng.range(1.4, 1.8)),
-                        2.4,
-                        &mut shapes,
-                    );
-                } else if u < 0.65 {
-                    let (cx, cy) = at(rng.range(5.5, 7.0));
-                    push(
-                        Shape::Cylinder {
-                            cx,
-                            cy,
-                            r: rng.range(0.08, 0.2),
-                            z0: -1.0,
-                            z1: rng.range(4.0, 8.0),
-                        },
-                        4.0,
-                        &mut shapes,
-                    );
-                } else if u < 0.85 {
-                    let (cx, cy) = at(rng.range(6.0, 8.0));
-                    let h = rng.range(2.5, 3.5);
-                    let r = rng.range(1.5, 2.5);
-                    push(
-                        Shape::Cylinder {
-                            cx,
-                            cy,
-                            r: rng.range(0.15, 0.3),
-                            z0: -1.0,
-                            z1: h + 0.5,
-                        },
-                        4.0,
-                        &mut shapes,
-                    );
-                    push(Shape::Sphere { cx, cy, cz: h + r, r }, 3.5, &mut shapes);
-                }
-                s += rng.range(5.0, 14.0);
-            }
+            street_furniture(&mut pl, path, p, side, &mut rng);
         }
-        // A few long walls far out give structure at range.
-        for _ in 0..(6.0 * p.density).ceil() as usize {
-            let (q, _) = path.at(rng.range(0.0, path.length()));
-            let side = if rng.uniform() < 0.5 { 1.0 } else { -1.0 };
-            let off = rng.range(25.0, 45.0);
-            let (sn, cs) = q.theta.sin_cos();
-            push(
-                Shape::oriented_box(
-                    q.x - side * off * sn,
-                    q.y + side * off * cs,
-                    q.theta + rng.range(-0.6, 0.6),
-                    rng.range(10.0, 30.0),
-                    0.3,
-                    -5.0,
-                    rng.range(2.0, 4.0),
-                ),
-                8.0,
-                &mut shapes,
-            );
-        }
+        far_walls(&mut pl, path, p, &mut rng);
+        let shapes = pl.shapes;
         // The road draws from its own stream: the objects stay where they
         // were whichever road is laid.
         let ground = match p.road {
@@ -499,6 +373,154 @@ impl Scene {
                 Shape::oriented_box(cx, cy, q.theta, 2.3, 0.9, gz - 0.5, gz + 1.6)
             })
             .collect()
+    }
+}
+
+/// Shapes placed clear of the road (the path sampled every 2 m).
+struct Placer {
+    road: Vec<(f64, f64)>,
+    shapes: Vec<Shape>,
+}
+
+impl Placer {
+    fn new(path: &Path) -> Placer {
+        let road = (0..=(path.length() / 2.0) as usize)
+            .map(|i| {
+                let q = path.at(i as f64 * 2.0).0;
+                (q.x, q.y)
+            })
+            .collect();
+        Placer { road, shapes: Vec::new() }
+    }
+
+    /// Keeps a shape at least `need` m from every road sample.
+    fn push(&mut self, sh: Shape, need: f64) {
+        let (x0, y0, x1, y1) = sh.bounds();
+        let clear = self.road.iter().all(|&(x, y)| {
+            let dx = (x0 - x).max(0.0).max(x - x1);
+            let dy = (y0 - y).max(0.0).max(y - y1);
+            dx * dx + dy * dy > need * need
+        });
+        if clear {
+            self.shapes.push(sh);
+        }
+    }
+}
+
+/// Buildings on one side: a row of blocks with gaps, facade 9–14 m from the road.
+fn buildings(pl: &mut Placer, path: &Path, p: &SceneParams, side: f64, rng: &mut Rng) {
+    let mut s = rng.range(0.0, 10.0);
+    while s < path.length() {
+        let w = rng.range(8.0, 25.0);
+        if rng.uniform() < p.density {
+            let (q, _) = path.at(s + w / 2.0);
+            let depth = rng.range(8.0, 15.0);
+            let off = rng.range(9.0, 14.0) + depth / 2.0;
+            let (sn, cs) = q.theta.sin_cos();
+            let (cx, cy) = (q.x - side * off * sn, q.y + side * off * cs);
+            let tilt = rng.range(-0.15, 0.15);
+            pl.push(
+                Shape::oriented_box(cx, cy, q.theta + tilt, w / 2.0, depth / 2.0, -5.0, rng.range(6.0, 20.0)),
+                7.0,
+            );
+        }
+        s += w + rng.range(2.0, 12.0) / p.density.max(0.1);
+    }
+}
+
+/// Suburbs: where buildings are sparse, property lines carry fences and
+/// hedges (low, long, with gaps for driveways).
+fn fences(pl: &mut Placer, path: &Path, side: f64, rng: &mut Rng) {
+    let mut s = rng.range(0.0, 10.0);
+    while s < path.length() {
+        let w = rng.range(6.0, 20.0);
+        if rng.uniform() < 0.6 {
+            let (q, _) = path.at(s + w / 2.0);
+            let off = rng.range(6.5, 9.0);
+            let (sn, cs) = q.theta.sin_cos();
+            let thick = if rng.uniform() < 0.5 { 0.08 } else { 0.6 }; // fence or hedge
+            pl.push(
+                Shape::oriented_box(
+                    q.x - side * off * sn,
+                    q.y + side * off * cs,
+                    q.theta + rng.range(-0.05, 0.05),
+                    w / 2.0,
+                    thick / 2.0,
+                    -1.0,
+                    rng.range(1.0, 1.8),
+                ),
+                5.0,
+            );
+        }
+        s += w + rng.range(2.0, 8.0);
+    }
+}
+
+/// Parked cars, poles, trees: the street furniture.
+fn street_furniture(pl: &mut Placer, path: &Path, p: &SceneParams, side: f64, rng: &mut Rng) {
+    let mut s = rng.range(0.0, 8.0);
+    while s < path.length() {
+        let (q, _) = path.at(s);
+        let (sn, cs) = q.theta.sin_cos();
+        let at = |off: f64| (q.x - side * off * sn, q.y + side * off * cs);
+        let u = rng.uniform();
+        if u < 0.45 * p.density {
+            let (cx, cy) = at(rng.range(3.6, 4.4));
+            pl.push(
+                Shape::oriented_box(cx, cy, q.theta + rng.range(-0.05, 0.05), 2.3, 0.9, -1.0, rng.range(1.4, 1.8)),
+                2.4,
+            );
+        } else if u < 0.65 {
+            let (cx, cy) = at(rng.range(5.5, 7.0));
+            pl.push(
+                Shape::Cylinder {
+                    cx,
+                    cy,
+                    r: rng.range(0.08, 0.2),
+                    z0: -1.0,
+                    z1: rng.range(4.0, 8.0),
+                },
+                4.0,
+            );
+        } else if u < 0.85 {
+            let (cx, cy) = at(rng.range(6.0, 8.0));
+            let h = rng.range(2.5, 3.5);
+            let r = rng.range(1.5, 2.5);
+            pl.push(
+                Shape::Cylinder {
+                    cx,
+                    cy,
+                    r: rng.range(0.15, 0.3),
+                    z0: -1.0,
+                    z1: h + 0.5,
+                },
+                4.0,
+            );
+            pl.push(Shape::Sphere { cx, cy, cz: h + r, r }, 3.5);
+        }
+        s += rng.range(5.0, 14.0);
+    }
+}
+
+/// A few long walls far out give structure at range.
+fn far_walls(pl: &mut Placer, path: &Path, p: &SceneParams, rng: &mut Rng) {
+    for _ in 0..(6.0 * p.density).ceil() as usize {
+        let (q, _) = path.at(rng.range(0.0, path.length()));
+        let side = if rng.uniform() < 0.5 { 1.0 } else { -1.0 };
+        let off = rng.range(25.0, 45.0);
+        let (sn, cs) = q.theta.sin_cos();
+        pl.push(
+            Shape::oriented_box(
+                q.x - side * off * sn,
+                q.y + side * off * cs,
+                q.theta + rng.range(-0.6, 0.6),
+                rng.range(10.0, 30.0),
+                0.3,
+                -5.0,
+                rng.range(2.0, 4.0),
+            ),
+            8.0,
+        );
     }
 }
 

@@ -431,31 +431,7 @@ impl SensorTrack {
         // A registration that failed outright needs it most (after a map
         // restart the quality is 0, and "below 0.6 of it" never held).
         if reg.is_none() || frac(&reg) < 0.6 * self.quality || self.counters.scans <= 2 {
-            // Lost the field's basin (a sharp change of yaw rate, a gap):
-            // a wide-basin ICP on the map's surface points, then the field again.
-            self.counters.recoveries += 1;
-            let src: Vec<nalgebra::Vector2<f64>> = pre.bev.iter().step_by((pre.bev.len() / 600).max(1)).map(|b| b.p).collect();
-            if let Some(c) = self.surface.align(&src, None, pred, &[3.0, 2.0, 1.2, 0.7, 0.4], 4, 0.2) {
-                // Without the kinematic prior: a recovery is a jump the
-                // steps before it did not make.
-                let again = register(&self.map, &pre.bev, c.pose, pred, pw, None, &self.cfg.odometry, &mut self.qbuf);
-                // A few more inliers are not enough far from the motion
-                // prediction: where new structure enters a sparse view, a
-                // pose a metre off can explain a little more of the scan
-                // than the right one. Within what a hard manoeuvre explains
-                // (1 g over the interval, plus the prediction's slack) more
-                // is enough; beyond it the recovery must explain twice as
-                // much (a track whose field registration failed outright
-                // recovers on 0.4–1.0 against 0–0.2).
-                let near = |r: &crate::odometry::Registration| {
-                    let d = pred.inverse().compose(&r.pose);
-                    pw == 0.0 || d.x.hypot(d.y) <= RECOVERY_SLACK_M + 0.5 * MAX_ACCEL * dt * dt
-                };
-                let (fa, fr) = (frac(&again), frac(&reg));
-                if fa > fr && again.as_ref().is_some_and(|a| near(a) || fa >= 2.0 * fr) {
-                    reg = again;
-                }
-            }
+            reg = self.recover(pre, pred, pw, dt, reg);
         }
         let f = frac(&reg);
         self.quality = if self.quality == 0.0 { f } else { 0.9 * self.quality + 0.1 * f };
@@ -489,6 +465,46 @@ impl SensorTrack {
                 }
             }
         }
+    }
+
+    /// The wide-basin recovery: an ICP on the map's surface points, then
+    /// the field again from there; `reg` (the field's own answer) unless
+    /// the recovery explains more of the scan.
+    fn recover(
+        &mut self,
+        pre: &Preprocessed,
+        pred: Se2,
+        pw: f64,
+        dt: f64,
+        reg: Option<crate::odometry::Registration>,
+    ) -> Option<crate::odometry::Registration> {
+        let frac = |r: &Option<crate::odometry::Registration>| r.map_or(0.0, |r| r.inliers as f64 / pre.bev.len().max(1) as f64);
+        // Lost the field's basin (a sharp change of yaw rate, a gap):
+        // a wide-basin ICP on the map's surface points, then the field again.
+        self.counters.recoveries += 1;
+        let src: Vec<nalgebra::Vector2<f64>> = pre.bev.iter().step_by((pre.bev.len() / 600).max(1)).map(|b| b.p).collect();
+        if let Some(c) = self.surface.align(&src, None, pred, &[3.0, 2.0, 1.2, 0.7, 0.4], 4, 0.2) {
+            // Without the kinematic prior: a recovery is a jump the
+            // steps before it did not make.
+            let again = register(&self.map, &pre.bev, c.pose, pred, pw, None, &self.cfg.odometry, &mut self.qbuf);
+            // A few more inliers are not enough far from the motion
+            // prediction: where new structure enters a sparse view, a
+            // pose a metre off can explain a little more of the scan
+            // than the right one. Within what a hard manoeuvre explains
+            // (1 g over the interval, plus the prediction's slack) more
+            // is enough; beyond it the recovery must explain twice as
+            // much (a track whose field registration failed outright
+            // recovers on 0.4–1.0 against 0–0.2).
+            let near = |r: &crate::odometry::Registration| {
+                let d = pred.inverse().compose(&r.pose);
+                pw == 0.0 || d.x.hypot(d.y) <= RECOVERY_SLACK_M + 0.5 * MAX_ACCEL * dt * dt
+            };
+            let (fa, fr) = (frac(&again), frac(&reg));
+            if fa > fr && again.as_ref().is_some_and(|a| near(a) || fa >= 2.0 * fr) {
+                return again;
+            }
+        }
+        reg
     }
 
     /// Second pass for swept scans: de-skewed again with this scan's own
