@@ -69,6 +69,26 @@ fn truncated_scan_names_the_file_and_exits_3() {
     assert!(err.contains("1100000000.bin"), "{err}");
 }
 
+/// A scan file far past any scan (300 MB, sparse on disk) is refused by its
+/// size before it is read, naming the file; a PCD source file too.
+#[test]
+fn an_oversized_scan_file_is_refused_before_it_is_read() {
+    let d = common::TempDir::new("huge");
+    small_recording(d.path());
+    let f = d.path().join("front/1100000000.bin");
+    std::fs::File::options().write(true).open(&f).unwrap().set_len(300 << 20).unwrap();
+    let rec = Recording::open(d.path()).unwrap();
+    let e = rec.read_scan(0, &rec.scans[0][1]).unwrap_err().to_string();
+    assert!(e.contains("1100000000.bin") && e.contains("limit"), "{e}");
+    let pcd = d.path().join("huge.pcd");
+    std::fs::File::create(&pcd).unwrap().set_len(300 << 20).unwrap();
+    let mut out = Vec::new();
+    let e = selfcal::recording::import::read_source_file(selfcal::recording::import::SourceKind::Pcd, &pcd, &mut out)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("huge.pcd") && e.contains("limit"), "{e}");
+}
+
 /// A path the user gave that is not there is bad input (3), named in the
 /// message: a recording, a config (before: runtime failure, 1).
 #[test]

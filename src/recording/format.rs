@@ -282,7 +282,7 @@ impl Recording {
 
     /// Reads one scan of sensor `si` into `out` (cleared first).
     pub fn read_scan_into(&self, si: usize, scan: &ScanRef, out: &mut Vec<Point>) -> Result<()> {
-        let bytes = fs::read(&scan.path).map_err(|e| Error::io(&scan.path, e))?;
+        let bytes = read_scan_file(&scan.path)?;
         decode_points(&bytes, &self.meta.sensors[si].fields, &scan.path, out)
     }
 
@@ -292,6 +292,35 @@ impl Recording {
         self.read_scan_into(si, scan, &mut v)?;
         Ok(v)
     }
+}
+
+/// The largest scan file read (bytes): several times what the
+/// preprocessor's point gate lets through in any format here, so an
+/// oversized scan is its counted drop, while a file far past any scan (a
+/// stray log, a corrupt size) is refused before it is read.
+pub const MAX_SCAN_BYTES: u64 = 128 << 20;
+
+/// A scan file's bytes, refused by size before any is read.
+pub fn read_scan_file(path: &Path) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let f = fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+    if len > MAX_SCAN_BYTES {
+        return Err(Error::format(
+            path,
+            format!("a scan file of {len} bytes is over the {MAX_SCAN_BYTES}-byte limit"),
+        ));
+    }
+    // Bounded by the limit even if the file grows while it is read.
+    let mut bytes = Vec::with_capacity(len as usize);
+    f.take(MAX_SCAN_BYTES + 1).read_to_end(&mut bytes).map_err(|e| Error::io(path, e))?;
+    if bytes.len() as u64 > MAX_SCAN_BYTES {
+        return Err(Error::format(
+            path,
+            format!("a scan file grew past the {MAX_SCAN_BYTES}-byte limit"),
+        ));
+    }
+    Ok(bytes)
 }
 
 /// Decodes packed little-endian f32 records with the given layout.

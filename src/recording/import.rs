@@ -22,7 +22,7 @@ pub enum SourceKind {
 
 /// Reads one source file into points.
 pub fn read_source_file(kind: SourceKind, path: &Path, out: &mut Vec<Point>) -> Result<()> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let bytes = super::format::read_scan_file(path)?;
     match kind {
         SourceKind::Kitti => decode_points(&bytes, &[Field::X, Field::Y, Field::Z, Field::Intensity], path, out),
         SourceKind::Nuscenes => decode_points(&bytes, &[Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring], path, out),
