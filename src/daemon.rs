@@ -23,21 +23,18 @@ mod sensor;
 mod state;
 mod window;
 
-pub use sensor::SensorFrontEnd;
+pub use crate::calibrate::{SensorFrontEnd, TrackMsg};
 use sensor::*;
 use state::STATE_FILE;
 pub use state::{read_state, DaemonState, PairState, SavedEstimate};
 
-use crate::calibrate::{CalibrationConfig, ScanCadence, SnapshotCadence};
+use crate::calibrate::CalibrationConfig;
 use crate::error::{Error, Result};
 use crate::geometry::PoseDeg;
 use crate::handeye::clock::ClockOffset;
 use crate::ipc::{self, messages as msg, IpcConfig};
 use crate::monitor::MonitorConfig;
-use crate::refine::{ScanSample, SurfaceSnapshot};
-use crate::scan::Point;
 use crate::store::Store;
-use crate::track::{PoseSource, ScanDropped, SensorTrack, TrackUpdate};
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 use heapless::HistoryBuf;
 use iceoryx2::prelude::*;
@@ -184,20 +181,6 @@ pub fn default_sensors() -> Vec<SensorConfig> {
             },
         },
     ]
-}
-
-/// A track update on its way to the pair threads.
-#[derive(Debug, Clone)]
-pub struct TrackMsg {
-    update: TrackUpdate,
-    snapshot: Option<SurfaceSnapshot>,
-    /// A scan kept for the refinement (every `refine.scan_interval_s`).
-    scan: Option<ScanSample>,
-    /// The first update of a track restarted after its clock stepped back,
-    /// with the step (ns, new time base − old; negative): what the pairs
-    /// hold of the sensor is on stamps that no longer apply, and its later
-    /// stamps are that much off the other sensors' until theirs step too.
-    restarted: Option<i64>,
 }
 
 /// What `run` hands back at shutdown.

@@ -23,7 +23,7 @@ mod relative_vertical;
 mod tests;
 
 use front::*;
-pub use front::{ScanCadence, SnapshotCadence};
+pub use front::{invalid_and_predicted, FrontCounters, ScanCadence, SensorFrontEnd, SnapshotCadence, TrackMsg};
 use planar::*;
 use relative_vertical::*;
 pub use relative_vertical::{compose, motion_axis, nominal_ground, planar_of};

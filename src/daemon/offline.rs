@@ -36,7 +36,11 @@ pub fn monitor_recording(cfg: &Config, rec: &Recording, on: &mut dyn FnMut(&str,
     }
     let index = recording_indices(cfg, rec)?;
     let mut sensors: BTreeMap<String, PoseDeg> = cfg.sensors.iter().map(|s| (s.name.clone(), s.extrinsic)).collect();
-    let mut fronts: Vec<SensorFrontEnd> = cfg.sensors.iter().map(|s| SensorFrontEnd::new(cfg, &s.name, s.extrinsic)).collect();
+    let mut fronts: Vec<SensorFrontEnd> = cfg
+        .sensors
+        .iter()
+        .map(|s| SensorFrontEnd::new(&cfg.calibration, cfg.daemon.clock_step_scans, &s.name, s.extrinsic))
+        .collect();
     let mut policies: Vec<PairPolicy> = (1..cfg.sensors.len())
         .map(|ti| {
             let name = crate::ipc::pair_name(&cfg.sensors[0].name, &cfg.sensors[ti].name);

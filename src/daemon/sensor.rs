@@ -3,48 +3,7 @@
 //! drives the same way.
 
 use super::*;
-
-/// Tells a clock stepped back from stale scans. A scan stamped before the
-/// last one accepted is dropped; a run of them, in order among themselves,
-/// is a new time base (a PTP or NTP step at boot, a driver restarted with
-/// its own clock). Without this, the sensor stayed dropped until its
-/// stamps passed the old ones again: an hour, for a step of an hour.
-#[derive(Debug, Default)]
-pub(super) struct StepBack {
-    run: usize,
-    first: u64,
-    last: Option<u64>,
-}
-
-impl StepBack {
-    /// A scan dropped as out of order, `accepted_ns` the last scan accepted;
-    /// when it completes a run of `n`, the step (ns, new time base − old).
-    ///
-    /// The run's first scan is taken to be the one after the last accepted
-    /// (the step fell between them), a scan period later, the period being
-    /// the run's own mean interval: a scan lost right at the step puts the
-    /// step a period off, which the pairs' clock timing measures (±0.25 s).
-    fn out_of_order(&mut self, stamp_ns: u64, accepted_ns: u64, n: usize) -> Option<i64> {
-        if self.last.is_some_and(|l| stamp_ns > l) {
-            self.run += 1;
-        } else {
-            (self.run, self.first) = (1, stamp_ns);
-        }
-        self.last = Some(stamp_ns);
-        if self.run < n.max(2) {
-            return None;
-        }
-        let period = (stamp_ns - self.first) as f64 / (self.run - 1) as f64;
-        let step = self.first as f64 - (accepted_ns as f64 + period);
-        *self = StepBack::default();
-        Some(step.round() as i64)
-    }
-
-    /// A scan accepted: a stale scan or two are not a step.
-    fn accepted(&mut self) {
-        *self = StepBack::default();
-    }
-}
+use crate::calibrate::FrontCounters;
 
 /// A sensor's counters, written by its thread after every scan (dropped
 /// ones too) and read by the pair threads when they publish: a sensor that
@@ -53,7 +12,7 @@ impl StepBack {
 pub(super) struct LiveCounters([std::sync::atomic::AtomicU64; 4]);
 
 impl LiveCounters {
-    pub(super) fn set(&self, c: &msg::SensorCounters) {
+    pub(super) fn set(&self, c: &FrontCounters) {
         for (a, v) in self.0.iter().zip([c.scans, c.dropped_scans, c.invalid_points, c.predicted]) {
             a.store(v, Ordering::Relaxed);
         }
@@ -202,7 +161,7 @@ impl Intake {
         Intake {
             name: name.to_string(),
             expected: msg::encode_name(name),
-            front: SensorFrontEnd::new(cfg, name, nominal),
+            front: SensorFrontEnd::new(&cfg.calibration, cfg.daemon.clock_step_scans, name, nominal),
             last_seq: None,
             silent: false,
             latency: HistoryBuf::new(),
@@ -272,132 +231,8 @@ impl Intake {
     }
 }
 
-/// One sensor's front end, the same in the daemon and in `selfcal
-/// monitor`: a scan in, its track update with what the pairs keep of it
-/// out, a clock stepped back told apart from stale scans.
-pub struct SensorFrontEnd {
-    name: String,
-    nominal: PoseDeg,
-    track_cfg: crate::track::TrackConfig,
-    calibration: CalibrationConfig,
-    clock_step_scans: usize,
-    track: SensorTrack,
-    step_back: StepBack,
-    /// Invalid points and predicted poses of the tracks before a restart.
-    before_restart: (u64, u64),
-    /// Told to the pairs with the restarted track's first update, which
-    /// need not be the scan that told the step (it may be rejected).
-    restarted: Option<i64>,
-    snaps: SnapshotCadence,
-    cadence: ScanCadence,
-    /// Scans seen and dropped, points refused, poses predicted.
-    pub counters: msg::SensorCounters,
-}
-
-impl SensorFrontEnd {
-    /// The front end of sensor `name` at its deployed `nominal`.
-    pub fn new(cfg: &Config, name: &str, nominal: PoseDeg) -> Self {
-        SensorFrontEnd {
-            name: name.to_string(),
-            nominal,
-            track_cfg: cfg.calibration.track,
-            calibration: cfg.calibration,
-            clock_step_scans: cfg.daemon.clock_step_scans,
-            track: SensorTrack::new(name, &nominal, cfg.calibration.track),
-            step_back: StepBack::default(),
-            before_restart: (0, 0),
-            restarted: None,
-            snaps: SnapshotCadence::new(&cfg.calibration),
-            cadence: ScanCadence::new(&cfg.calibration.refine),
-            counters: msg::SensorCounters::default(),
-        }
-    }
-
-    /// One scan (already counted in `counters.scans`): the message for the
-    /// pairs, or None when the scan was dropped (counted).
-    pub fn scan(&mut self, stamp_ns: u64, pts: &[Point]) -> Option<TrackMsg> {
-        let mut processed = self.track.process(stamp_ns, pts);
-        let step = match processed {
-            Err(ScanDropped::OutOfOrder { stamp_ns, last_ns }) => self.step_back.out_of_order(stamp_ns, last_ns, self.clock_step_scans),
-            Ok(_) => {
-                self.step_back.accepted();
-                None
-            }
-            Err(_) => None,
-        };
-        if let Some(step_ns) = step {
-            tracing::warn!(
-                sensor = %self.name,
-                step_s = step_ns as f64 * 1e-9,
-                "the clock stepped back: the track restarts on the new stamps"
-            );
-            let (invalid, predicted) = invalid_and_predicted(&self.track);
-            self.before_restart = (self.before_restart.0 + invalid, self.before_restart.1 + predicted);
-            self.track = SensorTrack::new(&self.name, &self.nominal, self.track_cfg);
-            self.snaps = SnapshotCadence::new(&self.calibration);
-            self.cadence = ScanCadence::new(&self.calibration.refine);
-            self.restarted = step;
-            processed = self.track.process(stamp_ns, pts);
-        }
-        let (invalid, predicted) = invalid_and_predicted(&self.track);
-        self.counters.invalid_points = self.before_restart.0 + invalid;
-        self.counters.predicted = self.before_restart.1 + predicted;
-        let u = match processed {
-            Ok(u) => u,
-            Err(e) => {
-                self.counters.dropped_scans += 1;
-                tracing::debug!(sensor = %self.name, "scan dropped: {e}");
-                return None;
-            }
-        };
-        let registered = u.source == PoseSource::Registered;
-        let snapshot = self.snaps.take(&self.track, &u, registered);
-        let scan = self.cadence.take(&self.track, &u, registered);
-        Some(TrackMsg {
-            update: u,
-            snapshot,
-            scan,
-            restarted: self.restarted.take(),
-        })
-    }
-}
-
-/// A track's invalid points (every reason) and predicted poses.
-pub(super) fn invalid_and_predicted(track: &SensorTrack) -> (u64, u64) {
-    let c = track.counters();
-    let i = c.invalid_points;
-    (i.non_finite + i.origin + i.too_close + i.too_far, c.predicted)
-}
-
 pub(super) fn unix_ns() -> u64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::StepBack;
-
-    #[test]
-    fn a_run_of_scans_in_order_before_the_last_accepted_is_a_clock_step() {
-        let mut s = StepBack::default();
-        let accepted = 2_000;
-        // Stale scans (a repeated stamp, one from the past) between
-        // accepted ones are drops, not a step.
-        for k in 0..20 {
-            assert_eq!(s.out_of_order(1_000 + k, accepted, 3), None);
-            s.accepted();
-        }
-        // Out of order among themselves: no new time base either.
-        for t in [500, 400, 300, 200] {
-            assert_eq!(s.out_of_order(t, accepted, 3), None);
-        }
-        // In order, 10 apart: the third completes the run, which started
-        // a period after the last accepted scan (200 = 2000 + 10 + step),
-        // and the run starts over.
-        assert_eq!(s.out_of_order(210, accepted, 3), None);
-        assert_eq!(s.out_of_order(220, accepted, 3), Some(200 - 2_010));
-        assert_eq!(s.out_of_order(230, accepted, 3), None);
-    }
 }
