@@ -22,20 +22,14 @@ pub struct CalibrateArgs {
 /// every result converged and 4 when a result was written with another
 /// status, so scripts cannot mistake an honest "don't know" for an answer.
 pub fn cmd_calibrate(a: CalibrateArgs) -> Result<ExitCode> {
-    use std::io::IsTerminal;
     let rec = Recording::open(&a.recording)?;
-    let tty = std::io::stderr().is_terminal();
-    let progress = |f: f64| {
-        if tty {
-            eprint!("\rtracking {:>3.0} %", 100.0 * f);
-        }
-    };
     let t0 = std::time::Instant::now();
     let cfg = load_config(&a.config)?;
+    let scans: usize = rec.scans.iter().map(|s| s.len()).sum();
+    let bar = progress_bar(scans as u64, "tracking");
+    let progress = |f: f64| bar.set_position((f * scans as f64).round() as u64);
     let results = selfcal::calibrate::calibrate(&rec, &cfg.calibration, a.method, &progress)?;
-    if tty {
-        eprintln!();
-    }
+    bar.finish_and_clear();
     let json = if results.len() == 1 {
         serde_json::to_string_pretty(&results[0])?
     } else {

@@ -81,7 +81,20 @@ pub fn cmd_import(a: ImportArgs) -> Result<ExitCode> {
         SpinArg::Cw => import::Spin::Cw,
         SpinArg::Ccw => import::Spin::Ccw,
     };
-    let rep = import::import(kind, &a.src, &a.out, split, a.sensor_pose, period_ns, spin)?;
+    let bar = progress_bar(0, "importing");
+    let progress = |done: usize, total: usize| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64 + 1);
+    };
+    let job = import::ImportJob {
+        kind,
+        split,
+        sensor_pose: a.sensor_pose,
+        period_ns,
+        spin,
+    };
+    let rep = import::import_reporting(&job, &a.src, &a.out, &progress)?;
+    bar.finish_and_clear();
     out!("wrote {}: {} scans per sensor, {} points", a.out.display(), rep.scans, rep.points);
     Ok(ExitCode::SUCCESS)
 }

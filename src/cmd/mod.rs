@@ -19,7 +19,7 @@ pub mod watch;
 
 /// What every command starts from.
 mod prelude {
-    pub use super::{load_config, parse_pose, stop_flag};
+    pub use super::{load_config, parse_pose, progress_bar, stop_flag};
     pub use crate::{exit, out_line};
     pub use anyhow::{Context, Result};
     pub use clap::Args;
@@ -69,4 +69,15 @@ pub fn stop_flag() -> Result<Arc<AtomicBool>> {
         signal_hook::flag::register(sig, stop.clone()).context("installing a signal handler")?;
     }
     Ok(stop)
+}
+
+/// A progress bar on stderr for long offline work. indicatif draws it only
+/// on a terminal: under systemd, in CI or into a pipe it stays quiet.
+pub fn progress_bar(len: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(len);
+    if let Ok(style) = indicatif::ProgressStyle::with_template("{msg:>12} [{bar:32}] {pos}/{len} {elapsed_precise} (eta {eta})") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(what.to_string());
+    bar
 }

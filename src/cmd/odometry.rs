@@ -36,7 +36,9 @@ pub fn cmd_odometry(a: OdometryArgs) -> Result<ExitCode> {
     let mut poses = Vec::new();
     let mut pts = Vec::new();
     let t0 = std::time::Instant::now();
+    let bar = progress_bar(rec.scans[si].len() as u64, "odometry");
     for s in &rec.scans[si] {
+        bar.inc(1);
         rec.read_scan_into(si, s, &mut pts)?;
         match track.process(s.stamp_ns, &pts) {
             Ok(u) => {
@@ -57,6 +59,7 @@ pub fn cmd_odometry(a: OdometryArgs) -> Result<ExitCode> {
             Err(e) => tracing::warn!(scan = %s.path.display(), "dropped: {e}"),
         }
     }
+    bar.finish_and_clear();
     let el = t0.elapsed().as_secs_f64();
     tum::write(&a.out, &poses)?;
     let c = track.counters();

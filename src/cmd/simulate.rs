@@ -191,7 +191,13 @@ pub fn cmd_simulate(a: SimulateArgs) -> Result<ExitCode> {
         selfcal::recording::format::remove_recording(&a.out)?;
     }
     let t0 = std::time::Instant::now();
-    let rep = sim::simulate(&o, &a.out)?;
+    let bar = progress_bar(0, "simulating");
+    let progress = |done: u64, total: u64| {
+        bar.set_length(total);
+        bar.set_position(done);
+    };
+    let rep = sim::simulate_reporting(&o, &a.out, &progress)?;
+    bar.finish_and_clear();
     let scans: Vec<String> = if rep.scans.windows(2).all(|w| w[0] == w[1]) {
         rep.scans.iter().take(1).map(|n| n.to_string()).collect()
     } else {

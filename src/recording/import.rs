@@ -354,6 +354,35 @@ pub fn import(
     period_ns: u64,
     spin: Spin,
 ) -> Result<ImportReport> {
+    let job = ImportJob {
+        kind,
+        split,
+        sensor_pose,
+        period_ns,
+        spin,
+    };
+    import_reporting(&job, src, out, &|_, _| {})
+}
+
+/// What `import` does with a folder.
+#[derive(Debug, Clone, Copy)]
+pub struct ImportJob {
+    pub kind: SourceKind,
+    pub split: Option<SplitOptions>,
+    pub sensor_pose: PoseDeg,
+    pub period_ns: u64,
+    pub spin: Spin,
+}
+
+/// `import`, telling `progress(files done, files)` before each file.
+pub fn import_reporting(job: &ImportJob, src: &Path, out: &Path, progress: &dyn Fn(usize, usize)) -> Result<ImportReport> {
+    let ImportJob {
+        kind,
+        split,
+        sensor_pose,
+        period_ns,
+        spin,
+    } = *job;
     let files = list_source(kind, src)?;
     let mut fields = vec![Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring];
     if spin != Spin::None {
@@ -375,6 +404,7 @@ pub fn import(
             };
             let mut w = RecordingWriter::create(out, meta)?;
             for (i, f) in files.iter().enumerate() {
+                progress(i, files.len());
                 read_source_file(kind, f, &mut pts)?;
                 time_by_azimuth(&mut pts, spin, period_s);
                 w.write_scan(0, 1_000_000_000 + i as u64 * period_ns, &pts)?;
@@ -382,7 +412,7 @@ pub fn import(
                 rep.points += pts.len() as u64;
             }
         }
-        Some(o) => import_split(kind, &files, out, &o, fields, period_s, spin, &mut rep)?,
+        Some(o) => import_split(kind, &files, out, &o, (fields, period_s, spin), &mut rep, progress)?,
     }
     Ok(rep)
 }
@@ -395,10 +425,9 @@ fn import_split(
     files: &[std::path::PathBuf],
     out: &Path,
     o: &SplitOptions,
-    fields: Vec<Field>,
-    period_s: f64,
-    spin: Spin,
+    (fields, period_s, spin): (Vec<Field>, f64, Spin),
     rep: &mut ImportReport,
+    progress: &dyn Fn(usize, usize),
 ) -> Result<()> {
     let mut pts = Vec::new();
     let v_front = o.sensor_pose.to_iso();
@@ -431,6 +460,7 @@ fn import_split(
     let half = o.fov_deg.to_radians() / 2.0;
     let (mut front, mut rear) = (Vec::new(), Vec::new());
     for (i, f) in files.iter().enumerate() {
+        progress(i, files.len());
         read_source_file(kind, f, &mut pts)?;
         // Times from the source sensor's azimuth, before the split.
         time_by_azimuth(&mut pts, spin, period_s);

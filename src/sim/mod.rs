@@ -10,7 +10,7 @@ pub mod scene;
 pub mod trajectory;
 mod write;
 
-pub use write::simulate;
+pub use write::{simulate, simulate_reporting};
 
 use crate::error::Result;
 use crate::geometry::PoseDeg;

@@ -5,6 +5,11 @@ use super::*;
 
 /// Simulates a drive and writes it as a recording in `dir`.
 pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
+    simulate_reporting(o, dir, &|_, _| {})
+}
+
+/// `simulate`, telling `progress(scans written, scans)` as the workers go.
+pub fn simulate_reporting(o: &SimOptions, dir: &FsPath, progress: &(dyn Fn(u64, u64) + Sync)) -> Result<SimReport> {
     let world = World::new(o);
     let mut fields = vec![Field::X, Field::Y, Field::Z, Field::Intensity, Field::Ring];
     if o.per_point_time {
@@ -26,7 +31,7 @@ pub fn simulate(o: &SimOptions, dir: &FsPath) -> Result<SimReport> {
     let writer = RecordingWriter::create(dir, meta)?;
     write_truth(o, &writer)?;
     let nscan: Vec<usize> = (0..o.sensors.len()).map(|si| o.scan_count(si)).collect();
-    let points = render_scans(o, &world, &writer, &fields, &nscan)?;
+    let points = render_scans(o, &world, &writer, &fields, &nscan, progress)?;
     write_trajectories(o, &world, dir, &nscan)?;
     Ok(SimReport {
         scans: nscan,
@@ -53,7 +58,14 @@ fn write_truth(o: &SimOptions, writer: &RecordingWriter) -> Result<()> {
 }
 
 /// Every scan ray-cast and written; the points written.
-fn render_scans(o: &SimOptions, world: &World, writer: &RecordingWriter, fields: &[Field], nscan: &[usize]) -> Result<u64> {
+fn render_scans(
+    o: &SimOptions,
+    world: &World,
+    writer: &RecordingWriter,
+    fields: &[Field],
+    nscan: &[usize],
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> Result<u64> {
     let most = nscan.iter().copied().max().unwrap_or(0);
     // Interleaved by scan index, so that a drive whose sensors all scan
     // alike draws the same noise streams (`Rng::fork` by job) as before
@@ -62,11 +74,12 @@ fn render_scans(o: &SimOptions, world: &World, writer: &RecordingWriter, fields:
         .flat_map(|i| (0..o.sensors.len()).map(move |s| (i, s)))
         .filter(|&(i, s)| i < nscan[s])
         .collect();
+    let done = std::sync::atomic::AtomicU64::new(0);
     let workers = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(8);
     let results: Vec<Result<u64>> = std::thread::scope(|sc| {
         let handles: Vec<_> = (0..workers)
             .map(|w| {
-                let jobs = &jobs;
+                let (jobs, done) = (&jobs, &done);
                 sc.spawn(move || -> Result<u64> {
                     let (mut pts, mut buf, mut n) = (Vec::new(), Vec::new(), 0u64);
                     for (k, &(i, si)) in jobs.iter().enumerate().skip(w).step_by(workers) {
@@ -78,6 +91,7 @@ fn render_scans(o: &SimOptions, world: &World, writer: &RecordingWriter, fields:
                         let p = writer.dir().join(&o.sensors[si].name).join(format!("{stamp}.bin"));
                         std::fs::write(&p, &buf).map_err(|e| crate::error::Error::io(&p, e))?;
                         n += pts.len() as u64;
+                        progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, jobs.len() as u64);
                     }
                     Ok(n)
                 })
