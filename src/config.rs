@@ -13,6 +13,12 @@ impl Config {
     /// Parses and validates TOML text; `path` names the file in errors.
     pub fn parse(text: &str, path: &Path) -> Result<Config> {
         let c: Config = toml::from_str(text).map_err(|e| Error::format(path, e.to_string()))?;
+        if c.monitor.legacy_pairs.is_some() || c.monitor.legacy_handeye.is_some() {
+            tracing::warn!(
+                file = %path.display(),
+                "[monitor.pairs] and [monitor.handeye] are no longer read: the monitor uses [calibration.pairs] and [calibration.handeye]"
+            );
+        }
         c.validate()?;
         Ok(c)
     }
@@ -201,46 +207,43 @@ impl Config {
         .iter()
         .map(|(k, lo, hi, msg)| (k.to_string(), *lo, *hi, *msg))
         .collect();
-        // The motion pairs and the hand-eye, once for the offline pipeline, once for the monitor.
-        for (sec, pc, he) in [
-            ("calibration", &c.pairs, &c.handeye),
-            ("monitor", &self.monitor.pairs, &self.monitor.handeye),
-        ] {
-            let key = |f: &str| format!("{sec}.{f}");
-            pos.extend(
-                [
-                    ("pairs.interval_s", pc.interval_s),
-                    ("pairs.step_s", pc.step_s),
-                    ("pairs.rotation_gate_deg", pc.rotation_gate_deg),
-                    ("pairs.min_sigma_m", pc.min_sigma_m),
-                    ("pairs.max_lateral_accel", pc.max_lateral_accel),
-                    ("pairs.length_gate_sigma", pc.length_gate_sigma),
-                    ("handeye.huber", he.huber),
-                    ("handeye.prior_sigma_m", he.prior_sigma_m),
-                    ("handeye.prior_sigma_deg", he.prior_sigma_deg),
-                    ("handeye.observable_sigma_m", he.observable_sigma_m),
-                    ("handeye.observable_sigma_deg", he.observable_sigma_deg),
-                    ("handeye.lever_m", he.lever_m),
-                    ("handeye.variance_inflation", he.variance_inflation),
-                ]
-                .map(|(f, v)| (key(f), v)),
-            );
-            non_neg.extend(
-                [
-                    ("pairs.long_interval_s", pc.long_interval_s),
-                    ("pairs.min_translation_m", pc.min_translation_m),
-                    ("pairs.drift_per_m", pc.drift_per_m),
-                    ("pairs.lever_margin_m", pc.lever_margin_m),
-                ]
-                .map(|(f, v)| (key(f), v)),
-            );
-            counts.push((key("handeye.max_iterations"), he.max_iterations as usize, 1, 1000));
-            counts.push((key("handeye.min_pairs"), he.min_pairs, 1, usize::MAX));
-            if he.jackknife_blocks == 1 || he.jackknife_blocks == 2 {
-                return bad(&key("handeye.jackknife_blocks"), "must be 0 (off) or at least 3");
-            }
-            order.push((key("pairs.step_s"), pc.step_s, pc.interval_s, "must not exceed interval_s"));
+        // The motion pairs and the hand-eye (the offline pipeline's and the monitor's).
+        let (sec, pc, he) = ("calibration", &c.pairs, &c.handeye);
+        let key = |f: &str| format!("{sec}.{f}");
+        pos.extend(
+            [
+                ("pairs.interval_s", pc.interval_s),
+                ("pairs.step_s", pc.step_s),
+                ("pairs.rotation_gate_deg", pc.rotation_gate_deg),
+                ("pairs.min_sigma_m", pc.min_sigma_m),
+                ("pairs.max_lateral_accel", pc.max_lateral_accel),
+                ("pairs.length_gate_sigma", pc.length_gate_sigma),
+                ("handeye.huber", he.huber),
+                ("handeye.prior_sigma_m", he.prior_sigma_m),
+                ("handeye.prior_sigma_deg", he.prior_sigma_deg),
+                ("handeye.observable_sigma_m", he.observable_sigma_m),
+                ("handeye.observable_sigma_deg", he.observable_sigma_deg),
+                ("handeye.lever_m", he.lever_m),
+                ("handeye.variance_inflation", he.variance_inflation),
+            ]
+            .map(|(f, v)| (key(f), v)),
+        );
+        non_neg.extend(
+            [
+                ("pairs.long_interval_s", pc.long_interval_s),
+                ("pairs.min_translation_m", pc.min_translation_m),
+                ("pairs.drift_per_m", pc.drift_per_m),
+                ("pairs.lever_margin_m", pc.lever_margin_m),
+            ]
+            .map(|(f, v)| (key(f), v)),
+        );
+        counts.push((key("handeye.max_iterations"), he.max_iterations as usize, 1, 1000));
+        counts.push((key("handeye.min_pairs"), he.min_pairs, 1, usize::MAX));
+        if he.jackknife_blocks == 1 || he.jackknife_blocks == 2 {
+            return bad(&key("handeye.jackknife_blocks"), "must be 0 (off) or at least 3");
         }
+        order.push((key("pairs.step_s"), pc.step_s, pc.interval_s, "must not exceed interval_s"));
+
         Ok(Ranges {
             pos,
             non_neg,
@@ -425,6 +428,20 @@ mod tests {
         let c = Config::load(&p).unwrap();
         let d = Config::default();
         assert_eq!(c, d);
+    }
+
+    /// Older files set the monitor's pairs and hand-eye apart: still read,
+    /// and ignored (the monitor uses the calibration's).
+    #[test]
+    fn older_monitor_pair_sections_are_read_and_ignored() {
+        let c = Config::parse(
+            "[monitor.pairs]\ninterval_s = 2.0\n[monitor.handeye]\nhuber = 1.0\n",
+            Path::new("c.toml"),
+        )
+        .unwrap();
+        assert!(c.monitor.legacy_pairs.is_some() && c.monitor.legacy_handeye.is_some());
+        assert_eq!(c.calibration, Config::default().calibration);
+        assert!(!toml::to_string(&c).unwrap().contains("[monitor.pairs]"));
     }
 
     #[test]

@@ -99,10 +99,12 @@ pub struct MonitorConfig {
     pub history_s: f64,
     /// Time between decisions (s).
     pub decision_period_s: f64,
-    /// Motion pairs.
-    pub pairs: PairConfig,
-    /// Hand-eye.
-    pub handeye: HandEyeConfig,
+    /// Read from older files and ignored: the monitor's motion pairs and
+    /// hand-eye are `calibration.pairs` and `calibration.handeye`.
+    #[serde(default, rename = "pairs", skip_serializing)]
+    pub legacy_pairs: Option<serde::de::IgnoredAny>,
+    #[serde(default, rename = "handeye", skip_serializing)]
+    pub legacy_handeye: Option<serde::de::IgnoredAny>,
     /// Drift test.
     pub drift: DriftConfig,
     /// The sequential change test on every motion pair.
@@ -115,16 +117,8 @@ impl Default for MonitorConfig {
             window_s: 30.0,
             history_s: 50.0,
             decision_period_s: 1.0,
-            pairs: PairConfig::default(),
-            // No jackknife in the drift window: it is the one window
-            // meant to hold a change, and blocks before and after a knock
-            // disagree by the knock; widening the σ by that would count the
-            // change as noise. The daemon's window estimates leave it
-            // out for the same reason; the offline `calibrate` keeps it.
-            handeye: HandEyeConfig {
-                jackknife_blocks: 0,
-                ..HandEyeConfig::default()
-            },
+            legacy_pairs: None,
+            legacy_handeye: None,
             drift: DriftConfig::default(),
             sequential: SequentialConfig::default(),
         }
@@ -149,6 +143,8 @@ pub struct Decision {
 pub struct PairMonitor {
     /// Settings.
     pub cfg: MonitorConfig,
+    pairs: PairConfig,
+    handeye: HandEyeConfig,
     deployed: Se2,
     reference: Recent<TrajSample>,
     target: Recent<TrajSample>,
@@ -158,9 +154,19 @@ pub struct PairMonitor {
 }
 
 impl PairMonitor {
-    /// A monitor of the deployed planar extrinsic `deployed` (levelled frames).
-    pub fn new(deployed: Se2, cfg: MonitorConfig) -> Self {
+    /// A monitor of the deployed planar extrinsic `deployed` (levelled
+    /// frames), on the calibration's motion pairs and hand-eye.
+    pub fn new(deployed: Se2, cfg: MonitorConfig, pairs: PairConfig, handeye: HandEyeConfig) -> Self {
         PairMonitor {
+            pairs,
+            // No jackknife in the drift window: it is the one window meant
+            // to hold a change, and blocks before and after a knock disagree
+            // by the knock; widening the σ by that would count the change as
+            // noise. The offline `calibrate` keeps it.
+            handeye: HandEyeConfig {
+                jackknife_blocks: 0,
+                ..handeye
+            },
             deployed,
             reference: Recent::new(cfg.history_s),
             target: Recent::new(cfg.history_s),
@@ -224,7 +230,7 @@ impl PairMonitor {
             h.iter().skip(before.saturating_sub(1)).copied().collect()
         };
         let (r, t) = (tail(&self.reference), tail(&self.target));
-        let alarm = self.sequential.update(&r, &t, &self.deployed, &self.cfg.pairs);
+        let alarm = self.sequential.update(&r, &t, &self.deployed, &self.pairs);
         let st = self.sequential.state;
         tracing::trace!(
             stamp_ns = r.last().map_or(0, |s| s.stamp_ns),
@@ -294,9 +300,9 @@ impl PairMonitor {
             &window(&self.reference),
             &window(&self.target),
             self.deployed.t().norm(),
-            &self.cfg.pairs,
+            &self.pairs,
         );
-        let test = self.detector.test(&pairs, &self.deployed, &self.cfg.handeye)?;
+        let test = self.detector.test(&pairs, &self.deployed, &self.handeye)?;
         Some(Decision {
             stamp_ns: now,
             test,
@@ -318,6 +324,10 @@ fn push(h: &mut Recent<TrajSample>, s: TrajSample) -> bool {
 mod tests {
     use super::*;
     use nalgebra::Matrix3;
+
+    fn monitor_of(x: Se2) -> PairMonitor {
+        PairMonitor::new(x, MonitorConfig::default(), PairConfig::default(), HandEyeConfig::default())
+    }
 
     #[test]
     fn a_history_is_seconds_at_any_rate_and_never_more_than_its_capacity() {
@@ -396,13 +406,13 @@ mod tests {
     #[test]
     fn quiet_without_drift_and_alerts_after_a_knock() {
         let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
-        let mut mon = PairMonitor::new(x, MonitorConfig::default());
+        let mut mon = monitor_of(x);
         let mut rng = crate::rng::Rng::new(3);
         let d = drive(&mut mon, 0.0, 60.0, x, &mut rng);
         assert!(d.len() > 40, "{} decisions", d.len());
         assert!(d.iter().all(|d| !d.suspect), "false alarm");
         // The same monitor, deployed value now wrong by 5 cm / 0.5°.
-        let mut mon = PairMonitor::new(Se2::new(x.x + 0.05, x.y, x.theta - 0.5f64.to_radians()), MonitorConfig::default());
+        let mut mon = monitor_of(Se2::new(x.x + 0.05, x.y, x.theta - 0.5f64.to_radians()));
         let d = drive(&mut mon, 0.0, 30.0, x, &mut rng);
         let first = d.iter().position(|d| d.suspect).expect("drift not detected");
         assert!(d[first].stamp_ns < (1e9 * 120.0) as u64, "detected late");
@@ -418,7 +428,7 @@ mod tests {
         let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
         let stand = |t: f64| if (25.0..95.0).contains(&t) { 0.0 } else { 8.0 };
         let mut rng = crate::rng::Rng::new(5);
-        let mut mon = PairMonitor::new(x, MonitorConfig::default());
+        let mut mon = monitor_of(x);
         let d = drive_at(&mut mon, 0.0, 130.0, x, &mut rng, stand);
         assert!(d.iter().all(|d| !d.suspect), "false alarm");
         let after = d.iter().filter(|d| d.stamp_ns > (1e9 * (100.0 + 110.0)) as u64).count();
@@ -426,7 +436,7 @@ mod tests {
         // Deployed value wrong by 5 cm / 0.5°: suspected before the stop,
         // and still suspected through it.
         let wrong = Se2::new(x.x + 0.05, x.y, x.theta - 0.5f64.to_radians());
-        let mut mon = PairMonitor::new(wrong, MonitorConfig::default());
+        let mut mon = monitor_of(wrong);
         let d = drive_at(&mut mon, 0.0, 130.0, x, &mut rng, stand);
         let first = d.iter().position(|d| d.suspect).expect("drift not detected");
         assert!(d[first].stamp_ns < (1e9 * (100.0 + 25.0)) as u64, "detected only after the stand");
@@ -444,7 +454,7 @@ mod tests {
     fn restamped_target_history_keeps_every_sample_and_the_state() {
         let x = Se2::new(-2.8, 0.05, 179.2f64.to_radians());
         let wrong = Se2::new(x.x + 0.05, x.y, x.theta - 0.5f64.to_radians());
-        let mut mon = PairMonitor::new(wrong, MonitorConfig::default());
+        let mut mon = monitor_of(wrong);
         let mut rng = crate::rng::Rng::new(7);
         // `drive` stamps the target 30 ms after the reference.
         let d = drive(&mut mon, 0.0, 30.0, x, &mut rng);
@@ -471,7 +481,7 @@ mod tests {
 
     #[test]
     fn out_of_order_samples_are_ignored() {
-        let mut mon = PairMonitor::new(Se2::IDENTITY, MonitorConfig::default());
+        let mut mon = monitor_of(Se2::IDENTITY);
         let s = TrajSample {
             stamp_ns: 10,
             pose: Se2::IDENTITY,

@@ -193,7 +193,7 @@ impl<'a> PairPolicy<'a> {
         deployed_version: u32,
         mut st: PairState,
     ) -> Self {
-        let mut monitor = PairMonitor::new(Se2::IDENTITY, cfg.monitor);
+        let mut monitor = PairMonitor::new(Se2::IDENTITY, cfg.monitor, cfg.calibration.pairs, cfg.calibration.handeye);
         monitor.restore_suspicion(st.suspect);
         // The target's clock (`st.clock`), corrected as its messages arrive, by what the
         // last minutes of both tracks resolved (`clock_tracks`, on the corrected
