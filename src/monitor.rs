@@ -72,6 +72,12 @@ impl<T: Stamped> Recent<T> {
         self.items.iter_mut()
     }
 
+    /// Oldest first, as one slice (rotates the buffer when it wraps,
+    /// which the pushes after make rare).
+    pub fn as_slice(&mut self) -> &[T] {
+        self.items.make_contiguous()
+    }
+
     /// The newest item.
     pub fn newest(&self) -> Option<&T> {
         self.items.back()
@@ -242,11 +248,6 @@ impl PairMonitor {
         alarm
     }
 
-    /// The sequential test's strongest change time so far.
-    pub fn sequential_state(&self) -> crate::handeye::sequential::SequentialState {
-        self.sequential.state
-    }
-
     /// Restores a suspicion (state resumed after a restart).
     pub fn restore_suspicion(&mut self, suspect: bool) {
         self.detector.restore(suspect);
@@ -255,6 +256,17 @@ impl PairMonitor {
     /// The bounded trajectories held, oldest first: (reference, target).
     pub fn histories(&self) -> (Vec<TrajSample>, Vec<TrajSample>) {
         (self.reference.iter().copied().collect(), self.target.iter().copied().collect())
+    }
+
+    /// The oldest reference stamp held (ns).
+    pub fn oldest_reference_ns(&self) -> Option<u64> {
+        self.reference.oldest().map(|s| s.stamp_ns)
+    }
+
+    /// The path length each held trajectory covers (m): reference, target.
+    pub fn distances(&self) -> (f64, f64) {
+        let along = |h: &Recent<TrajSample>| h.iter().zip(h.iter().skip(1)).map(|(a, b)| (b.pose.t() - a.pose.t()).norm()).sum();
+        (along(&self.reference), along(&self.target))
     }
 
     /// Moves every target stamp held through `f` (a clock offset resolved

@@ -213,13 +213,12 @@ impl StepBack {
     }
 }
 
-/// One sensor's front end, the same in the daemon and in `selfcal
+/// One sensor's front end, the same in `calibrate`, the daemon and `selfcal
 /// monitor`: a scan in, its track update with what the pairs keep of it
 /// out, a clock stepped back told apart from stale scans.
 pub struct SensorFrontEnd {
     name: String,
     nominal: PoseDeg,
-    track_cfg: crate::track::TrackConfig,
     calibration: CalibrationConfig,
     clock_step_scans: usize,
     track: SensorTrack,
@@ -242,7 +241,6 @@ impl SensorFrontEnd {
         SensorFrontEnd {
             name: name.to_string(),
             nominal,
-            track_cfg: cfg.track,
             calibration: *cfg,
             clock_step_scans,
             track: SensorTrack::new(name, &nominal, cfg.track),
@@ -280,7 +278,7 @@ impl SensorFrontEnd {
             );
             let (invalid, predicted) = invalid_and_predicted(&self.track);
             self.before_restart = (self.before_restart.0 + invalid, self.before_restart.1 + predicted);
-            self.track = SensorTrack::new(&self.name, &self.nominal, self.track_cfg);
+            self.track = SensorTrack::new(&self.name, &self.nominal, self.calibration.track);
             self.snaps = SnapshotCadence::new(&self.calibration);
             self.cadence = ScanCadence::new(&self.calibration.refine);
             self.restarted = step;

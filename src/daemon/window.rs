@@ -58,8 +58,8 @@ impl Window {
     }
 
     /// The ground fits held, oldest first.
-    pub(super) fn ground_fits(&self) -> Vec<(u64, GroundEstimate)> {
-        self.grounds.iter().copied().collect()
+    pub(super) fn ground_fits(&mut self) -> &[(u64, GroundEstimate)] {
+        self.grounds.as_slice()
     }
 
     /// Moves every stamp held through `f` (a clock offset resolved later).

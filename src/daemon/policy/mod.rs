@@ -23,7 +23,6 @@ use crate::error::Error;
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
 use crate::handeye::clock::{clock_offset, shifted, shifted_ns, ClockOffset};
 use crate::handeye::drift::{chi2_quantile, chi2_survival};
-use crate::handeye::pairs::travelled;
 use crate::handeye::sequential::ChangeAlarm;
 use crate::handeye::TrajSample;
 use crate::ipc::messages as msg;

@@ -7,11 +7,10 @@ impl PairPolicy<'_> {
     /// The planar extrinsic under test lives in levelled frames: re-level
     /// it with the grounds seen so far.
     pub(super) fn relevel(&mut self) {
-        let (hr, ht) = self.monitor.histories();
-        let gr = summarize(&self.reference_window.ground_fits(), travelled(&hr))
-            .unwrap_or_else(|| nominal_ground(&self.info(self.reference).nominal));
-        let gt =
-            summarize(&self.target_window.ground_fits(), travelled(&ht)).unwrap_or_else(|| nominal_ground(&self.info(self.target).nominal));
+        // Every step: the fits are summarized where they are held, not copied.
+        let (dr, dt) = self.monitor.distances();
+        let gr = summarize(self.reference_window.ground_fits(), dr).unwrap_or_else(|| nominal_ground(&self.info(self.reference).nominal));
+        let gt = summarize(self.target_window.ground_fits(), dt).unwrap_or_else(|| nominal_ground(&self.info(self.target).nominal));
         self.monitor.set_deployed(planar_of(&self.deployed.to_iso(), &gr, &gt));
     }
 
@@ -156,7 +155,7 @@ impl PairPolicy<'_> {
         if !c.pending_apply {
             return suspect || now >= self.next_refit_ns;
         }
-        let first = self.monitor.histories().0.first().map_or(now, |s| s.stamp_ns);
+        let first = self.monitor.oldest_reference_ns().unwrap_or(now);
         let min_apply_ns = (self.cfg.daemon.min_apply_s.max(1.0) * 1e9) as u64;
         now.saturating_sub(from.max(first)) >= min_apply_ns && (!c.partially_applied || now >= self.next_refit_ns)
     }
