@@ -111,6 +111,7 @@ impl Config {
             ("daemon.min_apply_s", dm.min_apply_s),
         ]);
         let mut non_neg = owned(&[
+            ("calibration.elevation_sigma_deg", c.elevation_sigma_deg),
             ("calibration.track.map_update_min_interval_s", t.map_update_min_interval_s),
             ("calibration.track.preprocess.min_range_m", p.min_range_m as f64),
             ("calibration.track.preprocess.local_ground_m", p.local_ground_m),

@@ -82,6 +82,57 @@ pub fn summarize(est: &[(u64, GroundEstimate)], distance_m: f64) -> Option<Groun
     })
 }
 
+/// How a sensor's ground attitude answers a bias common to its beams'
+/// elevation angles (an intrinsic error, not a mount error): per radian of
+/// bias, the change of the ground's height (m), roll and pitch (rad), the
+/// median over the fits. A bias δ lifts a return at horizontal range ρ by
+/// ρ·δ and pulls it in by z·δ, so the ground becomes a shallow cone; a
+/// plane fitted to a 120° or 180° view of it reads as a tilt towards the
+/// view. Zero for a sensor that sees the ground all round. None without
+/// fits that carry samples.
+pub fn elevation_response(est: &[(u64, GroundEstimate)]) -> Option<[f64; 3]> {
+    const BIAS: f64 = 1e-3;
+    let plane = |pts: &mut dyn Iterator<Item = nalgebra::Vector3<f64>>| -> Option<[f64; 3]> {
+        // z = a + b·x + c·y in the least-squares sense.
+        let (mut ata, mut atz) = (nalgebra::Matrix3::<f64>::zeros(), nalgebra::Vector3::<f64>::zeros());
+        for p in pts {
+            let row = nalgebra::Vector3::new(1.0, p.x, p.y);
+            ata += row * row.transpose();
+            atz += row * p.z;
+        }
+        let m = ata.try_inverse()? * atz;
+        let v = nalgebra::Vector3::new(-m[1], -m[2], 1.0);
+        let (roll, pitch) = crate::geometry::tilt_from_up(&v);
+        Some([-m[0] / v.norm(), roll, pitch])
+    };
+    let mut per_fit: Vec<[f64; 3]> = est
+        .iter()
+        .filter(|(_, g)| g.n_samples >= 6)
+        .filter_map(|(_, g)| {
+            let pts = || {
+                g.samples()
+                    .iter()
+                    .map(|s| nalgebra::Vector3::new(s[0] as f64, s[1] as f64, s[2] as f64))
+            };
+            let lifted = |p: nalgebra::Vector3<f64>| {
+                let rho = p.x.hypot(p.y).max(1e-9);
+                let pull = 1.0 - p.z * BIAS / rho;
+                nalgebra::Vector3::new(p.x * pull, p.y * pull, p.z + rho * BIAS)
+            };
+            let a = plane(&mut pts())?;
+            let b = plane(&mut pts().map(lifted))?;
+            Some([0, 1, 2].map(|i| (b[i] - a[i]) / BIAS))
+        })
+        .collect();
+    if per_fit.is_empty() {
+        return None;
+    }
+    Some([0, 1, 2].map(|i| {
+        per_fit.sort_unstable_by(|a, b| a[i].total_cmp(&b[i]));
+        per_fit[per_fit.len() / 2][i]
+    }))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -244,6 +244,43 @@ fn vertical_follows_the_road_under_the_wheels() {
 }
 
 #[test]
+fn a_bias_in_the_beam_elevations_never_gives_a_confident_wrong_pitch() {
+    // Both sensors report every return 0.15° higher than cast (an off
+    // elevation table, as on KITTI's HDL-64): each sees the ground as a
+    // shallow cone, which a front or rear view reads as a tilt towards
+    // itself, and the relative pitch moves by about twice that. The road
+    // both saw is seen through the same bias, so the data cannot say; the
+    // σ must (`calibration.elevation_sigma_deg`). Without that term the
+    // answer is off beyond 3σ and called converged.
+    let d = drive(
+        "calelevbias",
+        &SimOptions {
+            elevation_bias_deg: 0.15,
+            ..SimOptions::default()
+        },
+    );
+    let rec = Recording::open(d.path()).unwrap();
+    let with_sigma = |elevation_sigma_deg: f64| {
+        let cfg = CalibrationConfig {
+            elevation_sigma_deg,
+            ..CalibrationConfig::default()
+        };
+        calibrate(&rec, &cfg, Method::Full, &|_| {}).unwrap().remove(0)
+    };
+    let blind = with_sigma(0.0);
+    let (_, _, delta) = errors(d.path(), &blind);
+    assert!(
+        blind.details.observable.pitch && delta.pitch_deg.abs() > 3.0 * blind.std.pitch_deg,
+        "the bias should show as a pitch error beyond the data's σ: {delta:?} vs {:?}",
+        blind.std
+    );
+    let r = with_sigma(CalibrationConfig::default().elevation_sigma_deg);
+    let (_, _, delta) = errors(d.path(), &r);
+    eprintln!("elevation bias 0.15°: {delta:?}, std {:?}", r.std);
+    assert_determined_within_3_sigma(&r, &delta, true);
+}
+
+#[test]
 fn answer_does_not_depend_on_the_start() {
     let near = run(loop_recording(), Method::Full);
     let mut o = SimOptions::default();

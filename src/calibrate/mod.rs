@@ -75,6 +75,9 @@ pub struct CalibrationConfig {
     pub clock: ClockConfig,
     /// Seconds between surface snapshots for the refinement.
     pub snapshot_interval_s: f64,
+    /// σ of a bias common to each sensor's beam elevation angles (deg):
+    /// the intrinsic calibration the ground-based z, roll and pitch rest on.
+    pub elevation_sigma_deg: f64,
 }
 
 impl Default for CalibrationConfig {
@@ -86,9 +89,16 @@ impl Default for CalibrationConfig {
             refine: RefineConfig::default(),
             clock: ClockConfig::default(),
             snapshot_interval_s: 5.0,
+            elevation_sigma_deg: ELEVATION_SIGMA_DEG,
         }
     }
 }
+
+/// The default σ of a sensor's common beam-elevation bias (deg). Factory
+/// elevation tables of spinning LiDARs are good to about a tenth of a
+/// degree; KITTI's HDL-64 needs a 0.22° correction (Deschaud, IMLS-SLAM,
+/// ICRA 2018). A sensor whose intrinsics were checked sets its own.
+pub const ELEVATION_SIGMA_DEG: f64 = 0.1;
 
 /// Per-DoF flags.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -393,7 +403,11 @@ pub fn calibrate_pair(
     let road = road_vertical(rs, r, t, &x, &gr, &gt, &fits_sigma);
     let (gr_, gt_) = road.as_ref().map_or((gr_, gt_), |s| (s.solution.mounts[0], s.solution.mounts[1]));
     let t_rt = compose(&x, &gr_, &gt_);
-    let vsig = road.as_ref().map_or(fits_sigma, |s| s.sigma);
+    // What the data say decides whether the vertical is determined; the
+    // sensors' intrinsic share is no excitation more driving would bring,
+    // so it widens the σ reported but does not flag.
+    let data_vsig = road.as_ref().map_or(fits_sigma, |s| s.sigma);
+    let vsig = with_elevation_sigma(data_vsig, &x, [(r, &gr_), (t, &gt_)], cfg.elevation_sigma_deg.to_radians());
     let ex = he.map(|h| h.excitation);
     // The excitation's flags, re-judged on the σ that is reported (a
     // refused refinement widens it).
@@ -410,7 +424,7 @@ pub fn calibrate_pair(
         [0, 1, 2].map(|i| (e.observable[i] || refined_ok) && (method != Method::Full || judged[i]))
     });
     let cov = undetermined_widened(&cov, &x, &x_nominal, &obs);
-    let (observable, ground_on_path) = observability((rs, r, &gr), (ts, t, &gt), &obs, &vsig);
+    let (observable, ground_on_path) = observability((rs, r, &gr), (ts, t, &gt), &obs, &data_vsig);
     // The baseline has no uncertainty of its own worth the name: hold it
     // against the motion, and call a disagreement what it is.
     let baseline_off = method == Method::BevIcp

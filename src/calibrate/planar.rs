@@ -137,7 +137,7 @@ pub(super) fn observability(
     // (`lock_trusted`), and the spread of the ones it accepted says nothing.
     let ground_ok = ground_on_path.0 && ground_on_path.1 && lock_trusted(r) && lock_trusted(t);
     // The vertical DoF count as determined when both sensors saw ground and
-    // their σ is within 5 cm / 0.2°.
+    // the data's σ (without the sensors' intrinsic share) is within 5 cm / 0.2°.
     let [vz, vr, vp] = *vertical_sigma;
     // The planar X lives between the two tracks' levelled frames: with a
     // lock that is off by degrees, the sensors' height difference leaks

@@ -5,7 +5,7 @@ use super::*;
 use crate::geometry::{iso_from_xyzrpy, se2_of_iso, tilt_rotation, PoseDeg, Se2};
 use crate::handeye::TrajSample;
 use crate::preprocess::ground::GroundEstimate;
-use crate::vertical::GroundSummary;
+use crate::vertical::{elevation_response, GroundSummary};
 use nalgebra::{Isometry3, Translation3, UnitQuaternion};
 
 /// Whether a track's ground lock is trusted: the lock (the median of the
@@ -178,6 +178,33 @@ pub(super) fn road_sigma(x: &Se2, s: &crate::road::RoadSolution) -> Option<[f64;
         let ss: f64 = reps.iter().map(|r| (r[i] - mean).powi(2)).sum();
         ((b as f64 - 1.0) / b as f64 * ss).sqrt().max(ROAD_SIGMA_FLOOR[i])
     }))
+}
+
+/// The vertical's σ with the sensors' intrinsic elevation uncertainty
+/// added: a bias common to a sensor's beam elevations tilts its ground by
+/// `elevation_response` per radian, which no amount of road averages out
+/// (the road both saw is seen through the same bias), so each sensor's
+/// share, composed into T_ref_target, adds in quadrature to what the data
+/// say. The two sensors' biases are taken as independent.
+pub(super) fn with_elevation_sigma(sigma: [f64; 3], x: &Se2, grounds: [(&SensorData, &GroundSummary); 2], bias_rad: f64) -> [f64; 3] {
+    let [(r, gr), (t, gt)] = grounds;
+    let vertical = |g: &Isometry3<f64>| {
+        let p = PoseDeg::from_iso(g);
+        [p.z, p.roll_deg, p.pitch_deg]
+    };
+    let base = vertical(&compose(x, gr, gt));
+    let biased = |d: &SensorData, g: &GroundSummary| {
+        elevation_response(&d.grounds).map(|k| GroundSummary {
+            height: g.height + k[0] * bias_rad,
+            roll: g.roll + k[1] * bias_rad,
+            pitch: g.pitch + k[2] * bias_rad,
+            ..*g
+        })
+    };
+    let share = |v: Option<[f64; 3]>| v.map_or([0.0; 3], |v| [0, 1, 2].map(|i| (v[i] - base[i]).abs()));
+    let sr = share(biased(r, gr).map(|g| vertical(&compose(x, &g, gt))));
+    let st = share(biased(t, gt).map(|g| vertical(&compose(x, gr, &g))));
+    [0, 1, 2].map(|i| sigma[i].hypot(sr[i].hypot(st[i])))
 }
 
 /// The levelling rotation of a ground summary as an isometry (levelled ← sensor).

@@ -152,6 +152,10 @@ pub struct SimulateArgs {
     /// Per-point time with motion during the sweep.
     #[arg(long)]
     per_point_time: bool,
+    /// Intrinsic error common to every beam's elevation (deg): returns are
+    /// reported this much higher than cast (KITTI's HDL-64: about 0.2°).
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    elevation_bias: f64,
     /// Where the LiDARs sit (the first named is the reference).
     #[arg(long, value_enum, default_value_t = sim::Rig::FrontRear)]
     rig: sim::Rig,
@@ -232,6 +236,7 @@ fn options(a: &SimulateArgs) -> Result<SimOptions> {
         rate_hz: a.rate,
         fov_deg: a.fov,
         per_point_time: a.per_point_time,
+        elevation_bias_deg: a.elevation_bias,
         ..SimOptions::default()
     };
     o.scene.density = a.density;
@@ -265,11 +270,12 @@ fn options(a: &SimulateArgs) -> Result<SimOptions> {
         && o.drive_model().is_valid()
         && o.body.is_valid()
         && a.crossfall.abs() <= 0.1
+        && a.elevation_bias.abs() <= 2.0
         && (0.0..=5.0).contains(&a.undulation)
         && (0.0..=10.0).contains(&a.max_lateral_accel))
     {
         bail!(selfcal::error::Error::Input(format!(
-            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, |crossfall| ≤ 0.1, 0 ≤ undulation ≤ 5, 0 ≤ max lateral accel ≤ 10, {}, {}",
+            "simulate: 0 < duration ≤ 3600, 0 ≤ speed ≤ 70, noise ≥ 0, 0 ≤ dropout < 1, |crossfall| ≤ 0.1, |elevation bias| ≤ 2, 0 ≤ undulation ≤ 5, 0 ≤ max lateral accel ≤ 10, {}, {}",
             sim::SensorModel::BOUNDS,
             sim::body::BodyParams::BOUNDS
         )));

@@ -124,6 +124,10 @@ pub struct SimOptions {
     pub dropout: f64,
     /// Per-point time with motion during the sweep.
     pub per_point_time: bool,
+    /// Intrinsic error common to every beam's elevation angle (deg): each
+    /// sensor reports its returns this much higher than it cast them, as a
+    /// spinning LiDAR with an off elevation table does.
+    pub elevation_bias_deg: f64,
     /// The sensors; the first is the reference.
     pub sensors: Vec<SimSensor>,
     /// Optional change of the last sensor's true extrinsic: (at second, delta applied as truth·delta).
@@ -152,6 +156,7 @@ impl Default for SimOptions {
             range_noise: 0.0,
             dropout: 0.0,
             per_point_time: false,
+            elevation_bias_deg: 0.0,
             sensors: Vec::new(),
             change: None,
         }
@@ -497,15 +502,17 @@ pub fn render_scan(o: &SimOptions, world: &World, si: usize, t: f64, rng: &mut R
     let m = o.model(si);
     let ncol = (m.fov_deg / m.az_step_deg).round() as usize + 1;
     let period = 1.0 / m.rate_hz;
-    let dirs: Vec<Vector3<f64>> = (0..m.beams)
+    // (cast, reported): the beam's true direction and the one its
+    // elevation table says, in the sensor's x-z plane.
+    let dirs: Vec<(Vector3<f64>, Vector3<f64>)> = (0..m.beams)
         .map(|b| {
             let e = if m.beams == 1 {
                 m.elev_max_deg
             } else {
                 m.elev_max_deg + (m.elev_min_deg - m.elev_max_deg) * b as f64 / (m.beams - 1) as f64
-            }
-            .to_radians();
-            Vector3::new(e.cos(), 0.0, e.sin())
+            };
+            let dir = |deg: f64| Vector3::new(deg.to_radians().cos(), 0.0, deg.to_radians().sin());
+            (dir(e), dir(e + o.elevation_bias_deg))
         })
         .collect();
     let pose_at = |tt: f64| -> Isometry3<f64> { world.vehicle(tt) * truth_at(o, si, tt).to_iso() };
@@ -522,8 +529,9 @@ pub fn render_scan(o: &SimOptions, world: &World, si: usize, t: f64, rng: &mut R
         // Clockwise sweep, from the left edge of the field of view.
         let az = (m.fov_deg / 2.0 - c as f64 * m.az_step_deg).to_radians();
         let (sa, ca) = az.sin_cos();
-        for (b, d0) in dirs.iter().enumerate() {
+        for (b, (d0, d_rep)) in dirs.iter().enumerate() {
             let ds = Vector3::new(d0.x * ca, d0.x * sa, d0.z);
+            let ds_rep = Vector3::new(d_rep.x * ca, d_rep.x * sa, d_rep.z);
             let dw = pose.rotation * ds;
             let Some(r) = world.scene.cast(&origin, &dw, o.max_range, &movers) else {
                 continue;
@@ -533,9 +541,9 @@ pub fn render_scan(o: &SimOptions, world: &World, si: usize, t: f64, rng: &mut R
             }
             let rn = r + o.range_noise * rng.normal();
             let mut p = Point {
-                x: (ds.x * rn) as f32,
-                y: (ds.y * rn) as f32,
-                z: (ds.z * rn) as f32,
+                x: (ds_rep.x * rn) as f32,
+                y: (ds_rep.y * rn) as f32,
+                z: (ds_rep.z * rn) as f32,
                 intensity: 10.0 + 40.0 * ((b * 7 + c) % 5) as f32,
                 t: if o.per_point_time { (frac * period) as f32 } else { 0.0 },
                 ring: b as u16,
