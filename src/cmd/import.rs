@@ -1,6 +1,7 @@
-//! `selfcal import`: KITTI, nuScenes or PCD scans into a recording.
+//! `selfcal import`: KITTI, nuScenes or PCD scans, or a ROS bag, into a recording.
 
 use super::prelude::*;
+use anyhow::bail;
 use selfcal::geometry::PoseDeg;
 use selfcal::recording::import::{self, SourceKind, SplitOptions};
 use selfcal::sim;
@@ -10,7 +11,8 @@ pub struct ImportArgs {
     /// Source layout.
     #[arg(value_enum)]
     kind: ImportKind,
-    /// Folder of source scans.
+    /// Folder of source scans; for `bag`, a .mcap, .db3 or .bag file or a
+    /// ROS 2 bag folder.
     src: PathBuf,
     /// Output recording directory.
     #[arg(long)]
@@ -41,6 +43,28 @@ pub struct ImportArgs {
     /// Replace an existing recording at --out.
     #[arg(long)]
     force: bool,
+    /// bag: a PointCloud2 topic to take, "NAME=TOPIC"; repeatable. Without
+    /// it every PointCloud2 topic is taken, named after its topic.
+    #[arg(long = "topic", value_parser = parse_topic)]
+    topics: Vec<(String, String)>,
+    /// bag: the reference sensor (default: the first topic by name).
+    #[arg(long)]
+    reference: Option<String>,
+    /// bag: the frame of the extrinsics, reached from each cloud's frame_id
+    /// through /tf_static.
+    #[arg(long, default_value = "base_link")]
+    base_frame: String,
+}
+
+fn parse_topic(s: &str) -> std::result::Result<(String, String), String> {
+    match s.split_once('=') {
+        Some((n, t)) if !n.is_empty() && !t.is_empty() && !n.contains(['/', '\\']) && !n.starts_with('.') => {
+            Ok((n.to_string(), t.to_string()))
+        }
+        _ => Err(format!(
+            "{s:?}: expected NAME=TOPIC, NAME a folder name (e.g. front=/lidar/front/points)"
+        )),
+    }
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -55,17 +79,23 @@ enum ImportKind {
     Kitti,
     Nuscenes,
     Pcd,
+    /// A ROS 1 or ROS 2 bag (PointCloud2 topics, extrinsics from /tf_static).
+    Bag,
 }
 
 /// `selfcal import`: public dataset layouts into recording format v1.
 pub fn cmd_import(a: ImportArgs) -> Result<ExitCode> {
+    if a.force {
+        selfcal::recording::format::remove_recording(&a.out)?;
+    }
     let kind = match a.kind {
         ImportKind::Kitti => SourceKind::Kitti,
         ImportKind::Nuscenes => SourceKind::Nuscenes,
         ImportKind::Pcd => SourceKind::Pcd,
+        ImportKind::Bag => return import_bag(&a),
     };
-    if a.force {
-        selfcal::recording::format::remove_recording(&a.out)?;
+    if !a.topics.is_empty() || a.reference.is_some() {
+        bail!(selfcal::error::Error::Input("import: --topic and --reference are for bags".into()));
     }
     let period_ns = a.period_ms * 1_000_000;
     let split = a.split.then_some(SplitOptions {
@@ -96,5 +126,58 @@ pub fn cmd_import(a: ImportArgs) -> Result<ExitCode> {
     let rep = import::import_reporting(&job, &a.src, &a.out, &progress)?;
     bar.finish_and_clear();
     out!("wrote {}: {} scans per sensor, {} points", a.out.display(), rep.scans, rep.points);
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `selfcal import bag`: the bag's clouds, with its deployed extrinsics.
+fn import_bag(a: &ImportArgs) -> Result<ExitCode> {
+    use selfcal::recording::bag;
+    if a.split {
+        bail!(selfcal::error::Error::Input(
+            "import bag: --split is for single-sensor datasets".into()
+        ));
+    }
+    let job = bag::BagJob {
+        topics: a.topics.clone(),
+        reference: a.reference.clone(),
+        base_frame: a.base_frame.clone(),
+    };
+    let bar = progress_bar(0, "importing");
+    let progress = |done: u64, total: u64| {
+        bar.set_length(total);
+        bar.set_position(done + 1);
+    };
+    let rep = bag::import_bag(&job, &a.src, &a.out, &progress)?;
+    bar.finish_and_clear();
+    for w in &rep.warnings {
+        eprintln!("warning: {w}");
+    }
+    for s in &rep.sensors {
+        let n = &s.nominal;
+        out!(
+            "{} ← {} (frame {}): {} scans, {} points; extrinsic {:.3} {:.3} {:.3} m, {:.3} {:.3} {:.3}°",
+            s.name,
+            s.topic,
+            s.frame_id,
+            s.scans,
+            s.points,
+            n.x,
+            n.y,
+            n.z,
+            n.roll_deg,
+            n.pitch_deg,
+            n.yaw_deg
+        );
+        let dropped = [
+            (s.dropped_points as usize, "non-finite points"),
+            (s.dropped_out_of_order, "clouds out of order"),
+            (s.dropped_empty, "empty clouds"),
+            (s.dropped_malformed, "clouds that did not decode"),
+        ];
+        for (k, what) in dropped.iter().filter(|(k, _)| *k > 0) {
+            out!("  dropped {k} {what}");
+        }
+    }
+    out!("wrote {}", a.out.display());
     Ok(ExitCode::SUCCESS)
 }

@@ -2,6 +2,7 @@
 //! `recording.toml`, one folder of `<stamp_ns>.bin` scans per sensor, an
 //! optional `ground_truth.toml` and optional `<sensor>.tum` trajectories.
 
+pub mod bag;
 pub mod format;
 pub mod import;
 pub mod tum;
