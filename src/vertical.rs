@@ -150,4 +150,32 @@ mod tests {
         assert!((s.height - 1.903).abs() < 0.005 && (s.pitch + 0.02).abs() < 1e-9, "{s:?}");
         assert!(summarize(&v[..5], 500.0).is_none());
     }
+
+    /// Ground samples every 15° of a view and at 10–40 m, 1.8 m below a level sensor.
+    fn fits(half_view_deg: i32) -> Vec<(u64, GroundEstimate)> {
+        let mut g = GroundEstimate::prior(1.8, 0.0, 0.0);
+        let mut n = 0;
+        for az in (-half_view_deg..=half_view_deg).step_by(15) {
+            for r in [10.0, 20.0, 30.0, 40.0] {
+                let a = (az as f64).to_radians();
+                if n < g.samples.len() {
+                    g.samples[n] = [(r * a.cos()) as f32, (r * a.sin()) as f32, -1.8];
+                    n += 1;
+                }
+            }
+        }
+        g.n_samples = n as u8;
+        vec![(0, g)]
+    }
+
+    #[test]
+    fn an_elevation_bias_tilts_a_half_view_and_not_a_full_one() {
+        // A 180° view: the cone rises away from the sensor, read as a pitch
+        // of about half the bias and no roll; all round, it is no tilt.
+        let front = elevation_response(&fits(90)).unwrap();
+        assert!(front[2].abs() > 0.3 && front[2].abs() < 1.5 && front[1].abs() < 1e-6, "{front:?}");
+        let all_round = elevation_response(&fits(180)).unwrap();
+        assert!(all_round[1].abs() < 0.05 && all_round[2].abs() < 0.05, "{all_round:?}");
+        assert!(elevation_response(&[]).is_none());
+    }
 }

@@ -392,3 +392,84 @@ pub fn points(cloud: &Cloud, layout: &Layout, out: &mut Vec<Point>) -> Result<Cl
     }
     Ok(drops)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A big-endian CDR PointCloud2 written field by field, as a DDS
+    /// vendor on a big-endian host would: x, y, z f32 and a u16 ring, the
+    /// point data big-endian too.
+    fn big_endian_cloud() -> Vec<u8> {
+        let mut b = vec![0u8, 0, 0, 0];
+        let align = |b: &mut Vec<u8>, n: usize| {
+            while (b.len() - 4) % n != 0 {
+                b.push(0);
+            }
+        };
+        let u32_ = |b: &mut Vec<u8>, v: u32| {
+            align(b, 4);
+            b.extend(v.to_be_bytes());
+        };
+        let string = |b: &mut Vec<u8>, s: &str| {
+            u32_(b, s.len() as u32 + 1);
+            b.extend(s.as_bytes());
+            b.push(0);
+        };
+        u32_(&mut b, 7); // sec
+        u32_(&mut b, 250); // nanosec
+        string(&mut b, "lidar");
+        u32_(&mut b, 1); // height
+        u32_(&mut b, 2); // width
+        u32_(&mut b, 4);
+        for (name, offset, datatype) in [("x", 0, 7u8), ("y", 4, 7), ("z", 8, 7), ("ring", 12, 4)] {
+            string(&mut b, name);
+            u32_(&mut b, offset);
+            b.push(datatype);
+            u32_(&mut b, 1);
+        }
+        b.push(1); // is_bigendian
+        u32_(&mut b, 14); // point_step
+        u32_(&mut b, 28); // row_step
+        u32_(&mut b, 28);
+        for (x, ring) in [(1.5f32, 3u16), (f32::NAN, 4)] {
+            for v in [x, -2.0, 0.25] {
+                b.extend(v.to_be_bytes());
+            }
+            b.extend(ring.to_be_bytes());
+        }
+        b.push(1); // is_dense
+        b
+    }
+
+    #[test]
+    fn a_big_endian_cloud_decodes_and_drops_its_nan_point() {
+        let buf = big_endian_cloud();
+        let c = decode_cloud(&buf, Wire::Cdr).unwrap();
+        assert_eq!(
+            (c.stamp_ns, c.frame_id.as_str(), c.width, c.point_step),
+            (7_000_000_250, "lidar", 2, 14)
+        );
+        let layout = Layout::of(&c).unwrap();
+        let mut pts = Vec::new();
+        let drops = points(&c, &layout, &mut pts).unwrap();
+        assert_eq!((pts.len(), drops.non_finite), (1, 1));
+        assert_eq!((pts[0].x, pts[0].y, pts[0].z, pts[0].ring, pts[0].flags), (1.5, -2.0, 0.25, 3, 0));
+    }
+
+    #[test]
+    fn cut_or_lying_messages_are_errors() {
+        let buf = big_endian_cloud();
+        for n in [0, 3, 10, 40, buf.len() - 30] {
+            assert!(decode_cloud(&buf[..n], Wire::Cdr).is_err(), "cut at {n}");
+        }
+        // A cloud that claims more points than its data holds.
+        let mut c = decode_cloud(&buf, Wire::Cdr).unwrap();
+        c.width = 3;
+        let layout = Layout::of(&c).unwrap();
+        assert!(points(&c, &layout, &mut Vec::new()).is_err());
+        // A field beyond the point.
+        c.point_step = 12;
+        assert!(Layout::of(&c).is_err());
+    }
+}
