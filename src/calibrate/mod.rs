@@ -164,6 +164,10 @@ pub struct Details {
     /// Full covariance of (x m, y m, yaw deg): x, y and yaw are correlated
     /// through the lever arm, which the per-DoF `std` cannot say.
     pub planar_covariance: [[f64; 3]; 3],
+    /// σ of z (m), roll and pitch (°) from the data alone, without the
+    /// sensors' elevation intrinsics that `std` adds: what a change between
+    /// two estimates through the same sensors is judged on.
+    pub vertical_data_sigma: [f64; 3],
 }
 
 /// What became of the map-level refinement.
@@ -494,6 +498,7 @@ pub fn calibrate_pair(
                 let c = Matrix3::from_fn(|i, j| cov[(i, j)] * d[i] * d[j]);
                 [0, 1, 2].map(|i| [0, 1, 2].map(|j| c[(i, j)]))
             },
+            vertical_data_sigma: data_vsig,
         },
     })
 }

@@ -183,8 +183,12 @@ impl PairPolicy<'_> {
         let o = res.details.observable;
         let observable = [o.x, o.y, o.z, o.roll, o.pitch, o.yaw];
         let delta = pose_delta(&res.extrinsic, &self.deployed);
-        let s = &res.std;
-        let sd = [s.x, s.y, s.z, s.roll_deg, s.pitch_deg, s.yaw_deg];
+        // The vertical on the data's σ: a sensor's elevation bias is in the
+        // deployed value as in this estimate when both came through the
+        // same sensors, and an external calibration's is its
+        // `deployed_sigma_*`.
+        let (s, [vz, vr, vp]) = (&res.std, res.details.vertical_data_sigma);
+        let sd = [s.x, s.y, vz, vr, vp, s.yaw_deg];
         let idx: Vec<usize> = (0..6).filter(|&i| observable[i]).collect();
         let usable = matches!(res.status, Status::Converged | Status::InsufficientExcitation);
         let var: [f64; 6] = std::array::from_fn(|i| sd[i].powi(2) + self.cov_deployed[i].powi(2));
