@@ -403,7 +403,7 @@ mod tests {
     fn big_endian_cloud() -> Vec<u8> {
         let mut b = vec![0u8, 0, 0, 0];
         let align = |b: &mut Vec<u8>, n: usize| {
-            while (b.len() - 4) % n != 0 {
+            while !(b.len() - 4).is_multiple_of(n) {
                 b.push(0);
             }
         };
