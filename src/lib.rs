@@ -19,6 +19,7 @@ pub mod preprocess;
 pub mod recording;
 pub mod refine;
 pub mod replay;
+pub mod report;
 pub mod rng;
 pub mod road;
 pub mod scan;

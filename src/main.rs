@@ -18,7 +18,7 @@ macro_rules! out {
 }
 
 mod cmd;
-use cmd::{bench, calibrate, config, demo, eval, export, import, monitor, odometry, replay, run, simulate, status, store, watch};
+use cmd::{bench, calibrate, config, demo, eval, export, import, monitor, odometry, replay, report, run, simulate, status, store, watch};
 
 /// Exit codes: scripts and systemd tell failures apart by them.
 pub mod exit {
@@ -57,7 +57,7 @@ enum Cmd {
     Store(store::StoreArgs),
     /// Simulate a drive with two LiDARs and write it as a recording.
     Simulate(simulate::SimulateArgs),
-    /// Convert KITTI, nuScenes or PCD scans into a recording.
+    /// Convert KITTI, nuScenes or PCD scans, or a ROS bag, into a recording.
     Import(import::ImportArgs),
     /// Run one sensor's GPIS odometry over a recording and write TUM.
     Odometry(odometry::OdometryArgs),
@@ -71,6 +71,8 @@ enum Cmd {
     Eval(eval::EvalArgs),
     /// Write a calibration result in a perception stack's file (Autoware, Apollo, URDF, JSON).
     Export(export::ExportArgs),
+    /// Write a calibration as one HTML page: scans placed with the deployed and the estimated extrinsic, trajectories, residuals.
+    Report(report::ReportArgs),
     /// Print the effective configuration (defaults, or a file after validation).
     Config(config::ConfigArgs),
 }
@@ -105,6 +107,7 @@ fn main() -> ExitCode {
         Cmd::Monitor(a) => monitor::cmd_monitor(a),
         Cmd::Eval(a) => eval::cmd_eval(a),
         Cmd::Export(a) => export::cmd_export(a),
+        Cmd::Report(a) => report::cmd_report(a),
         Cmd::Config(a) => config::cmd_config(a),
     };
     match res {

@@ -299,25 +299,7 @@ pub fn calibrate(
             )));
         }
     }
-    let total: usize = rec.scans.iter().map(|s| s.len()).sum();
-    let done = std::sync::atomic::AtomicUsize::new(0);
-    let tick = |_k: usize| {
-        let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        if d.is_multiple_of(50) {
-            progress(d as f64 / total as f64);
-        }
-    };
-    let want_cloud = method == Method::BevIcp;
-    // Sensors are independent until the pair stage: one thread each (bounded by 2 at a time).
-    let runs: Vec<Result<SensorData>> = std::thread::scope(|sc| {
-        let hs: Vec<_> = (0..rec.meta.sensors.len())
-            .map(|si| sc.spawn(move || run_sensor(rec, si, cfg, want_cloud, &tick)))
-            .collect();
-        hs.into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(Error::Internal("a sensor thread panicked".into()))))
-            .collect()
-    });
-    let runs: Vec<SensorData> = runs.into_iter().collect::<Result<_>>()?;
+    let runs = run_sensors(rec, cfg, method == Method::BevIcp, progress)?;
     let r = &runs[ri];
     let mut out = Vec::new();
     for (ti, t) in runs.iter().enumerate() {
@@ -331,6 +313,30 @@ pub fn calibrate(
         out.push(calibrate_pair(&info(ri), &info(ti), r, t, cfg, method)?);
     }
     Ok(out)
+}
+
+/// Every sensor's front end over the recording (tracks, ground fits,
+/// snapshots, kept scans), in the recording's sensor order: what
+/// `calibrate` pairs, and what `selfcal report` draws.
+pub fn run_sensors(rec: &Recording, cfg: &CalibrationConfig, want_cloud: bool, progress: &(dyn Fn(f64) + Sync)) -> Result<Vec<SensorData>> {
+    let total: usize = rec.scans.iter().map(|s| s.len()).sum();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let tick = |_k: usize| {
+        let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if d.is_multiple_of(50) {
+            progress(d as f64 / total as f64);
+        }
+    };
+    // Sensors are independent until the pair stage: one thread each (bounded by 2 at a time).
+    let runs: Vec<Result<SensorData>> = std::thread::scope(|sc| {
+        let hs: Vec<_> = (0..rec.meta.sensors.len())
+            .map(|si| sc.spawn(move || run_sensor(rec, si, cfg, want_cloud, &tick)))
+            .collect();
+        hs.into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(Error::Internal("a sensor thread panicked".into()))))
+            .collect()
+    });
+    runs.into_iter().collect()
 }
 
 /// The pair stage: motion pairs → hand-eye with excitation → vertical from

@@ -11,6 +11,7 @@ pub mod import;
 pub mod monitor;
 pub mod odometry;
 pub mod replay;
+pub mod report;
 pub mod run;
 pub mod simulate;
 pub mod status;
