@@ -40,6 +40,7 @@ use crate::geometry::{tilt_from_up, tilt_rotation, Se2};
 use crate::handeye::pairs::{pose_at, travelled, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
 use crate::vertical::GroundSummary;
+use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
 use faer::sparse::{SparseColMat, Triplet};
 use faer::Side;
 use nalgebra::{Vector2, Vector3};
@@ -332,11 +333,18 @@ fn priors(traj: &[TrajSample], stretch: &[Option<u32>], nodes: &Nodes, body: Vec
     prior
 }
 
-/// Solves the normal equations `ata` x = `atb` by sparse Cholesky.
-fn factor_solve(n: usize, ata: &Normal, atb: &[f64]) -> Option<Vec<f64>> {
+/// Solves the normal equations `ata` x = `atb` by sparse Cholesky. The
+/// symbolic factorization (the fill-reducing ordering, a third of a solve)
+/// depends only on which entries exist, which every reweighting pass and
+/// jackknife replicate shares: it is made on the first call and reused.
+fn factor_solve(n: usize, ata: &Normal, atb: &[f64], symbolic: &mut Option<SymbolicLlt<usize>>) -> Option<Vec<f64>> {
     let trips: Vec<Triplet<usize, usize, f64>> = ata.iter().map(|(&(r, c), &v)| Triplet::new(r, c, v)).collect();
     let m = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trips).ok()?;
-    let llt = m.sp_cholesky(Side::Lower).ok()?;
+    let sym = match symbolic {
+        Some(s) => s.clone(),
+        None => symbolic.insert(SymbolicLlt::try_new(m.symbolic(), Side::Lower).ok()?).clone(),
+    };
+    let llt = Llt::try_new_with_symbolic(sym, m.as_ref(), Side::Lower).ok()?;
     let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| atb[i]);
     let sol = faer::linalg::solvers::Solve::solve(&llt, &rhs);
     Some((0..n).map(|i| sol[(i, 0)]).collect())
@@ -347,6 +355,7 @@ fn factor_solve(n: usize, ata: &Normal, atb: &[f64]) -> Option<Vec<f64>> {
 /// weights. Returns the solution and the replicates.
 fn robust_solve(n: usize, rows: &[Row], block_of: &[u8], prior: &Normal) -> Option<(Vec<f64>, Vec<Vec<f64>>)> {
     let mut weights = vec![1.0; rows.len()];
+    let mut symbolic = None;
     for pass in 0..PASSES {
         // Normal equations per block; the whole is their sum plus the prior.
         let mut ata_b: Vec<Normal> = vec![Normal::default(); JACKKNIFE_BLOCKS];
@@ -372,7 +381,7 @@ fn robust_solve(n: usize, rows: &[Row], block_of: &[u8], prior: &Normal) -> Opti
                 *a += b;
             }
         }
-        let x = factor_solve(n, &ata, &atb)?;
+        let x = factor_solve(n, &ata, &atb, &mut symbolic)?;
         if x.iter().any(|v| !v.is_finite()) {
             return None;
         }
@@ -387,7 +396,7 @@ fn robust_solve(n: usize, rows: &[Row], block_of: &[u8], prior: &Normal) -> Opti
                     *ata_k.entry(k).or_insert(0.0) -= e;
                 }
                 let atb_k: Vec<f64> = atb.iter().zip(v).map(|(a, b)| a - b).collect();
-                if let Some(xk) = factor_solve(n, &ata_k, &atb_k).filter(|xk| xk[..MOUNT_COLS].iter().all(|v| v.is_finite())) {
+                if let Some(xk) = factor_solve(n, &ata_k, &atb_k, &mut symbolic).filter(|xk| xk[..MOUNT_COLS].iter().all(|v| v.is_finite())) {
                     replicates.push(xk);
                 }
             }
