@@ -41,7 +41,7 @@ use crate::handeye::pairs::{pose_at, travelled, TrajSample};
 use crate::preprocess::ground::GroundEstimate;
 use crate::vertical::GroundSummary;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
-use faer::sparse::{SparseColMat, Triplet};
+use faer::sparse::{SparseColMatRef, SymbolicSparseColMat};
 use faer::Side;
 use nalgebra::{Vector2, Vector3};
 use rustc_hash::FxHashMap;
@@ -333,70 +333,123 @@ fn priors(traj: &[TrajSample], stretch: &[Option<u32>], nodes: &Nodes, body: Vec
     prior
 }
 
-/// Solves the normal equations `ata` x = `atb` by sparse Cholesky. The
-/// symbolic factorization (the fill-reducing ordering, a third of a solve)
-/// depends only on which entries exist, which every reweighting pass and
-/// jackknife replicate shares: it is made on the first call and reused.
-fn factor_solve(n: usize, ata: &Normal, atb: &[f64], symbolic: &mut Option<SymbolicLlt<usize>>) -> Option<Vec<f64>> {
-    let trips: Vec<Triplet<usize, usize, f64>> = ata.iter().map(|(&(r, c), &v)| Triplet::new(r, c, v)).collect();
-    let m = SparseColMat::<usize, f64>::try_new_from_triplets(n, n, &trips).ok()?;
-    let sym = match symbolic {
-        Some(s) => s.clone(),
-        None => symbolic.insert(SymbolicLlt::try_new(m.symbolic(), Side::Lower).ok()?).clone(),
-    };
-    let llt = Llt::try_new_with_symbolic(sym, m.as_ref(), Side::Lower).ok()?;
-    let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| atb[i]);
-    let sol = faer::linalg::solvers::Solve::solve(&llt, &rhs);
-    Some((0..n).map(|i| sol[(i, 0)]).collect())
+/// The normal matrix's structure, which every reweighting pass and
+/// jackknife replicate shares: its lower-triangle entries in column-major
+/// order, each row's term pairs as positions in them, and the symbolic
+/// Cholesky factorization (the fill-reducing ordering, a third of a solve),
+/// made once. Accumulating into positions, not a map, keeps each entry's
+/// sum in the order it had.
+struct Pattern {
+    matrix: SymbolicSparseColMat<usize>,
+    /// Per row, for a in 0..len and b in 0..=a, the entry of (a, b).
+    pairs: Vec<u32>,
+    llt: SymbolicLlt<usize>,
+}
+
+impl Pattern {
+    fn new(n: usize, rows: &[Row], prior: &Normal) -> Option<Pattern> {
+        let key = |ca: usize, cb: usize| (ca.max(cb), ca.min(cb));
+        let mut keys: Vec<(usize, usize)> = prior.keys().copied().collect();
+        for (row, _) in rows {
+            for (a, &(ca, _)) in row.iter().enumerate() {
+                keys.extend(row[..=a].iter().map(|&(cb, _)| key(ca as usize, cb as usize)));
+            }
+        }
+        // Column-major: by column (the smaller index), then row.
+        keys.sort_unstable_by_key(|&(r, c)| (c, r));
+        keys.dedup();
+        let index: FxHashMap<(usize, usize), u32> = keys.iter().enumerate().map(|(i, &k)| (k, i as u32)).collect();
+        let mut pairs = Vec::new();
+        for (row, _) in rows {
+            for (a, &(ca, _)) in row.iter().enumerate() {
+                pairs.extend(row[..=a].iter().map(|&(cb, _)| index[&key(ca as usize, cb as usize)]));
+            }
+        }
+        let mut col_ptr = vec![0usize; n + 1];
+        for &(_, c) in &keys {
+            col_ptr[c + 1] += 1;
+        }
+        for c in 0..n {
+            col_ptr[c + 1] += col_ptr[c];
+        }
+        let row_idx = keys.iter().map(|&(r, _)| r).collect();
+        let matrix = SymbolicSparseColMat::new_checked(n, n, col_ptr, None, row_idx);
+        let llt = SymbolicLlt::try_new(matrix.as_ref(), Side::Lower).ok()?;
+        Some(Pattern { matrix, pairs, llt })
+    }
+
+    /// The prior's values at the pattern's entries.
+    fn values_of(&self, prior: &Normal) -> Vec<f64> {
+        let (cols, rows) = (self.matrix.col_ptr(), self.matrix.row_idx());
+        let mut v = vec![0.0; rows.len()];
+        for c in 0..cols.len() - 1 {
+            for i in cols[c]..cols[c + 1] {
+                v[i] = prior.get(&(rows[i], c)).copied().unwrap_or(0.0);
+            }
+        }
+        v
+    }
+
+    /// Solves (the matrix with `values`) x = `atb` by sparse Cholesky.
+    fn solve(&self, values: &[f64], atb: &[f64]) -> Option<Vec<f64>> {
+        let m = SparseColMatRef::new(self.matrix.as_ref(), values);
+        let llt = Llt::try_new_with_symbolic(self.llt.clone(), m, Side::Lower).ok()?;
+        let n = atb.len();
+        let rhs = faer::Mat::<f64>::from_fn(n, 1, |i, _| atb[i]);
+        let sol = faer::linalg::solvers::Solve::solve(&llt, &rhs);
+        Some((0..n).map(|i| sol[(i, 0)]).collect())
+    }
 }
 
 /// Iteratively reweighted least squares (Cauchy at 2 σ of the residuals'
 /// robust spread), then the delete-one-block jackknife at the final
 /// weights. Returns the solution and the replicates.
 fn robust_solve(n: usize, rows: &[Row], block_of: &[u8], prior: &Normal) -> Option<(Vec<f64>, Vec<Vec<f64>>)> {
+    let pattern = Pattern::new(n, rows, prior)?;
+    let prior_values = pattern.values_of(prior);
+    let nnz = prior_values.len();
     let mut weights = vec![1.0; rows.len()];
-    let mut symbolic = None;
     for pass in 0..PASSES {
         // Normal equations per block; the whole is their sum plus the prior.
-        let mut ata_b: Vec<Normal> = vec![Normal::default(); JACKKNIFE_BLOCKS];
+        let mut ata_b = vec![vec![0.0; nnz]; JACKKNIFE_BLOCKS];
         let mut atb_b = vec![vec![0.0; n]; JACKKNIFE_BLOCKS];
+        let mut used = [false; JACKKNIFE_BLOCKS];
+        let mut at = 0;
         for (((row, h), w), &bk) in rows.iter().zip(&weights).zip(block_of) {
             let (ata, atb) = (&mut ata_b[bk as usize], &mut atb_b[bk as usize]);
+            used[bk as usize] = true;
             for (a, &(ca, va)) in row.iter().enumerate() {
-                let (ca, va) = (ca as usize, va as f64);
-                atb[ca] += w * va * *h as f64;
-                for &(cb, vb) in &row[..=a] {
-                    let cb = cb as usize;
-                    *ata.entry((ca.max(cb), ca.min(cb))).or_insert(0.0) += w * va * vb as f64;
+                let va = va as f64;
+                atb[ca as usize] += w * va * *h as f64;
+                for &(_, vb) in &row[..=a] {
+                    ata[pattern.pairs[at] as usize] += w * va * vb as f64;
+                    at += 1;
                 }
             }
         }
-        let mut ata = prior.clone();
+        let mut ata = prior_values.clone();
         let mut atb = vec![0.0; n];
         for (m, v) in ata_b.iter().zip(&atb_b) {
-            for (&k, &e) in m {
-                *ata.entry(k).or_insert(0.0) += e;
+            for (a, e) in ata.iter_mut().zip(m) {
+                *a += e;
             }
             for (a, b) in atb.iter_mut().zip(v) {
                 *a += b;
             }
         }
-        let x = factor_solve(n, &ata, &atb, &mut symbolic)?;
+        let x = pattern.solve(&ata, &atb)?;
         if x.iter().any(|v| !v.is_finite()) {
             return None;
         }
         if pass + 1 == PASSES {
             let mut replicates = Vec::new();
-            for (m, v) in ata_b.iter().zip(&atb_b) {
-                if m.is_empty() {
-                    continue;
-                }
-                let mut ata_k = ata.clone();
-                for (&k, &e) in m {
-                    *ata_k.entry(k).or_insert(0.0) -= e;
-                }
+            for ((m, v), _) in ata_b.iter().zip(&atb_b).zip(used).filter(|(_, u)| *u) {
+                let ata_k: Vec<f64> = ata.iter().zip(m).map(|(a, e)| a - e).collect();
                 let atb_k: Vec<f64> = atb.iter().zip(v).map(|(a, b)| a - b).collect();
-                if let Some(xk) = factor_solve(n, &ata_k, &atb_k, &mut symbolic).filter(|xk| xk[..MOUNT_COLS].iter().all(|v| v.is_finite())) {
+                if let Some(xk) = pattern
+                    .solve(&ata_k, &atb_k)
+                    .filter(|xk| xk[..MOUNT_COLS].iter().all(|v| v.is_finite()))
+                {
                     replicates.push(xk);
                 }
             }
