@@ -348,7 +348,9 @@ pub fn points(cloud: &Cloud, layout: &Layout, out: &mut Vec<Point>) -> Result<Cl
     let (w, h) = (cloud.width as usize, cloud.height as usize);
     if w > 0
         && h > 0
-        && (step == 0 || row < w.saturating_mul(step) || (h - 1).saturating_mul(row).saturating_add(w * step) > cloud.data.len())
+        && (step == 0
+            || row < w.saturating_mul(step)
+            || (h - 1).saturating_mul(row).saturating_add(w.saturating_mul(step)) > cloud.data.len())
     {
         return Err(Error::Input(format!(
             "cloud of {w}×{h} points at point_step {step}, row_step {row} does not fit its {} bytes",
@@ -471,5 +473,34 @@ mod tests {
         // A field beyond the point.
         c.point_step = 12;
         assert!(Layout::of(&c).is_err());
+    }
+
+    #[test]
+    fn mutated_and_cut_messages_never_panic() {
+        // Bytes flipped, lengths and offsets rewritten, tails cut: each
+        // decodes, or is an error; none panics or reads out of bounds.
+        let good = big_endian_cloud();
+        let mut rng = crate::rng::Rng::new(7);
+        let mut pts = Vec::new();
+        for _ in 0..20_000 {
+            let mut b = good.clone();
+            for _ in 0..1 + rng.next_u64() % 4 {
+                let at = (rng.next_u64() as usize) % b.len();
+                b[at] = match rng.next_u64() % 3 {
+                    0 => 0xff,
+                    1 => 0,
+                    _ => rng.next_u64() as u8,
+                };
+            }
+            b.truncate(1 + (rng.next_u64() as usize) % b.len());
+            for wire in [Wire::Cdr, Wire::Ros1] {
+                if let Ok(c) = decode_cloud(&b, wire) {
+                    if let Ok(layout) = Layout::of(&c) {
+                        let _ = points(&c, &layout, &mut pts);
+                    }
+                }
+                let _ = decode_tf(&b, wire);
+            }
+        }
     }
 }
