@@ -52,6 +52,12 @@ pub struct Pair {
 
 /// The pairs of a `calibrate` result file (one object or an array).
 pub fn read_result(path: &Path) -> Result<Vec<Pair>> {
+    Ok(read_result_details(path)?.into_iter().map(|(p, _)| p).collect())
+}
+
+/// The pairs of a result file, each with its `details` object (null where
+/// there is none): what a reader of more than the pose needs, in one read.
+pub fn read_result_details(path: &Path) -> Result<Vec<(Pair, serde_json::Value)>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::format(path, e.to_string()))?;
     let items = match v {
@@ -81,7 +87,7 @@ pub fn read_result(path: &Path) -> Result<Vec<Pair>> {
             let details = o.get("details");
             let obs = details.and_then(|d| d.get("observable"));
             let flag = |k: &str| obs.and_then(|ob| ob.get(k)).and_then(|b| b.as_bool()).unwrap_or(false);
-            Ok(Pair {
+            let pair = Pair {
                 parent: text_of(o, "reference")?,
                 child: text_of(o, "target")?,
                 extrinsic: pose(&field(o, "extrinsic")?, "extrinsic")?,
@@ -92,7 +98,8 @@ pub fn read_result(path: &Path) -> Result<Vec<Pair>> {
                 },
                 status: text_of(o, "status")?,
                 determined: ["x", "y", "z", "roll", "pitch", "yaw"].map(flag),
-            })
+            };
+            Ok((pair, details.cloned().unwrap_or_default()))
         })
         .collect()
 }

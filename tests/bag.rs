@@ -7,25 +7,12 @@ mod common;
 use selfcal::recording::bag::{import_bag, BagJob, BagReport};
 use selfcal::recording::Recording;
 use std::path::Path;
-use std::process::Command;
 
-/// Writes a bag of `kind` (mcap, db3, ros1) at `out`; false (with a
-/// message) where python3 or rosbags is missing. CI has both
-/// (python/requirements.txt) and sets SELFCAL_REQUIRE_PYTHON.
+/// Writes a bag of `kind` (mcap, db3, ros1) at `out`; false where
+/// python3 or rosbags is missing (`common::python`).
 fn make_bag(kind: &str, out: &Path) -> bool {
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/python/make_bag.py");
-    let o = Command::new("python3").args([script, kind, out.to_str().unwrap()]).output();
-    match o {
-        Ok(o) if o.status.success() => true,
-        other => {
-            assert!(
-                std::env::var_os("SELFCAL_REQUIRE_PYTHON").is_none(),
-                "python/make_bag.py failed: {other:?}"
-            );
-            eprintln!("skipped: python3 with rosbags is not here (pip install -r python/requirements.txt): {other:?}");
-            false
-        }
-    }
+    common::python(&[script, kind, out.to_str().unwrap()], "rosbags").is_some()
 }
 
 fn job() -> BagJob {

@@ -39,8 +39,12 @@ fn noisy_drive(name: &str, seed: u64) -> common::TempDir {
 }
 
 fn run(dir: &std::path::Path, method: Method) -> CalibrationResult {
+    run_with(dir, &CalibrationConfig::default(), method)
+}
+
+fn run_with(dir: &std::path::Path, cfg: &CalibrationConfig, method: Method) -> CalibrationResult {
     let rec = Recording::open(dir).unwrap();
-    calibrate(&rec, &CalibrationConfig::default(), method, &|_| {}).unwrap().remove(0)
+    calibrate(&rec, cfg, method, &|_| {}).unwrap().remove(0)
 }
 
 /// Every DoF the result calls determined (the planar ones, and with
@@ -259,13 +263,12 @@ fn a_bias_in_the_beam_elevations_never_gives_a_confident_wrong_pitch() {
             ..SimOptions::default()
         },
     );
-    let rec = Recording::open(d.path()).unwrap();
     let with_sigma = |elevation_sigma_deg: f64| {
         let cfg = CalibrationConfig {
             elevation_sigma_deg,
             ..CalibrationConfig::default()
         };
-        calibrate(&rec, &cfg, Method::Full, &|_| {}).unwrap().remove(0)
+        run_with(d.path(), &cfg, Method::Full)
     };
     let blind = with_sigma(0.0);
     let (_, _, delta) = errors(d.path(), &blind);

@@ -58,22 +58,9 @@ fn export(result: &std::path::Path, format: &str, out: &std::path::Path) -> std:
         .unwrap()
 }
 
-/// The Python reader, or None (with a message) where python3 or PyYAML is
-/// missing; CI has both (python/requirements.txt) and sets
-/// SELFCAL_REQUIRE_PYTHON.
+/// The Python reader's output, or None where python3 or PyYAML is missing.
 fn python(script: &str, file: &std::path::Path) -> Option<String> {
-    let out = Command::new("python3").args(["-c", script, file.to_str().unwrap()]).output();
-    match out {
-        Ok(o) if o.status.success() => Some(String::from_utf8_lossy(&o.stdout).into_owned()),
-        other => {
-            assert!(
-                std::env::var_os("SELFCAL_REQUIRE_PYTHON").is_none(),
-                "python3 reader failed: {other:?}"
-            );
-            eprintln!("skipped: python3 with PyYAML is not here ({other:?})");
-            None
-        }
-    }
+    common::python(&["-c", script, file.to_str().unwrap()], "PyYAML")
 }
 
 /// x y z roll pitch yaw (m, rad) per line, from the reader's output.

@@ -267,6 +267,14 @@ pub struct SensorData {
     pub ground_rejected: Vec<[f64; 3]>,
 }
 
+impl SensorData {
+    /// The sensor's ground over the drive (`summarize`), None where it saw
+    /// too little.
+    pub fn ground(&self) -> Option<GroundSummary> {
+        summarize(&self.grounds, travelled(&self.traj))
+    }
+}
+
 /// A sensor as the pair stage sees it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SensorInfo {
@@ -379,7 +387,7 @@ pub fn calibrate_pair(
         _ => t,
     };
     let nominal = rs.nominal.to_iso().inverse() * ts.nominal.to_iso();
-    let (gr, gt) = (summarize(&r.grounds, travelled(&r.traj)), summarize(&t.grounds, travelled(&t.traj)));
+    let (gr, gt) = (r.ground(), t.ground());
     let gr_ = gr.unwrap_or_else(|| nominal_ground(&rs.nominal));
     let gt_ = gt.unwrap_or_else(|| nominal_ground(&ts.nominal));
     let x_nominal = planar_of(&nominal, &gr_, &gt_);

@@ -9,11 +9,10 @@ pub mod svg;
 
 use crate::calibrate::{nominal_ground, planar_of, run_sensors, CalibrationConfig, SensorData};
 use crate::error::{Error, Result};
-use crate::export::{read_result, Pair};
+use crate::export::{read_result_details, Pair};
 use crate::geometry::{wrap_angle, PoseDeg, Se2};
-use crate::handeye::pairs::{motion_pairs, pose_at, travelled};
+use crate::handeye::pairs::{motion_pairs, pose_at};
 use crate::recording::Recording;
-use crate::vertical::summarize;
 use std::fmt::Write as _;
 use std::path::Path;
 use svg::{esc, Frame};
@@ -31,11 +30,10 @@ pub fn report(
     cfg: &CalibrationConfig,
     progress: &(dyn Fn(f64) + Sync),
 ) -> Result<String> {
-    let pairs = read_result(result)?;
-    let details = details_of(result)?;
+    let pairs = read_result_details(result)?;
     let runs = run_sensors(rec, cfg, false, progress)?;
     let mut html = page_head(rec, result);
-    for (p, det) in pairs.iter().zip(&details) {
+    for (p, det) in &pairs {
         let index = |name: &str| {
             rec.meta
                 .sensor_index(name)
@@ -61,17 +59,6 @@ pub fn report(
     Ok(html)
 }
 
-/// Each pair's `details` object (for the excitation), in file order.
-fn details_of(result: &Path) -> Result<Vec<serde_json::Value>> {
-    let text = std::fs::read_to_string(result).map_err(|e| Error::io(result, e))?;
-    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::format(result, e.to_string()))?;
-    let items = match v {
-        serde_json::Value::Array(a) => a,
-        o => vec![o],
-    };
-    Ok(items.into_iter().map(|o| o.get("details").cloned().unwrap_or_default()).collect())
-}
-
 fn page_head(rec: &Recording, result: &Path) -> String {
     format!(
         "<!DOCTYPE html><html><head><meta charset=\"utf-8\"><title>selfcal report</title><style>body{{font-family:sans-serif;margin:24px;max-width:1240px}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;padding:3px 8px;text-align:right}}.no{{color:#b00}}svg{{margin:6px 6px 0 0}}</style></head><body><h1>selfcal report</h1><p>Recording <code>{}</code> ({} sensors, reference <b>{}</b>); result <code>{}</code>.</p>",
@@ -91,7 +78,7 @@ fn pair_section(
     (nr, nt): (&PoseDeg, &PoseDeg),
     cfg: &CalibrationConfig,
 ) -> String {
-    let ground = |d: &SensorData, nominal: &PoseDeg| summarize(&d.grounds, travelled(&d.traj)).unwrap_or_else(|| nominal_ground(nominal));
+    let ground = |d: &SensorData, nominal: &PoseDeg| d.ground().unwrap_or_else(|| nominal_ground(nominal));
     let (gr, gt) = (ground(r, nr), ground(t, nt));
     let x_est = planar_of(&p.extrinsic.to_iso(), &gr, &gt);
     let x_dep = planar_of(&deployed.to_iso(), &gr, &gt);

@@ -104,3 +104,21 @@ pub fn rigid_classic(mut o: selfcal::sim::SimOptions) -> selfcal::sim::SimOption
     o.max_lateral_accel = 0.0;
     o
 }
+
+/// Runs `python3 ARGS`: its stdout, or None (with a message naming what is
+/// missing) where it fails. CI installs python/requirements.txt and sets
+/// SELFCAL_REQUIRE_PYTHON, so there a failure fails the test.
+pub fn python(args: &[&str], needs: &str) -> Option<String> {
+    let out = std::process::Command::new("python3").args(args).output();
+    match out {
+        Ok(o) if o.status.success() => Some(String::from_utf8_lossy(&o.stdout).into_owned()),
+        other => {
+            assert!(
+                std::env::var_os("SELFCAL_REQUIRE_PYTHON").is_none(),
+                "python3 {args:?} failed: {other:?}"
+            );
+            eprintln!("skipped: python3 with {needs} is not here (pip install -r python/requirements.txt): {other:?}");
+            None
+        }
+    }
+}

@@ -68,7 +68,7 @@ pub fn import_bag(job: &BagJob, src: &Path, out: &Path, progress: &dyn Fn(u64, u
     let bag = Bag::open(src)?;
     let survey = survey(&bag)?;
     let mut report = BagReport::default();
-    let sensors = choose_sensors(job, &survey, &mut report)?;
+    let mut sensors = choose_sensors(job, &survey, &mut report)?;
     let reference = match &job.reference {
         Some(r) if sensors.iter().any(|s| &s.name == r) => r.clone(),
         Some(r) => {
@@ -84,8 +84,8 @@ pub fn import_bag(job: &BagJob, src: &Path, out: &Path, progress: &dyn Fn(u64, u
     };
     let mut w = RecordingWriter::create(out, meta)?;
     let total: u64 = sensors.iter().map(|s| survey.clouds[&s.report.topic].count).sum();
-    let written = write_scans(&bag, &sensors, &mut w, total, progress, &mut report).and_then(|()| {
-        if report.sensors.iter().all(|s| s.scans == 0) {
+    let written = write_scans(&bag, &mut sensors, &mut w, total, progress, &mut report).and_then(|()| {
+        if sensors.iter().all(|s| s.report.scans == 0) {
             return Err(Error::Input(format!(
                 "{}: no cloud decoded: {}",
                 src.display(),
@@ -99,6 +99,7 @@ pub fn import_bag(job: &BagJob, src: &Path, out: &Path, progress: &dyn Fn(u64, u
         let _ = crate::recording::format::remove_recording(out);
         return Err(e);
     }
+    report.sensors = sensors.into_iter().map(|s| s.report).collect();
     Ok(report)
 }
 
@@ -127,7 +128,7 @@ fn survey(bag: &Bag) -> Result<Survey> {
         if m.topic == TF_STATIC {
             s.saw_tf_static = true;
             for t in decode_tf(m.data, m.wire).map_err(|e| Error::Input(format!("{TF_STATIC}: {e}")))? {
-                s.tf.insert(t.child.clone(), t);
+                s.tf.insert(t.child.trim_start_matches('/').to_string(), t);
             }
             return Ok(());
         }
@@ -255,11 +256,7 @@ fn choose_sensors(job: &BagJob, survey: &Survey, report: &mut BagReport) -> Resu
     if picked.is_empty() {
         return Err(Error::Input("the bag has no sensor_msgs/PointCloud2 topic".into()));
     }
-    let tf: HashMap<String, Transform> = survey
-        .tf
-        .iter()
-        .map(|(k, v)| (k.trim_start_matches('/').to_string(), v.clone()))
-        .collect();
+    let tf = &survey.tf;
     let mut sensors = Vec::new();
     for (name, topic) in picked {
         let Some(c) = survey.clouds.get(&topic) else {
@@ -268,7 +265,7 @@ fn choose_sensors(job: &BagJob, survey: &Survey, report: &mut BagReport) -> Resu
                 found.join(", ")
             )));
         };
-        let Some(pose) = chain(&tf, &c.frame_id, &job.base_frame) else {
+        let Some(pose) = chain(tf, &c.frame_id, &job.base_frame) else {
             let why = if survey.saw_tf_static {
                 let mut frames: Vec<&str> = tf.keys().map(String::as_str).collect();
                 frames.sort_unstable();
@@ -309,21 +306,21 @@ fn choose_sensors(job: &BagJob, survey: &Survey, report: &mut BagReport) -> Resu
 
 fn write_scans(
     bag: &Bag,
-    sensors: &[Sensor],
+    sensors: &mut [Sensor],
     w: &mut RecordingWriter,
     total: u64,
     progress: &dyn Fn(u64, u64),
     report: &mut BagReport,
 ) -> Result<()> {
-    let index: HashMap<&str, usize> = sensors.iter().enumerate().map(|(i, s)| (s.report.topic.as_str(), i)).collect();
-    let mut reports: Vec<SensorReport> = sensors.iter().map(|s| s.report.clone()).collect();
+    // Owned keys: the reports the index points into are written below.
+    let index: HashMap<String, usize> = sensors.iter().enumerate().map(|(i, s)| (s.report.topic.clone(), i)).collect();
     let mut last: Vec<Option<u64>> = vec![None; sensors.len()];
     let mut pts = Vec::new();
     let mut done = 0;
     let wanted = |topic: &str, ty: &str| CLOUD_TYPES.contains(&ty) && index.contains_key(topic);
     bag.for_each(&wanted, &mut |m| {
         let si = index[m.topic];
-        let r = &mut reports[si];
+        let r = &mut sensors[si].report;
         progress(done, total);
         done += 1;
         let decoded = decode_cloud(m.data, m.wire).and_then(|c| {
@@ -359,7 +356,5 @@ fn write_scans(
         r.scans += 1;
         r.points += pts.len() as u64;
         Ok(())
-    })?;
-    report.sensors = reports;
-    Ok(())
+    })
 }
